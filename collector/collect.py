@@ -1,0 +1,212 @@
+"""A collection run: routes planned from the config, driven in a pool of worker processes (one simulator each),
+resumable, with the run's index (`routes.parquet`) and the expert's scores at the end."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import sys
+import time
+import traceback
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from tqdm import tqdm
+
+from .config import CollectConfig, ConfigError, RouteSpec, plan_routes
+from .infractions import INFRACTION_KINDS
+from .towns import TOWNS
+
+CONFIG_FILE = "config.json"
+INDEX_FILE = "routes.parquet"
+SUMMARY_FILE = "summary.json"
+ROUTES_DIR = "routes"
+
+_backends: dict = {}  # per worker process: simulator name -> backend
+
+
+def _worker_init() -> None:
+    import cv2
+
+    cv2.setNumThreads(1)  # workers are one per core already
+
+
+def _run_one(args: tuple[RouteSpec, CollectConfig, str, str]) -> dict:
+    """Worker entry: drive one route; a crash becomes a failed row carrying the error."""
+    from .backends.base import make_backend
+    from .runner import failed_row, run_route
+
+    spec, config, run_name, out = args
+    started = time.perf_counter()
+    log_path = Path(out) / ROUTES_DIR / f"{spec.name}.mcap"
+    try:
+        backend = _backends.get(spec.simulator)
+        if backend is None:
+            backend = _backends[spec.simulator] = make_backend(spec.simulator)
+        row = run_route(backend, spec, config, run_name, log_path)
+    except Exception as e:  # noqa: BLE001 - any crash of one route is recorded and the run goes on
+        stale = _backends.pop(spec.simulator, None)
+        if stale is not None:
+            try:
+                stale.close()
+            except Exception:  # noqa: BLE001 - the simulator may be the thing that broke
+                pass
+        last = traceback.format_exception_only(type(e), e)[-1].strip()
+        row = failed_row(spec, last, time.perf_counter() - started)
+    _write_json_atomic(Path(out) / ROUTES_DIR / f"{spec.name}.json", row)
+    return row
+
+
+def _write_json_atomic(path: Path, data) -> None:
+    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
+    os.replace(tmp, path)
+
+
+def check_output_folder(out: Path, config: CollectConfig) -> None:
+    """An output folder holds one run: refuse one whose config.json differs from this config."""
+    path = out / CONFIG_FILE
+    if not path.exists():
+        return
+    try:
+        existing = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"{path}: not valid JSON ({e}); remove it or choose another --out") from e
+    mine = config.to_dict()
+    diff = sorted(k for k in set(existing) | set(mine) if existing.get(k) != mine.get(k))
+    if diff:
+        shown = ", ".join(f"{k}: {existing.get(k)!r} there, {mine.get(k)!r} here" for k in diff)
+        raise ConfigError(f"--out {out} holds another run ({path}: {shown}); choose another --out or rerun with "
+                          f"the same flags to resume")
+
+
+def _finished(out: Path, spec: RouteSpec) -> dict | None:
+    """The row of a route done in an earlier run (a log under its final name, or a route that failed as a
+    driving outcome); crashed routes are run again."""
+    row_path = out / ROUTES_DIR / f"{spec.name}.json"
+    if not row_path.exists():
+        return None
+    try:
+        row = json.loads(row_path.read_text())
+    except json.JSONDecodeError:
+        return None
+    if row.get("failure", "").startswith("error") or not (out / row.get("log", "")).is_file():
+        return None
+    return row
+
+
+def collect(config: CollectConfig, out: Path, workers: int, quiet: bool = False) -> list[dict]:
+    """Run (or resume) a collection into `out`; returns the index rows, ordered by route."""
+    from .backends.base import make_backend
+
+    out = Path(out)
+    check_output_folder(out, config)
+    (out / ROUTES_DIR).mkdir(parents=True, exist_ok=True)
+    for stale in (out / ROUTES_DIR).glob("*.tmp-*"):
+        stale.unlink()  # left by a run that was killed
+    _write_json_atomic(out / CONFIG_FILE, config.to_dict())
+    run_name = out.name
+    specs = plan_routes(config)
+    rows = {}
+    todo = []
+    for spec in specs:
+        done = _finished(out, spec)
+        if done is None:
+            todo.append(spec)
+        else:
+            rows[spec.index] = done
+    # Towns are built once, here, before any worker needs them.
+    for town in sorted({s.town for s in todo}):
+        preparer = make_backend(TOWNS[town].backend)
+        preparer.prepare(TOWNS[town])
+        preparer.close()
+    if not quiet and rows:
+        print(f"resuming {out}: {len(rows)} of {len(specs)} routes already done", file=sys.stderr)
+
+    bar = tqdm(total=len(specs), initial=len(rows), unit="route", desc="collect", disable=quiet, file=sys.stderr,
+               dynamic_ncols=True)
+    frames = sum(r["frames"] for r in rows.values())
+    started = time.perf_counter()
+    new_frames = 0
+    jobs = [(s, config, run_name, str(out)) for s in todo]
+    workers = max(1, min(workers, len(todo) or 1))
+    try:
+        if workers == 1:
+            _worker_init()
+            results = map(_run_one, jobs)
+            pool = None
+        else:
+            pool = mp.get_context("spawn").Pool(workers, initializer=_worker_init)
+            results = pool.imap_unordered(_run_one, jobs)
+        for row in results:
+            rows[row["route"]] = row
+            frames += row["frames"]
+            new_frames += row["frames"]
+            rate = new_frames / max(time.perf_counter() - started, 1e-9)
+            bar.set_postfix_str(f"{frames} frames, {rate:.0f} frames/s, last {row['town']} {row['status']}")
+            bar.update(1)
+        if pool is not None:
+            pool.close()
+            pool.join()
+    except KeyboardInterrupt:
+        if pool is not None:
+            pool.terminate()
+            pool.join()
+        for stale in (out / ROUTES_DIR).glob("*.tmp-*"):
+            stale.unlink()
+        bar.close()
+        write_index(out, [rows[k] for k in sorted(rows)])
+        raise
+    bar.close()
+    ordered = [rows[k] for k in sorted(rows)]
+    write_index(out, ordered)
+    return ordered
+
+
+def write_index(out: Path, rows: list[dict]) -> None:
+    """`routes.parquet` (one row per route) and `summary.json` (the expert's scores), each written atomically."""
+    if not rows:
+        return
+    table = pa.Table.from_pylist(rows)
+    tmp = out / f"{INDEX_FILE}.tmp-{os.getpid()}"
+    pq.write_table(table, tmp, compression="zstd")
+    os.replace(tmp, out / INDEX_FILE)
+    _write_json_atomic(out / SUMMARY_FILE, summarise(rows))
+
+
+def summarise(rows: list[dict]) -> dict:
+    """Mean DS / RC / IP and infractions per km, per town and over all routes that ran."""
+    def block(rs: list[dict]) -> dict:
+        ran = [r for r in rs if not r["failure"].startswith("error")]
+        km = sum(r["driven_m"] for r in ran) / 1000.0
+        out = {"routes": len(rs), "ok": sum(r["status"] == "ok" for r in rs), "crashed": len(rs) - len(ran),
+               "frames": sum(r["frames"] for r in rs), "km": round(km, 3)}
+        for key in ("driving_score", "route_completion", "infraction_penalty"):
+            vals = [r[key] for r in ran]
+            out[key] = round(float(np.mean(vals)), 3) if vals else None
+            out[f"{key}_std"] = round(float(np.std(vals)), 3) if vals else None
+        out["infractions_per_km"] = {k: round(sum(r[f"n_{k}"] for r in ran) / km, 4) if km > 0 else 0.0
+                                     for k in INFRACTION_KINDS}
+        return out
+
+    towns = sorted({r["town"] for r in rows})
+    return {"all": block(rows), "towns": {t: block([r for r in rows if r["town"] == t]) for t in towns}}
+
+
+def format_table(summary: dict) -> str:
+    """The expert's scores as a plain-text table, one line per town and the total."""
+    head = f"{'town':<18}{'routes':>7}{'ok':>5}{'DS':>8}{'RC':>8}{'IP':>7}{'km':>8}  infractions/km"
+    lines = [head, "-" * len(head)]
+
+    def line(name: str, b: dict) -> str:
+        inf = ", ".join(f"{k} {v:.2f}" for k, v in b["infractions_per_km"].items() if v) or "none"
+        fmt = lambda v, w, p: f"{v:>{w}.{p}f}" if v is not None else f"{'-':>{w}}"  # noqa: E731
+        return (f"{name:<18}{b['routes']:>7}{b['ok']:>5}{fmt(b['driving_score'], 8, 1)}"
+                f"{fmt(b['route_completion'], 8, 1)}{fmt(b['infraction_penalty'], 7, 3)}{b['km']:>8.2f}  {inf}")
+
+    lines += [line(t, b) for t, b in summary["towns"].items()]
+    lines += ["-" * len(head), line("all", summary["all"])]
+    return "\n".join(lines)

@@ -1,0 +1,102 @@
+"""The collection config: one typed record per run, validated on creation, hashed into every log."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from .backends.base import BACKEND_NAMES, DENSITIES
+from .logformat import WEATHER_PRESETS
+from .towns import TOWNS, towns_of
+
+TICK_HZ = 20  # the simulation and the expert run at 20 Hz
+ROUTE_LENGTH_SPREAD = 0.25  # each route's length is drawn within ±25 % of the requested mean
+
+
+class ConfigError(ValueError):
+    """Bad user input; the message names the flag or file and what was expected."""
+
+
+@dataclass
+class CollectConfig:
+    # Number of routes, spread over the towns in turn.
+    routes: int = 4
+    # Simulator backend: "sumo" (urban towns) or "highway" (highway-env scenarios).
+    simulator: str = "sumo"
+    # Town ids to use; empty means every town of the simulator.
+    towns: list[str] = field(default_factory=list)
+    # Seed of the whole run; route k gets a seed derived from (seed, k).
+    seed: int = 0
+    # Mean route length [m] (the paper's routes are about 400 m).
+    route_length: float = 400.0
+    # Frames recorded per second of simulation (must divide the 20 Hz tick rate).
+    record_hz: float = 2.0
+    # Background traffic: low, medium, high, or mixed (drawn per route from its seed).
+    density: str = "mixed"
+
+    def __post_init__(self) -> None:
+        if self.routes <= 0:
+            raise ConfigError(f"--routes must be a positive number of routes, got {self.routes}")
+        if self.simulator not in BACKEND_NAMES:
+            raise ConfigError(f"--sim {self.simulator!r} is unknown: expected one of {', '.join(BACKEND_NAMES)}")
+        available = towns_of(self.simulator)
+        if not self.towns:
+            self.towns = available
+        for town in self.towns:
+            if town not in TOWNS:
+                raise ConfigError(f"--towns: unknown town {town!r}; towns of --sim {self.simulator}: {', '.join(available)}")
+            if town not in available:
+                raise ConfigError(f"--towns: {town!r} is a {TOWNS[town].backend} town, not a {self.simulator} one; "
+                                  f"use --sim {TOWNS[town].backend} or one of: {', '.join(available)}")
+        if not self.route_length > 0:
+            raise ConfigError(f"--route-length must be positive metres, got {self.route_length}")
+        ratio = TICK_HZ / self.record_hz if self.record_hz > 0 else 0
+        if not (0 < self.record_hz <= TICK_HZ and abs(ratio - round(ratio)) < 1e-9):
+            raise ConfigError(f"--record-hz must divide the {TICK_HZ} Hz tick rate (e.g. 1, 2, 4, 5, 10, 20), "
+                              f"got {self.record_hz}")
+        if self.density not in (*DENSITIES, "mixed"):
+            raise ConfigError(f"--density {self.density!r} is unknown: expected one of {', '.join(DENSITIES)}, mixed")
+
+    @property
+    def ticks_per_frame(self) -> int:
+        return int(round(TICK_HZ / self.record_hz))
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @property
+    def digest(self) -> str:
+        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class RouteSpec:
+    """Everything that decides one route; a pure function of the config and the route's index."""
+
+    index: int
+    simulator: str
+    town: str
+    seed: int
+    length_m: float
+    density: str
+    weather: str
+
+    @property
+    def name(self) -> str:
+        return f"route-{self.index:05d}"
+
+
+def plan_routes(config: CollectConfig) -> list[RouteSpec]:
+    specs = []
+    for k in range(config.routes):
+        seed = int(np.random.SeedSequence([config.seed, k]).generate_state(1)[0] & 0x7FFFFFFF)
+        rng = np.random.default_rng(seed)
+        length = config.route_length * float(rng.uniform(1 - ROUTE_LENGTH_SPREAD, 1 + ROUTE_LENGTH_SPREAD))
+        density = config.density if config.density != "mixed" else DENSITIES[int(rng.integers(len(DENSITIES)))]
+        weather = WEATHER_PRESETS[int(rng.integers(len(WEATHER_PRESETS)))]
+        town = config.towns[k % len(config.towns)]
+        specs.append(RouteSpec(k, config.simulator, town, seed, round(length, 1), density, weather))
+    return specs

@@ -1,0 +1,245 @@
+"""The rule-based privileged expert (DESIGN.md section 5), after InterFuser's `auto_pilot.py`.
+
+It follows the dense route with a lateral PID on a look-ahead aim point and a longitudinal PID to a target speed,
+stops for red and yellow lights, stops fully at stop signs and yields to anyone whose predicted path enters its own.
+Every decision leaves a reason, which the descriptor turns into language.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .geometry import world_to_ego, wrap_angle
+from .routes import COMMANDS, DENSE_SPACING, Route, RouteTracker
+from .vehicle_model import EGO_LENGTH, EGO_WIDTH, MAX_DECEL
+from .world import Actor, Control, EgoState
+
+TURN_SPEED = 4.0  # [m/s] through junction turns
+CRUISE_SPEED = 6.5  # [m/s] elsewhere, capped by the lane's limit
+COMFORT_DECEL = 2.5  # [m/s^2] planned deceleration towards a stop point
+MAX_THROTTLE = 0.75
+AIM_DISTANCE_MIN = 3.0  # [m] look-ahead of the aim point at rest
+AIM_TIME = 0.5  # [s] look-ahead grows with speed
+PREDICTION_TIMES = np.arange(0.0, 3.01, 0.5)  # [s] horizon over which others' paths are extrapolated
+STOP_GAP_VEHICLE = 3.0  # [m] bumper gap kept behind a vehicle in the path
+STOP_GAP_PEDESTRIAN = 4.0  # [m]
+STOP_LINE_MARGIN = 1.0  # [m] front bumper short of the stop line
+BRAKE_GAIN = 3.0  # [1/s] extra deceleration per m/s above the target speed
+STOP_SIGN_WAIT = 1.0  # [s] standing still at a stop sign before going on
+YIELD_TIME_MARGIN = 2.0  # [s] yield when another reaches a shared point no later than this after the ego
+RED_STATES = frozenset("rRu")  # SUMO link states that forbid entry ('u' red-yellow)
+YELLOW_STATES = frozenset("yY")
+
+
+class PID:
+    """PID over a window of the last n errors (InterFuser's PIDController)."""
+
+    def __init__(self, k_p: float, k_i: float, k_d: float, n: int = 40):
+        self.k_p, self.k_i, self.k_d = k_p, k_i, k_d
+        self.window: deque[float] = deque([0.0] * n, maxlen=n)
+
+    def step(self, error: float) -> float:
+        self.window.append(error)
+        integral = sum(self.window) / len(self.window)
+        derivative = self.window[-1] - self.window[-2]
+        return self.k_p * error + self.k_i * integral + self.k_d * derivative
+
+
+@dataclass
+class ExpertDecision:
+    """What the expert did at one tick and why (recorded with each frame)."""
+
+    control: Control
+    target_speed: float  # [m/s]
+    reason: str
+    hazard_vehicle: bool = False
+    hazard_pedestrian: bool = False
+    hazard_red_light: bool = False
+    hazard_stop_sign: bool = False
+    should_slow: bool = False
+    should_brake: bool = False
+    blocker_id: str = ""  # the actor the expert yields to or follows
+    aim: tuple[float, float] = (0.0, 0.0)  # [m] aim point in the ego frame
+
+
+@dataclass
+class _Constraint:
+    target: float  # [m/s]
+    reason: str
+    kind: str = ""
+    actor: str = ""
+
+
+@dataclass
+class Expert:
+    """Drives one route. Call `act` once per tick with the ego state, nearby actors and the signal states."""
+
+    route: Route
+    dt: float = 0.05  # [s]
+    tracker: RouteTracker = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.tracker = RouteTracker(self.route)
+        self.turn_pid = PID(1.25, 0.75, 0.3, n=40)
+        self.speed_pid = PID(5.0, 0.5, 1.0, n=40)
+        self.stopped_time = 0.0  # [s] standing still
+        self.cleared_stop_signs: set[int] = set()
+
+    def act(self, ego: EgoState, actors: list[Actor], signal_states: dict[int, str]) -> ExpertDecision:
+        """`signal_states` maps an index of `route.signals` to its current link state (SUMO characters)."""
+        route = self.route
+        i = self.tracker.update(ego.x, ego.y)
+        s = i * DENSE_SPACING
+        v = ego.speed
+        self.stopped_time = self.stopped_time + self.dt if v < 0.1 else 0.0
+
+        # Lateral: PID on the angle to the aim point, normalised by 90 degrees.
+        aim_dist = AIM_DISTANCE_MIN + AIM_TIME * v
+        aim_idx = min(len(route.dense) - 1, i + int(round(aim_dist / DENSE_SPACING)))
+        aim = world_to_ego(route.dense[aim_idx], ego.x, ego.y, ego.yaw)[0]
+        angle = math.degrees(math.atan2(aim[1], max(aim[0], 1e-3))) / 90.0
+        steer = float(np.clip(self.turn_pid.step(angle), -1.0, 1.0))
+
+        constraints = [self._cruise(i, v)]
+        constraints += self._signals(s, v, signal_states)
+        constraints += self._hazards(i, ego, actors)
+        goal_gap = route.length - s
+        constraints.append(_Constraint(_stop_speed(goal_gap - 1.0, 0.0), "stopping at the goal", "goal"))
+        binding = min(constraints, key=lambda c: c.target)
+        target = max(0.0, binding.target)
+
+        # Longitudinal: throttle PID on the clipped speed error; brake when over the target.
+        delta = float(np.clip(target - v, 0.0, 0.25))
+        throttle = float(np.clip(self.speed_pid.step(delta), 0.0, MAX_THROTTLE))
+        brake = 0.0
+        if target < 0.05 and v < 0.3:
+            throttle, brake = 0.0, 1.0  # hold still
+        elif v > target + 0.05:
+            # The planned comfortable deceleration plus a correction for being above the speed envelope.
+            throttle = 0.0
+            brake = float(np.clip((COMFORT_DECEL + BRAKE_GAIN * (v - target)) / MAX_DECEL, 0.0, 1.0))
+
+        kinds = {c.kind for c in constraints if c.target < v + 0.5 and c.target < CRUISE_SPEED}
+        return ExpertDecision(
+            control=Control(steer, throttle, brake),
+            target_speed=target,
+            reason=binding.reason if binding.kind != "cruise" else _cruise_reason(v, target, binding.reason),
+            hazard_vehicle="vehicle" in kinds,
+            hazard_pedestrian="pedestrian" in kinds,
+            hazard_red_light="red_light" in kinds,
+            hazard_stop_sign="stop_sign" in kinds,
+            should_slow=target < v - 0.5,
+            should_brake=brake > 0.0,
+            blocker_id=binding.actor,
+            aim=(float(aim[0]), float(aim[1])),
+        )
+
+    # --- constraints: each gives a speed the expert should not exceed now, with the reason ------------------
+
+    def _cruise(self, i: int, v: float) -> _Constraint:
+        route = self.route
+        limit = float(route.speed_limit[i])
+        turning = (COMMANDS["left"], COMMANDS["right"])
+        # Slow down ahead of a turn so that it is entered at TURN_SPEED.
+        look = route.command[i : i + int(max(10.0, v * v / (2 * COMFORT_DECEL) + 5.0))]
+        target, reason = min(CRUISE_SPEED, limit), "following the lane"
+        ahead = np.flatnonzero(np.isin(look, turning) & route.in_junction[i : i + len(look)])
+        if len(ahead):
+            d = ahead[0] * DENSE_SPACING
+            name = "left" if look[ahead[0]] == COMMANDS["left"] else "right"
+            t = _stop_speed(d, TURN_SPEED)
+            if t < target:
+                target, reason = t, f"slowing for the {name} turn"
+        return _Constraint(target, reason, "cruise")
+
+    def _signals(self, s: float, v: float, states: dict[int, str]) -> list[_Constraint]:
+        out = []
+        front = s + EGO_LENGTH / 2
+        for k, sig in enumerate(self.route.signals):
+            gap = sig.s_stop - STOP_LINE_MARGIN - front
+            if sig.s_stop < front - 0.5 or gap > 60.0:
+                continue  # passed, or too far to matter
+            if sig.kind == "traffic_light":
+                state = states.get(k, "G")
+                if state in RED_STATES or state in YELLOW_STATES:
+                    # On yellow, go on if a comfortable stop is no longer possible.
+                    if state in YELLOW_STATES and v * v / (2 * max(gap, 0.1)) > 1.5 * COMFORT_DECEL:
+                        continue
+                    colour = "red" if state in RED_STATES else "yellow"
+                    out.append(_Constraint(_stop_speed(gap, 0.0), f"braking: {colour} light in {max(gap, 0):.0f} m", "red_light"))
+            elif sig.kind == "stop_sign" and k not in self.cleared_stop_signs:
+                if gap < 1.5 and self.stopped_time >= STOP_SIGN_WAIT:
+                    self.cleared_stop_signs.add(k)
+                    continue
+                out.append(_Constraint(_stop_speed(gap, 0.0), f"stopping at a stop sign in {max(gap, 0):.0f} m", "stop_sign"))
+        return out
+
+    def _hazards(self, i: int, ego: EgoState, actors: list[Actor]) -> list[_Constraint]:
+        if not actors:
+            return []
+        route, v = self.route, ego.speed
+        horizon = max(10.0, 3.0 * v) + EGO_LENGTH
+        if route.in_junction[i : i + int(horizon + 20)].any():
+            horizon = max(horizon, 20.0 + EGO_LENGTH)  # crossing traffic matters earlier near junctions
+        path = route.dense[i : i + int(horizon / DENSE_SPACING) + 1]
+        if len(path) < 2:
+            return []
+        route_yaw = math.atan2(path[-1, 1] - path[0, 1], path[-1, 0] - path[0, 0])
+        lo, hi = path.min(axis=0), path.max(axis=0)
+        out = []
+        for a in actors:
+            # Cheap rejection: the actor cannot reach the path's bounding box within the prediction horizon.
+            travel = a.speed * PREDICTION_TIMES[-1] + a.length / 2 + EGO_WIDTH
+            if a.cls == "static" or not (lo[0] - travel < a.x < hi[0] + travel and lo[1] - travel < a.y < hi[1] + travel):
+                continue
+            pedestrian = a.cls == "pedestrian"
+            # Predicted centre positions over the horizon, plus front and rear points of long vehicles.
+            t = PREDICTION_TIMES
+            centres = np.stack([a.x + a.vx * t, a.y + a.vy * t], axis=1)
+            half = a.length / 2 * np.array([math.cos(a.yaw), math.sin(a.yaw)])
+            pts = np.concatenate([centres, centres + half, centres - half])
+            d = np.linalg.norm(pts[:, None, :] - path[None, :, :], axis=2)  # (3T, P)
+            reach = EGO_WIDTH / 2 + a.width / 2 + (0.8 if pedestrian else 0.4)
+            hit = d < reach
+            if not hit.any():
+                continue
+            hit_t, hit_p = np.nonzero(hit)
+            j = int(hit_p.min())  # nearest path point touched
+            t_actor = float(t[hit_t[hit_p == j].min() % len(t)])
+            dist = j * DENSE_SPACING - EGO_LENGTH / 2  # [m] from the ego's front bumper
+            if dist < -1.0:
+                continue  # beside or behind the front bumper: not ours to yield to
+            aligned = abs(wrap_angle(a.yaw - route_yaw)) < math.radians(45)
+            t_ego = max(dist, 0.0) / max(v, 1.0)
+            if t_actor > 0 and not aligned and t_actor > t_ego + YIELD_TIME_MARGIN:
+                continue  # the ego is well past the shared point before the other arrives
+            gap = STOP_GAP_PEDESTRIAN if pedestrian else STOP_GAP_VEHICLE
+            lead_speed = a.speed if aligned and t_actor == 0 else 0.0
+            target = _stop_speed(dist - gap, lead_speed)
+            kind = "pedestrian" if pedestrian else "vehicle"
+            noun = {"pedestrian": "a pedestrian", "bicycle": "a cyclist"}.get(a.cls, f"a {a.cls}")
+            if aligned and t_actor == 0:
+                reason = f"following {noun} {max(dist, 0):.0f} m ahead"
+            elif pedestrian:
+                reason = f"yielding to {noun} crossing {max(dist, 0):.0f} m ahead"
+            else:
+                reason = f"yielding to {noun} crossing the path {max(dist, 0):.0f} m ahead"
+            out.append(_Constraint(target, reason, kind, a.id))
+        return out
+
+
+def _stop_speed(distance: float, end_speed: float) -> float:
+    """Largest speed from which COMFORT_DECEL reaches `end_speed` within `distance` metres."""
+    return math.sqrt(max(0.0, end_speed * end_speed + 2.0 * COMFORT_DECEL * max(distance, 0.0)))
+
+
+def _cruise_reason(v: float, target: float, lane_reason: str) -> str:
+    if lane_reason.startswith("slowing"):
+        return lane_reason
+    if v < target - 1.0:
+        return f"accelerating to {target:.1f} m/s"
+    return f"cruising at {target:.1f} m/s"

@@ -1,0 +1,69 @@
+"""pd-collect: the rule-based expert drives routes in the simulator; one MCAP log per route and the run's index.
+
+    pd-collect --routes 4 --out runs/demo                      # 4 SUMO routes of about 400 m
+    pd-collect --routes 1000 --out runs/big --workers 2        # the full corpus
+    pd-collect --sim highway --towns merge-v1,roundabout-v1 --routes 8 --out runs/hw
+
+A rerun with the same flags resumes: finished routes are skipped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from .backends.base import BACKEND_NAMES, DENSITIES
+from .config import CollectConfig, ConfigError
+from .towns import TOWNS
+
+
+def build_parser() -> argparse.ArgumentParser:
+    d = CollectConfig()
+    p = argparse.ArgumentParser(prog="pd-collect", description=__doc__.split("\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--routes", type=int, default=d.routes, help="number of routes, spread over the towns")
+    p.add_argument("--out", type=Path, default=Path("runs/demo"), help="run folder (logs, routes.parquet)")
+    p.add_argument("--sim", default=d.simulator, help=f"simulator backend: {' | '.join(BACKEND_NAMES)}")
+    p.add_argument("--towns", default="", help="comma-separated town ids (default: every town of --sim); "
+                   f"known: {', '.join(TOWNS)}")
+    p.add_argument("--workers", type=int, default=2, help="worker processes, one simulator each")
+    p.add_argument("--seed", type=int, default=d.seed, help="seed of the run; the same seed gives the same logs")
+    p.add_argument("--route-length", type=float, default=d.route_length, help="mean route length [m]")
+    p.add_argument("--record-hz", type=float, default=d.record_hz, help="frames recorded per simulated second")
+    p.add_argument("--density", default=d.density, help=f"background traffic: {' | '.join(DENSITIES)} | mixed")
+    p.add_argument("--quiet", action="store_true", help="no progress bar and no table")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.workers < 1:
+            raise ConfigError(f"--workers must be at least 1, got {args.workers}")
+        config = CollectConfig(
+            routes=args.routes, simulator=args.sim, towns=[t for t in args.towns.split(",") if t],
+            seed=args.seed, route_length=args.route_length, record_hz=args.record_hz, density=args.density,
+        )
+        from .collect import collect, format_table, summarise
+
+        rows = collect(config, args.out, args.workers, quiet=args.quiet)
+    except ConfigError as e:
+        print(f"pd-collect: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"\npd-collect: interrupted; finished routes are kept, rerun the same command to resume", file=sys.stderr)
+        return 130
+    if not args.quiet:
+        print(format_table(summarise(rows)))
+    crashed = [r for r in rows if r["failure"].startswith("error")]
+    for r in crashed:
+        print(f"pd-collect: {r['name']} ({r['town']}) crashed: {r['failure']}", file=sys.stderr)
+    print(f"logs:    {args.out / 'routes'}  ({sum(r['status'] == 'ok' for r in rows)} ok of {len(rows)} routes)")
+    print(f"index:   {args.out / 'routes.parquet'}")
+    print(f"summary: {args.out / 'summary.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

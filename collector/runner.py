@@ -1,0 +1,298 @@
+"""Runs one route: the backend, the ego's bicycle model, the expert and the infraction monitor, tick by tick at
+20 Hz; records a frame every `ticks_per_frame` ticks; labels future waypoints when the route ends; writes the log."""
+
+from __future__ import annotations
+
+import json
+import math
+import time as wallclock
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .backends.base import Backend
+from .config import CollectConfig, RouteSpec
+from .expert import Expert, ExpertDecision, RED_STATES, YELLOW_STATES
+from .geometry import world_to_ego, wrap_angle
+from .infractions import INFRACTION_KINDS, InfractionMonitor
+from .logformat import (
+    EGO_FRAME, LOG_FORMAT_VERSION, METADATA_PLAN, METADATA_ROUTE, TOPIC_AFFORDANCES, TOPIC_EGO, TOPIC_EXPERT,
+    TOPIC_GPS, TOPIC_INFRACTION, TOPIC_OBJECTS, TOPIC_POSE, TOPIC_ROUTE, TOPIC_ROUTE_MAP, TOPIC_SCENE,
+    TOPIC_SUMMARY, TOPIC_TF, TOPIC_WAYPOINTS, WORLD_FRAME,
+)
+from .roadmap import RoadMap
+from .routes import COMMAND_NAMES, DENSE_SPACING, Route
+from .towns import TOWNS
+from .vehicle_model import EGO_LENGTH, BicycleModel
+from .world import VEHICLE_CLASSES, Actor, EgoState
+from .writer import RouteLogWriter
+
+WAYPOINTS = 4  # future waypoints per frame
+WAYPOINT_DT = 0.5  # [s] between them
+NEXT_ROUTE_POINTS = 30  # dense route points ahead given per frame
+OBJECT_RADIUS = 50.0  # [m] objects recorded around the ego
+EARTH_RADIUS = 6378137.0  # [m] for GPS-like coordinates on a local tangent plane at (0, 0), as CARLA does
+CLASS_COLOURS = {  # RGBA for the Foxglove scene
+    "car": (0.2, 0.4, 0.9, 0.8), "truck": (0.6, 0.3, 0.8, 0.8), "bus": (0.9, 0.6, 0.1, 0.8),
+    "bicycle": (0.1, 0.8, 0.3, 0.8), "motorcycle": (0.1, 0.7, 0.7, 0.8), "pedestrian": (0.95, 0.2, 0.2, 0.9),
+    "static": (0.5, 0.5, 0.5, 0.9),
+}
+
+
+def run_route(backend: Backend, spec: RouteSpec, config: CollectConfig, run_name: str, log_path: Path) -> dict:
+    """Drive the route with the expert, write its log at `log_path` and return its row of the run's index."""
+    started = wallclock.perf_counter()
+    town = TOWNS[spec.town]
+    route = backend.sample_route(town, spec.index, spec.seed, spec.length_m)
+    ego = backend.start_route(town, route, spec.seed, spec.density)
+    roadmap = backend.roadmap(town)
+    expert = Expert(route, dt=backend.dt)
+    monitor = InfractionMonitor(route, roadmap)
+    model = BicycleModel(dt=backend.dt)
+    per_frame = config.ticks_per_frame
+    max_ticks = int(math.ceil((monitor.timeout + 1.0) / backend.dt))
+
+    trajectory: list[tuple[float, float, float]] = []  # ego pose at every tick, for the waypoint labels
+    frames: list[tuple[int, float, dict]] = []  # (tick, time, messages by topic)
+    events: list[dict] = []
+    actors = backend.actors(ego, OBJECT_RADIUS)
+    states = backend.signal_states(route, 0.0)
+    tick = 0
+    while not monitor.done and tick < max_ticks:
+        decision = expert.act(ego, actors, states)
+        trajectory.append((ego.x, ego.y, ego.yaw))
+        if tick % per_frame == 0:
+            t = tick * backend.dt
+            frames.append((tick, t, _frame_messages(len(frames), t, ego, decision, route, roadmap, expert, actors,
+                                                    states)))
+        ego = model.step(ego, decision.control)
+        backend.step(ego)
+        tick += 1
+        actors = backend.actors(ego, OBJECT_RADIUS)
+        states = backend.signal_states(route, monitor.tracker.s)
+        events.extend(i.to_dict() for i in monitor.update(tick * backend.dt, ego, actors, states))
+    trajectory.append((ego.x, ego.y, ego.yaw))
+    score = monitor.score()
+
+    meta = {
+        "run": run_name, "route": str(spec.index), "town": spec.town, "simulator": spec.simulator,
+        "seed": str(spec.seed), "density": spec.density, "weather": spec.weather,
+        "record_hz": str(config.record_hz), "tick_hz": str(round(1 / backend.dt)),
+        "config": json.dumps(config.to_dict(), sort_keys=True), "config_hash": config.digest,
+        "log_format_version": str(LOG_FORMAT_VERSION), "promptdrive_version": __version__,
+    }
+    _write_log(log_path, meta, route, frames, events, trajectory, backend.dt, score, tick)
+    failure = "" if score.status == "completed" else score.status.removeprefix("failed: ")
+    row = {
+        "route": spec.index, "name": spec.name, "log": f"routes/{log_path.name}",
+        "status": "ok" if score.status == "completed" else "failed", "failure": failure,
+        "simulator": spec.simulator, "town": spec.town, "seed": spec.seed, "density": spec.density,
+        "weather": spec.weather, "length_m": round(route.length, 2), "frames": len(frames), "ticks": tick,
+        "sim_time_s": round(tick * backend.dt, 3), "wall_time_s": round(wallclock.perf_counter() - started, 3),
+        "route_completion": score.route_completion, "infraction_penalty": score.infraction_penalty,
+        "driving_score": score.driving_score, "driven_m": score.driven_m, "outside_lanes_m": score.outside_lanes_m,
+    }
+    row.update({f"n_{k}": score.counts[k] for k in INFRACTION_KINDS})
+    return row
+
+
+def failed_row(spec: RouteSpec, error: str, wall_time: float) -> dict:
+    """The index row of a route that crashed: no log, the error kept."""
+    row = {
+        "route": spec.index, "name": spec.name, "log": "", "status": "failed", "failure": f"error: {error}",
+        "simulator": spec.simulator, "town": spec.town, "seed": spec.seed, "density": spec.density,
+        "weather": spec.weather, "length_m": 0.0, "frames": 0, "ticks": 0, "sim_time_s": 0.0,
+        "wall_time_s": round(wall_time, 3), "route_completion": 0.0, "infraction_penalty": 1.0,
+        "driving_score": 0.0, "driven_m": 0.0, "outside_lanes_m": 0.0,
+    }
+    row.update({f"n_{k}": 0 for k in INFRACTION_KINDS})
+    return row
+
+
+# --- one frame's messages -----------------------------------------------------------------------------------------
+
+def _r(v: float, nd: int = 3) -> float:
+    return round(float(v), nd)
+
+
+def _stamp(t: float) -> dict:
+    ns = int(round(t * 1e9))
+    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
+
+
+def _quat(yaw: float) -> dict:
+    return {"x": 0.0, "y": 0.0, "z": _r(math.sin(yaw / 2), 6), "w": _r(math.cos(yaw / 2), 6)}
+
+
+def gps_of(x: float, y: float) -> tuple[float, float]:
+    """GPS-like (latitude, longitude) [deg] of a world point, equirectangular about (0, 0) as in CARLA's towns."""
+    return math.degrees(y / EARTH_RADIUS), math.degrees(x / EARTH_RADIUS)
+
+
+def _frame_messages(index: int, t: float, ego: EgoState, decision: ExpertDecision, route: Route,
+                    roadmap: RoadMap, expert: Expert, actors: list[Actor], states: dict[int, str]) -> dict:
+    i = expert.tracker.index
+    lat, lon = gps_of(ego.x, ego.y)
+    c = decision.control
+    msgs: dict[str, dict] = {}
+    msgs[TOPIC_EGO] = {
+        "frame": index, "time": _r(t, 3), "x": _r(ego.x), "y": _r(ego.y), "yaw": _r(ego.yaw, 5),
+        "latitude": round(lat, 9), "longitude": round(lon, 9), "speed": _r(ego.speed), "accel": _r(ego.accel),
+        "yaw_rate": _r(ego.yaw_rate, 5), "steer": _r(c.steer, 5), "throttle": _r(c.throttle, 5),
+        "brake": _r(c.brake, 5), "target_speed": _r(decision.target_speed), "speed_limit": _r(route.speed_limit[i]),
+    }
+    # The next far target ahead of the progress point (the last one once all are behind).
+    ahead = int(np.searchsorted(route.far_index, i + 1, side="right"))
+    ahead = min(ahead, len(route.far_index) - 1)
+    far = route.far_targets[ahead]
+    nxt = route.dense[i + 1 : i + 1 + NEXT_ROUTE_POINTS]
+    msgs[TOPIC_ROUTE] = {
+        "frame": index, "command": int(route.command[i]), "command_name": COMMAND_NAMES[int(route.command[i])],
+        "far_target": [_r(v) for v in world_to_ego(far, ego.x, ego.y, ego.yaw)[0]],
+        "far_target_world": [_r(far[0]), _r(far[1])], "far_command": int(route.far_commands[ahead]),
+        "next_points": np.round(world_to_ego(nxt, ego.x, ego.y, ego.yaw), 3).tolist() if len(nxt) else [],
+        "progress_m": _r(i * DENSE_SPACING, 1), "remaining_m": _r(route.length - i * DENSE_SPACING, 1),
+    }
+    objects = [_object(a, ego, route, roadmap, i) for a in actors]
+    msgs[TOPIC_OBJECTS] = {"frame": index, "objects": objects}
+    msgs[TOPIC_AFFORDANCES] = {"frame": index, **_affordances(ego, decision, route, roadmap, i, objects, states,
+                                                                 expert.cleared_stop_signs)}
+    msgs[TOPIC_EXPERT] = {"frame": index, "reason": decision.reason, "target_speed": _r(decision.target_speed),
+                          "blocker_id": decision.blocker_id, "aim": [_r(decision.aim[0]), _r(decision.aim[1])]}
+    # Foxglove views: the ego pose, the map -> ego transform, the GPS fix, the objects as cubes.
+    pose = {"position": {"x": _r(ego.x), "y": _r(ego.y), "z": 0.0}, "orientation": _quat(ego.yaw)}
+    msgs[TOPIC_POSE] = {"timestamp": _stamp(t), "frame_id": WORLD_FRAME, "pose": pose}
+    msgs[TOPIC_TF] = {"timestamp": _stamp(t), "parent_frame_id": WORLD_FRAME, "child_frame_id": EGO_FRAME,
+                      "translation": pose["position"], "rotation": pose["orientation"]}
+    msgs[TOPIC_GPS] = {"timestamp": _stamp(t), "frame_id": EGO_FRAME, "latitude": round(lat, 9),
+                       "longitude": round(lon, 9), "altitude": 0.0, "position_covariance": [0.0] * 9,
+                       "position_covariance_type": 0}
+    msgs[TOPIC_SCENE] = {"deletions": [], "entities": [_cube(a, t) for a in actors]}
+    return msgs
+
+
+def _object(a: Actor, ego: EgoState, route: Route, roadmap: RoadMap, i: int) -> dict:
+    (x, y), = world_to_ego((a.x, a.y), ego.x, ego.y, ego.yaw)
+    yaw = wrap_angle(a.yaw - ego.yaw)
+    return {
+        "id": a.id, "cls": a.cls, "x": _r(x), "y": _r(y), "z": _r(a.height / 2), "length": _r(a.length, 2),
+        "width": _r(a.width, 2), "height": _r(a.height, 2), "yaw": _r(yaw, 4),
+        "vx": _r(a.speed * math.cos(yaw)), "vy": _r(a.speed * math.sin(yaw)),
+        "lane_relation": lane_relation(a, route, roadmap, i), "distance": _r(math.hypot(x, y), 2),
+    }
+
+
+def lane_relation(a: Actor, route: Route, roadmap: RoadMap, i: int) -> str:
+    """Where an actor is relative to the ego's lane of the route: same_lane, left, right, opposite, crossing,
+    sidewalk (a pedestrian off the road) or other (props and anyone off the route's road)."""
+    if a.cls == "static":
+        return "other"
+    if a.cls == "pedestrian":
+        lane, dist, _ = roadmap.nearest_lane(a.x, a.y)
+        return "crossing" if lane is not None and dist <= lane.width / 2 else "sidewalk"
+    lo = max(0, i - 60)
+    window = route.dense[lo : i + 80]
+    k = int(np.argmin(((window - (a.x, a.y)) ** 2).sum(axis=1)))
+    j = lo + k
+    p = route.dense[j]
+    q = route.dense[min(j + 1, len(route.dense) - 1)] if j + 1 < len(route.dense) else p
+    r = route.dense[j - 1] if q is p else p
+    heading = math.atan2(q[1] - r[1], q[0] - r[0]) if (q is not p or r is not p) else 0.0
+    dyaw = abs(wrap_angle(a.yaw - heading))
+    lateral = -math.sin(heading) * (a.x - p[0]) + math.cos(heading) * (a.y - p[1])
+    half = route.width[j] / 2
+    if abs(lateral) > 7 * half:
+        return "other"
+    if dyaw > math.radians(135):
+        return "opposite"
+    if dyaw > math.radians(45):
+        return "crossing"
+    if abs(lateral) <= half:
+        return "same_lane"
+    return "left" if lateral > 0 else "right"
+
+
+def _affordances(ego: EgoState, decision: ExpertDecision, route: Route, roadmap: RoadMap, i: int,
+                 objects: list[dict], states: dict[int, str], cleared_stops: set[int]) -> dict:
+    front = i * DENSE_SPACING + EGO_LENGTH / 2
+    light = stop = None
+    for k, sig in enumerate(route.signals):
+        dist = sig.s_stop - front
+        if dist < -0.5 or dist > OBJECT_RADIUS:
+            continue
+        if sig.kind == "traffic_light" and light is None:
+            raw = states.get(k, "G")
+            state = "red" if raw in RED_STATES else "yellow" if raw in YELLOW_STATES else "green"
+            light = {"id": sig.id, "state": state, "distance": _r(max(dist, 0.0), 2)}
+        elif sig.kind == "stop_sign" and stop is None and k not in cleared_stops:
+            stop = {"id": sig.id, "distance": _r(max(dist, 0.0), 2)}
+    lead = None
+    ahead = [o for o in objects if o["cls"] in VEHICLE_CLASSES and o["lane_relation"] == "same_lane" and o["x"] > 0]
+    if ahead:
+        o = min(ahead, key=lambda o: o["x"])
+        gap = o["x"] - EGO_LENGTH / 2 - o["length"] / 2
+        rel = o["vx"] - ego.speed
+        lead = {"id": o["id"], "gap": _r(gap, 2), "relative_speed": _r(rel),
+                "ttc": _r(gap / -rel, 2) if rel < -1e-3 and gap > 0 else None}
+    lane, offset = roadmap.lane_offset(ego.x, ego.y, ego.yaw)
+    return {
+        "traffic_light": light, "stop_sign": stop, "in_junction": bool(route.in_junction[i]), "lead_vehicle": lead,
+        "hazard_vehicle": decision.hazard_vehicle, "hazard_pedestrian": decision.hazard_pedestrian,
+        "hazard_red_light": decision.hazard_red_light, "hazard_stop_sign": decision.hazard_stop_sign,
+        "should_slow": decision.should_slow, "should_brake": decision.should_brake,
+        "lane": {"index": lane.index if lane else 0, "count": lane.count if lane else 0,
+                 "width": _r(lane.width if lane else route.width[i], 2), "offset": _r(offset)},
+    }
+
+
+def _cube(a: Actor, t: float) -> dict:
+    r, g, b, alpha = CLASS_COLOURS[a.cls]
+    return {
+        "timestamp": _stamp(t), "frame_id": WORLD_FRAME, "id": a.id, "lifetime": {"sec": 0, "nsec": 600_000_000},
+        "frame_locked": False, "metadata": [{"key": "class", "value": a.cls}],
+        "cubes": [{"pose": {"position": {"x": _r(a.x), "y": _r(a.y), "z": _r(a.height / 2)},
+                            "orientation": _quat(a.yaw)},
+                   "size": {"x": _r(a.length, 2), "y": _r(a.width, 2), "z": _r(a.height, 2)},
+                   "color": {"r": r, "g": g, "b": b, "a": alpha}}],
+    }
+
+
+# --- the log -------------------------------------------------------------------------------------------------------
+
+def future_waypoints(trajectory: list[tuple[float, float, float]], tick: int, ticks_apart: int) -> tuple[list, int]:
+    """The ego's positions WAYPOINTS × `ticks_apart` ticks later, in the ego frame at `tick`; positions past the
+    end of the route repeat its last pose. Returns (points, how many are real)."""
+    x, y, yaw = trajectory[tick]
+    last = len(trajectory) - 1
+    idx = [tick + ticks_apart * (k + 1) for k in range(WAYPOINTS)]
+    valid = sum(j <= last for j in idx)
+    pts = np.array([trajectory[min(j, last)][:2] for j in idx])
+    return np.round(world_to_ego(pts, x, y, yaw), 3).tolist(), valid
+
+
+def _write_log(path: Path, meta: dict, route: Route, frames: list, events: list[dict], trajectory: list,
+               dt: float, score, ticks: int) -> None:
+    apart = int(round(WAYPOINT_DT / dt))
+    with RouteLogWriter(path) as log:
+        log.metadata(METADATA_ROUTE, meta)
+        log.metadata(METADATA_PLAN, {"route": route.to_json()})
+        line = [{"x": _r(p[0]), "y": _r(p[1]), "z": 0.0} for p in route.dense[::2]]
+        log.write(TOPIC_ROUTE_MAP, 0.0, {"deletions": [], "entities": [{
+            "timestamp": _stamp(0.0), "frame_id": WORLD_FRAME, "id": "route", "lifetime": {"sec": 0, "nsec": 0},
+            "frame_locked": True, "metadata": [], "cubes": [],
+            "lines": [{"type": 0, "pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": _quat(0.0)},
+                       "thickness": 0.3, "scale_invariant": False, "points": line,
+                       "color": {"r": 0.1, "g": 0.9, "b": 0.2, "a": 0.8}}]}]})
+        pending = list(events)
+        for index, (tick, t, msgs) in enumerate(frames):
+            while pending and pending[0]["time"] <= t:
+                log.write(TOPIC_INFRACTION, pending[0]["time"], pending.pop(0))
+            points, valid = future_waypoints(trajectory, tick, apart)
+            msgs[TOPIC_WAYPOINTS] = {"frame": index, "dt": WAYPOINT_DT, "points": points, "valid": valid}
+            for topic, payload in msgs.items():
+                log.write(topic, t, payload)
+        for event in pending:
+            log.write(TOPIC_INFRACTION, event["time"], event)
+        log.write(TOPIC_SUMMARY, ticks * dt, {**asdict(score), "frames": len(frames), "ticks": ticks})

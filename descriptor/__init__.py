@@ -1,0 +1,1 @@
+"""The descriptor: facts from logged frames, the number codec and template rendering (issue 4)."""

@@ -1,0 +1,1 @@
+"""Jinja prompt templates with ids and versions (issue 4)."""
