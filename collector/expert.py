@@ -88,6 +88,12 @@ class Expert:
         self.speed_pid = PID(5.0, 0.5, 1.0, n=40)
         self.stopped_time = 0.0  # [s] standing still
         self.cleared_stop_signs: set[int] = set()
+        self.seen_yellow: set[int] = set()  # lights whose yellow phase the expert has decided on
+        self.go_on_yellow: set[int] = set()  # ... and decided to cross
+        # For every dense point, the index of the next point inside a turning junction (len(dense) if none).
+        n = len(self.route.dense)
+        turning = np.isin(self.route.command, (COMMANDS["left"], COMMANDS["right"])) & self.route.in_junction
+        self.next_turn = np.minimum.accumulate(np.where(turning, np.arange(n), n)[::-1])[::-1]
 
     def act(self, ego: EgoState, actors: list[Actor], signal_states: dict[int, str]) -> ExpertDecision:
         """`signal_states` maps an index of `route.signals` to its current link state (SUMO characters)."""
@@ -142,17 +148,13 @@ class Expert:
 
     def _cruise(self, i: int, v: float) -> _Constraint:
         route = self.route
-        limit = float(route.speed_limit[i])
-        turning = (COMMANDS["left"], COMMANDS["right"])
+        target, reason = min(CRUISE_SPEED, float(route.speed_limit[i])), "following the lane"
         # Slow down ahead of a turn so that it is entered at TURN_SPEED.
-        look = route.command[i : i + int(max(10.0, v * v / (2 * COMFORT_DECEL) + 5.0))]
-        target, reason = min(CRUISE_SPEED, limit), "following the lane"
-        ahead = np.flatnonzero(np.isin(look, turning) & route.in_junction[i : i + len(look)])
-        if len(ahead):
-            d = ahead[0] * DENSE_SPACING
-            name = "left" if look[ahead[0]] == COMMANDS["left"] else "right"
-            t = _stop_speed(d, TURN_SPEED)
+        j = int(self.next_turn[i])
+        if j < len(route.dense):
+            t = _stop_speed((j - i) * DENSE_SPACING, TURN_SPEED)
             if t < target:
+                name = "left" if route.command[j] == COMMANDS["left"] else "right"
                 target, reason = t, f"slowing for the {name} turn"
         return _Constraint(target, reason, "cruise")
 
@@ -165,12 +167,20 @@ class Expert:
                 continue  # passed, or too far to matter
             if sig.kind == "traffic_light":
                 state = states.get(k, "G")
-                if state in RED_STATES or state in YELLOW_STATES:
-                    # On yellow, go on if a comfortable stop is no longer possible.
-                    if state in YELLOW_STATES and v * v / (2 * max(gap, 0.1)) > 1.5 * COMFORT_DECEL:
-                        continue
-                    colour = "red" if state in RED_STATES else "yellow"
-                    out.append(_Constraint(_stop_speed(gap, 0.0), f"braking: {colour} light in {max(gap, 0):.0f} m", "red_light"))
+                if state not in RED_STATES and state not in YELLOW_STATES:
+                    self.seen_yellow.discard(k)  # a new cycle: decide afresh at its yellow
+                    self.go_on_yellow.discard(k)
+                    continue
+                # At the first sight of yellow, decide once: go on if a comfortable stop is no longer possible.
+                if state in YELLOW_STATES and k not in self.seen_yellow:
+                    self.seen_yellow.add(k)
+                    if v * v / (2 * max(gap, 0.1)) > 1.5 * COMFORT_DECEL:
+                        self.go_on_yellow.add(k)
+                if k in self.go_on_yellow:
+                    continue
+                colour = "red" if state in RED_STATES else "yellow"
+                out.append(_Constraint(_stop_speed(gap, 0.0), f"braking: {colour} light in {max(gap, 0):.0f} m",
+                                       "red_light"))
             elif sig.kind == "stop_sign" and k not in self.cleared_stop_signs:
                 if gap < 1.5 and self.stopped_time >= STOP_SIGN_WAIT:
                     self.cleared_stop_signs.add(k)
@@ -190,26 +200,31 @@ class Expert:
             return []
         route_yaw = math.atan2(path[-1, 1] - path[0, 1], path[-1, 0] - path[0, 0])
         lo, hi = path.min(axis=0), path.max(axis=0)
-        out = []
+        # Cheap rejection: actors that cannot reach the path's bounding box within the prediction horizon.
+        near = []
         for a in actors:
-            # Cheap rejection: the actor cannot reach the path's bounding box within the prediction horizon.
             travel = a.speed * PREDICTION_TIMES[-1] + a.length / 2 + EGO_WIDTH
-            if a.cls == "static" or not (lo[0] - travel < a.x < hi[0] + travel and lo[1] - travel < a.y < hi[1] + travel):
-                continue
-            pedestrian = a.cls == "pedestrian"
-            # Predicted centre positions over the horizon, plus front and rear points of long vehicles.
-            t = PREDICTION_TIMES
-            centres = np.stack([a.x + a.vx * t, a.y + a.vy * t], axis=1)
-            half = a.length / 2 * np.array([math.cos(a.yaw), math.sin(a.yaw)])
-            pts = np.concatenate([centres, centres + half, centres - half])
-            d = np.linalg.norm(pts[:, None, :] - path[None, :, :], axis=2)  # (3T, P)
-            reach = EGO_WIDTH / 2 + a.width / 2 + (0.8 if pedestrian else 0.4)
-            hit = d < reach
+            if a.cls != "static" and lo[0] - travel < a.x < hi[0] + travel and lo[1] - travel < a.y < hi[1] + travel:
+                near.append(a)
+        if not near:
+            return []
+        # Predicted centres over the horizon, with the front and rear points of each box: (A, 3, T, 2).
+        t = PREDICTION_TIMES
+        state = np.array([(a.x, a.y, a.vx, a.vy, math.cos(a.yaw) * a.length / 2, math.sin(a.yaw) * a.length / 2,
+                           a.width / 2 + (0.8 if a.cls == "pedestrian" else 0.4)) for a in near])
+        centres = state[:, None, 0:2] + state[:, None, 2:4] * t[None, :, None]
+        pts = np.stack([centres, centres + state[:, None, 4:6], centres - state[:, None, 4:6]], axis=1)
+        d2 = ((pts[:, :, :, None, :] - path[None, None, None, :, :]) ** 2).sum(axis=-1)  # (A, 3, T, P)
+        reach = EGO_WIDTH / 2 + state[:, 6]
+        hits = d2 < (reach * reach)[:, None, None, None]
+        out = []
+        for a, hit in zip(near, hits):
             if not hit.any():
                 continue
-            hit_t, hit_p = np.nonzero(hit)
+            pedestrian = a.cls == "pedestrian"
+            _, hit_t, hit_p = np.nonzero(hit)
             j = int(hit_p.min())  # nearest path point touched
-            t_actor = float(t[hit_t[hit_p == j].min() % len(t)])
+            t_actor = float(t[hit_t[hit_p == j].min()])
             dist = j * DENSE_SPACING - EGO_LENGTH / 2  # [m] from the ego's front bumper
             if dist < -1.0:
                 continue  # beside or behind the front bumper: not ours to yield to

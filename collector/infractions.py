@@ -8,9 +8,9 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, field
 
-from .geometry import box_corners, boxes_overlap, wrap_angle
+from .geometry import box_corners, boxes_overlap, polyline_headings, wrap_angle
 from .roadmap import RoadMap
-from .routes import DENSE_SPACING, STOP_ZONE, Route, RouteTracker
+from .routes import COMMANDS, DENSE_SPACING, STOP_ZONE, Route, RouteTracker
 from .vehicle_model import EGO_LENGTH, EGO_WIDTH
 from .world import Actor, EgoState
 
@@ -36,6 +36,7 @@ TIMEOUT_EXTRA = 5.0  # [s]
 LANE_MARGIN = 0.5  # [m] beyond half a lane width counts as outside the lanes
 WRONG_WAY = math.radians(120.0)  # heading difference to the lane that counts as driving against it
 GOAL_RADIUS = 10.0  # [m]
+LANE_CHANGE_COMMANDS = (COMMANDS["change_lane_left"], COMMANDS["change_lane_right"])
 COMPLETE_FRACTION = 0.99
 
 
@@ -85,6 +86,7 @@ class InfractionMonitor:
         self._stop_min_speed: dict[int, float] = {}
         self.max_index = 0
         self._outside_now = False  # the outside-lanes event is logged once per excursion
+        self._route_yaw = polyline_headings(route.dense)
 
     @property
     def done(self) -> bool:
@@ -120,9 +122,15 @@ class InfractionMonitor:
         self._prev_front = front
 
         # Outside the route's lanes: off every lane, or against the lane's direction outside junctions.
-        lane, dist, lane_yaw = self.roadmap.nearest_lane(ego.x, ego.y, ego.yaw)
-        off_lane = lane is None or dist > lane.width / 2 + LANE_MARGIN
-        wrong_way = lane is not None and not lane.in_junction and abs(wrap_angle(ego.yaw - lane_yaw)) > WRONG_WAY
+        # Fast path: within 0.5 m of the route where it follows one lane's centre, heading along it.
+        on_route_lane = (self.tracker.distance < 0.5 and self.route.command[i] not in LANE_CHANGE_COMMANDS
+                         and abs(wrap_angle(ego.yaw - self._route_yaw[i])) < math.radians(60))
+        if on_route_lane:
+            off_lane = wrong_way = False
+        else:
+            lane, dist, lane_yaw = self.roadmap.nearest_lane(ego.x, ego.y, ego.yaw)
+            off_lane = lane is None or dist > lane.width / 2 + LANE_MARGIN
+            wrong_way = lane is not None and not lane.in_junction and abs(wrap_angle(ego.yaw - lane_yaw)) > WRONG_WAY
         outside = off_lane or wrong_way
         if outside:
             if not self._outside_now and step > 0:

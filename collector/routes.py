@@ -99,8 +99,8 @@ class Route:
         raw_arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(raw, axis=0), axis=1))])
         dense = resample_polyline(raw, DENSE_SPACING)
         arc = np.arange(len(dense)) * DENSE_SPACING
-        # Each dense point belongs to the piece of the raw vertex at or before it.
-        piece_of = raw_owner[np.clip(np.searchsorted(raw_arc, arc, side="right") - 1, 0, len(raw_owner) - 1)]
+        # A segment belongs to the piece of its end vertex (a piece's first vertex may be the previous one's last).
+        piece_of = raw_owner[np.clip(np.searchsorted(raw_arc, arc, side="left"), 0, len(raw_owner) - 1)]
         command = np.array([pieces[k].command for k in piece_of], dtype=np.int64)
         speed_limit = np.array([pieces[k].speed_limit for k in piece_of])
         width = np.array([pieces[k].width for k in piece_of])

@@ -7,6 +7,7 @@ town, the density and the seed, so a worker that ran other routes before gives t
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import shutil
@@ -27,13 +28,17 @@ from .base import DENSITIES, Backend
 
 os.environ.setdefault("LIBSUMO_AS_TRACI", "quiet")  # libsumo prints a pyarrow ABI notice otherwise; both work
 
-TOWN_FORMAT = 2  # bump when the files built for a town change
+TOWN_FORMAT = 5  # bump when the files built for a town change
 WARM_TIMES = (120, 160, 200)  # [s] simulation times at which warm states are saved
 TRIP_HORIZON = 1500.0  # [s] background trips depart until then
 EGO_ID = "ego"
 # Steady-state background road users per km of road, by density.
-VEHICLES_PER_KM = {"low": 1.5, "medium": 3.0, "high": 5.0}
+VEHICLES_PER_KM = {"low": 2.0, "medium": 4.0, "high": 7.0}
 PEDESTRIANS_PER_KM = {"low": 1.5, "medium": 3.0, "high": 5.0}
+# The simulation's cost grows with everyone in the town, the ego sees 50 m: big towns are capped.
+MAX_VEHICLES = {"low": 20, "medium": 40, "high": 70}
+MAX_PEDESTRIANS = {"low": 10, "medium": 20, "high": 35}
+PEDESTRIAN_TRIP = 250.0  # [m] at most between a walk's start and end, so walkers spread over the town
 # Background vehicle types: (type id = our class, SUMO vClass, length, width, height [m], max speed [m/s], share).
 VEHICLE_TYPES = (
     ("car", "passenger", 4.5, 1.8, 1.5, 16.0, 0.75),
@@ -43,6 +48,7 @@ VEHICLE_TYPES = (
     ("bicycle", "bicycle", 1.6, 0.65, 1.7, 5.5, 0.10),
 )
 PEDESTRIAN_SIZE = (0.5, 0.5, 1.75)  # [m] length, width, height of the box a person is drawn and hit as
+_SIZES = {**{t[0]: t[2:5] for t in VEHICLE_TYPES}, "pedestrian": PEDESTRIAN_SIZE}
 POLE_SIZE = (0.3, 0.3, 3.0)  # [m] traffic-light pole or stop-sign post
 SIM_ARGS = [
     "--step-length", "0.05",
@@ -54,6 +60,7 @@ SIM_ARGS = [
 ROUTE_START_OFFSET = 8.0  # [m] into the first edge
 ROUTE_END_MARGIN = 6.0  # [m] short of the last edge's end (its stop line)
 LANE_CHANGE_LENGTH = 25.0  # [m] over which the dense route shifts to the next lane
+START_CLEARANCE = 15.0  # [m] around the ego's start kept free of background vehicles
 
 
 # --- building a town ------------------------------------------------------------------------------------------
@@ -104,12 +111,15 @@ def build_town(town: TownSpec) -> Path:
 
         sumonet = sumolib.net.readNet(str(net))
         rng = np.random.default_rng(town.params["seed"])
+        caps = _traffic_caps(sumonet)
+        (tmp / "traffic.json").write_text(json.dumps(caps, indent=1, sort_keys=True) + "\n")
         for density in DENSITIES:
             trips = tmp / f"traffic-{density}.rou.xml"
-            _write_trips(sumonet, trips, density, rng)
+            _write_trips(sumonet, trips, caps[density], rng)
             states = [str(tmp / f"state-{density}-{t}.xml.gz") for t in WARM_TIMES]
             subprocess.run(
-                [_sumo_binary("sumo"), "-n", str(net), "-r", str(trips), *SIM_ARGS, "--seed",
+                [_sumo_binary("sumo"), "-n", str(net), "-r", str(trips), *SIM_ARGS, *_traffic_args(tmp, density),
+                 "--seed",
                  str(town.params["seed"]), "--save-state.times", ",".join(map(str, WARM_TIMES)),
                  "--save-state.files", ",".join(states), "--save-state.rng", "true", "--end",
                  str(WARM_TIMES[-1] + 1)],
@@ -125,10 +135,20 @@ def build_town(town: TownSpec) -> Path:
     return final
 
 
-def _write_trips(net, path: Path, density: str, rng: np.random.Generator) -> None:
-    """Random background trips between edges that allow each class, departing over TRIP_HORIZON."""
+def _traffic_caps(net) -> dict[str, dict[str, int]]:
+    """Vehicles and pedestrians alive at once, per density: per km of lane, capped for big towns."""
     edges = [e for e in net.getEdges() if e.getFunction() == ""]
-    road_km = sum(e.getLength() * sum(1 for l in e.getLanes() if l.allows("passenger")) for e in edges) / 1000.0
+    lane_km = sum(e.getLength() * sum(1 for l in e.getLanes() if l.allows("passenger")) for e in edges) / 1000.0
+    return {d: {"vehicles": max(4, int(min(VEHICLES_PER_KM[d] * lane_km, MAX_VEHICLES[d]))),
+                "pedestrians": max(2, int(min(PEDESTRIANS_PER_KM[d] * lane_km, MAX_PEDESTRIANS[d])))}
+            for d in DENSITIES}
+
+
+def _write_trips(net, path: Path, caps: dict[str, int], rng: np.random.Generator) -> None:
+    """Random background trips between edges that allow each class, departing over TRIP_HORIZON.
+
+    More trips are written than the cap needs; SUMO's --max-num-vehicles holds the vehicle count at the cap."""
+    edges = [e for e in net.getEdges() if e.getFunction() == ""]
     lines = ['<routes>']
     for tid, vclass, length, width, height, vmax, _ in VEHICLE_TYPES:
         lines.append(f'  <vType id="{tid}" vClass="{vclass}" length="{length}" width="{width}" height="{height}" '
@@ -139,10 +159,12 @@ def _write_trips(net, path: Path, density: str, rng: np.random.Generator) -> Non
                  f'height="{EGO_HEIGHT}"/>')
     shares = np.array([t[-1] for t in VEHICLE_TYPES])
     by_class = {t[0]: [e.getID() for e in edges if e.allows(t[1])] for t in VEHICLE_TYPES}
-    walkable = [e.getID() for e in edges if e.allows("pedestrian")]
-    trip_time = 60.0  # [s] a typical trip, to turn a steady-state count into a departure rate
-    n_veh = int(VEHICLES_PER_KM[density] * road_km * TRIP_HORIZON / trip_time)
-    n_ped = int(PEDESTRIANS_PER_KM[density] * road_km * TRIP_HORIZON / (2.5 * trip_time)) if walkable else 0
+    walkable = [e for e in edges if e.allows("pedestrian")]
+    centre = {e.getID(): np.mean(e.getShape(), axis=0) for e in walkable}
+    (x0, y0), (x1, y1) = net.getBBoxXY()
+    trip_time = 0.5 * math.hypot(x1 - x0, y1 - y0) / 8.0  # [s] half the diagonal at 8 m/s
+    n_veh = int(1.5 * caps["vehicles"] * TRIP_HORIZON / trip_time)
+    n_ped = int(caps["pedestrians"] * TRIP_HORIZON / (1.2 * PEDESTRIAN_TRIP / 1.3)) if walkable else 0
     events = []
     for k, t in enumerate(np.sort(rng.uniform(0, TRIP_HORIZON, n_veh))):
         tid = VEHICLE_TYPES[int(rng.choice(len(VEHICLE_TYPES), p=shares / shares.sum()))][0]
@@ -150,13 +172,23 @@ def _write_trips(net, path: Path, density: str, rng: np.random.Generator) -> Non
         events.append((t, f'  <trip id="v{k}" type="{tid}" depart="{t:.2f}" from="{a}" to="{b}" '
                           f'departLane="best" departSpeed="max"/>'))
     for k, t in enumerate(np.sort(rng.uniform(0, TRIP_HORIZON, n_ped))):
-        a, b = rng.choice(walkable, 2, replace=False)
+        a = walkable[int(rng.integers(len(walkable)))].getID()
+        near = [e.getID() for e in walkable if e.getID() != a
+                and np.linalg.norm(centre[e.getID()] - centre[a]) < PEDESTRIAN_TRIP]
+        if not near:
+            continue
+        b = near[int(rng.integers(len(near)))]
         events.append((t, f'  <person id="p{k}" type="pedestrian" depart="{t:.2f}"><walk from="{a}" to="{b}"/>'
                           f'</person>'))
     events.sort(key=lambda e: e[0])  # SUMO wants departures in order
     lines += [e[1] for e in events]
     lines.append('</routes>')
     path.write_text("\n".join(lines) + "\n")
+
+
+def _traffic_args(folder: Path, density: str) -> list[str]:
+    caps = json.loads((folder / "traffic.json").read_text())[density]
+    return ["--max-num-vehicles", str(caps["vehicles"])]
 
 
 # --- the static map and routes from the network ------------------------------------------------------------------
@@ -219,14 +251,14 @@ def _lane_at(shape: np.ndarray, spacing: float = DENSE_SPACING) -> np.ndarray:
 
 
 def _via_chain(net, conn) -> list:
-    """Internal lanes a connection runs through, in order."""
+    """Internal lanes a connection runs through, in order (an internal lane's own connection may have a via)."""
     chain = []
     via = conn.getViaLaneID()
     while via:
         lane = net.getLane(via)
         chain.append(lane)
-        nxt = [c for c in lane.getOutgoing() if c.getToLane().getEdge().getFunction() == "internal"]
-        via = nxt[0].getToLane().getID() if nxt else ""
+        outgoing = lane.getOutgoing()
+        via = outgoing[0].getViaLaneID() if outgoing else ""
     return chain
 
 
@@ -351,7 +383,7 @@ class SumoBackend(Backend):
         folder = build_town(town)
         warm = WARM_TIMES[seed % len(WARM_TIMES)]
         args = ["-n", str(folder / "town.net.xml"), "-r", str(folder / f"traffic-{density}.rou.xml"), *SIM_ARGS,
-                "--load-state", str(folder / f"state-{density}-{warm}.xml.gz")]
+                *_traffic_args(folder, density), "--load-state", str(folder / f"state-{density}-{warm}.xml.gz")]
         if self._started:
             self.ls.load(args)
         else:
@@ -366,6 +398,11 @@ class SumoBackend(Backend):
         self.ls.vehicle.setLaneChangeMode(EGO_ID, 0)
         self._place(ego)
         self.ls.simulation.step()
+        # A clear start: background vehicles near the ego's start are taken out (as CARLA spawns on free spots).
+        for vid in self.ls.vehicle.getIDList():
+            x, y = self.ls.vehicle.getPosition(vid)
+            if vid != EGO_ID and math.hypot(x - ego.x, y - ego.y) < START_CLEARANCE:
+                self.ls.vehicle.remove(vid)
         variables = [tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED, tc.VAR_TYPE]
         self.ls.vehicle.subscribeContext(EGO_ID, tc.CMD_GET_VEHICLE_VARIABLE, 60.0, variables)
         self.ls.vehicle.subscribeContext(EGO_ID, tc.CMD_GET_PERSON_VARIABLE, 60.0, variables)
@@ -387,8 +424,7 @@ class SumoBackend(Backend):
 
     def actors(self, ego: EgoState, radius: float = 50.0) -> list[Actor]:
         tc = self._tc
-        sizes = {t[0]: t[2:5] for t in VEHICLE_TYPES}
-        sizes["pedestrian"] = PEDESTRIAN_SIZE
+        sizes = _SIZES
         out = []
         results = self.ls.vehicle.getContextSubscriptionResults(EGO_ID) or {}
         for aid in sorted(results):
