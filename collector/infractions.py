@@ -33,6 +33,7 @@ BLOCKED_SPEED = 0.1  # [m/s]
 BLOCKED_TIME = 180.0  # [s]
 TIMEOUT_PER_METRE = 0.8  # [s/m]
 TIMEOUT_EXTRA = 5.0  # [s]
+SIGNAL_REACH = 3.0  # [m] from the route: off the road the ego is not entering the junction past the light
 LANE_MARGIN = 0.5  # [m] beyond half a lane width counts as outside the lanes
 WRONG_WAY = math.radians(120.0)  # heading difference to the lane that counts as driving against it
 GOAL_RADIUS = 10.0  # [m]
@@ -113,7 +114,7 @@ class InfractionMonitor:
         for k, sig in enumerate(self.route.signals):
             if sig.kind == "stop_sign" and sig.s_stop - STOP_ZONE <= front <= sig.s_stop + 0.5:
                 self._stop_min_speed[k] = min(self._stop_min_speed.get(k, math.inf), ego.speed)
-            if self._prev_front < sig.s_stop <= front:
+            if self._prev_front < sig.s_stop <= front and self.tracker.distance < SIGNAL_REACH:
                 state = signal_states.get(k, "")
                 if sig.kind == "traffic_light" and state in ("r", "R", "u"):
                     add("red_light", actor_id=sig.id, detail=f"entered the junction on red (link {sig.link_index})")

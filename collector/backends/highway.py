@@ -162,22 +162,6 @@ class _Traffic(IDMVehicle):
             indices.append((*nxt, planned[2] if planned and planned[2] is not None else min(k, count - 1)))
         return [net.get_lane(i) for i in dict.fromkeys(indices)]
 
-    def step(self, dt: float) -> None:
-        super().step(dt)
-        self.speed = max(self.speed, 0.0)  # IDM keeps braking below a jam gap; highway-env would let it reverse
-
-    def _ego_gap(self) -> float | None:
-        """Centre-to-centre distance (IDM's convention) to the ego when a corner of it is in the path ahead."""
-        rel = self.ego.polygon()[:4] - self.position
-        c, s = math.cos(self.heading), math.sin(self.heading)
-        lon = rel[:, 0] * c + rel[:, 1] * s
-        lat = -rel[:, 0] * s + rel[:, 1] * c
-        reach = max(EGO_LOOKAHEAD_MIN, EGO_LOOKAHEAD_TIME * self.speed)
-        inside = (lon > 0.0) & (lon < reach) & (np.abs(lat) < self.WIDTH / 2 + EGO_CORRIDOR_MARGIN)
-        if not inside.any():
-            return None
-        return float(lon[inside].min()) + self.ego.LENGTH / 2
-
 
 def _lane_id(index: tuple[str, str, int]) -> str:
     return f"{index[0]}:{index[1]}:{index[2]}"

@@ -288,10 +288,10 @@ def sample_sumo_route(town: TownSpec, net_path: str, index: int, seed: int, leng
             succ = [(to, c) for to, c in _car_successors(edges[-1]) if to.getID() not in seen]
             if not succ:
                 break
-            to, _ = succ[int(rng.integers(len(succ)))]
+            to, conns = succ[int(rng.integers(len(succ)))]
             edges.append(to)
             seen.add(to.getID())
-            total += to.getLength()
+            total += to.getLength() + sum(l.getLength() for l in _via_chain(net, conns[0]))
         if total >= 0.6 * length_m and len(edges) >= 2:
             break
     else:

@@ -1,0 +1,55 @@
+"""Shared fixtures: real SUMO towns (cached per session), real backends, small runs."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+# Towns are generated into the user's cache unless the caller chose one (CI does).
+os.environ.setdefault("PROMPTDRIVE_CACHE", str(Path.home() / ".cache" / "promptdrive"))
+
+
+@pytest.fixture(scope="session")
+def sumo_backend():
+    from promptdrive.collector.backends.sumo import SumoBackend
+
+    backend = SumoBackend()
+    yield backend
+    backend.close()
+
+
+@pytest.fixture(scope="session")
+def grid_town():
+    from promptdrive.collector.towns import TOWNS
+
+    return TOWNS["grid-v1"]
+
+
+def drive_loop(backend, town, route, seed, act, density="low", script=None, max_ticks=20 * 300):
+    """Drive `route` with `act(ego, actors, states) -> Control`, judged by a real InfractionMonitor.
+
+    `script(backend)` runs after the start and after every tick, before anyone looks at the world (to stage an
+    event). Returns (monitor, ego trajectory)."""
+    from promptdrive.collector.infractions import InfractionMonitor
+    from promptdrive.collector.vehicle_model import BicycleModel
+
+    ego = backend.start_route(town, route, seed, density)
+    if script is not None:
+        script(backend)
+    monitor = InfractionMonitor(route, backend.roadmap(town))
+    model = BicycleModel(dt=backend.dt)
+    actors, states = backend.actors(ego), backend.signal_states(route, 0.0)
+    poses = [ego]
+    for _ in range(max_ticks):
+        if monitor.done:
+            break
+        ego = model.step(ego, act(ego, actors, states))
+        backend.step(ego)
+        if script is not None:
+            script(backend)
+        actors, states = backend.actors(ego), backend.signal_states(route, monitor.tracker.s)
+        monitor.update(backend.time, ego, actors, states)
+        poses.append(ego)
+    return monitor, poses

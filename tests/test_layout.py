@@ -1,0 +1,47 @@
+"""The project installs under one namespace: nothing it ships shadows Hugging Face `datasets` or lands at the top."""
+
+import subprocess
+import sys
+import textwrap
+from importlib.metadata import distribution
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_hugging_face_style_datasets_is_not_shadowed(tmp_path):
+    # A stand-in `datasets` package on another path, as Hugging Face's would be in site-packages.
+    fake = tmp_path / "datasets"
+    fake.mkdir()
+    (fake / "__init__.py").write_text("def load_dataset(*a, **k):\n    return 'hf'\n")
+    code = textwrap.dedent("""
+        import datasets, promptdrive.datasets, promptdrive.collector
+        print(datasets.__file__)
+        print(datasets.load_dataset())
+        print(promptdrive.datasets.__file__)
+    """)
+    out = subprocess.run([sys.executable, "-P", "-c", code], cwd=tmp_path, capture_output=True, text=True,
+                         env={"PYTHONPATH": str(tmp_path), "PATH": "/usr/bin:/bin"}, check=True).stdout.split()
+    assert out[0] == str(fake / "__init__.py")
+    assert out[1] == "hf"
+    assert Path(out[2]).resolve() == (ROOT / "datasets" / "__init__.py").resolve()
+
+
+def test_only_promptdrive_is_a_top_level_name(tmp_path):
+    # setuptools records the top-level import names a distribution installs.
+    assert distribution("promptdrive").read_text("top_level.txt").split() == ["promptdrive"]
+    # And from outside the checkout (no cwd on sys.path), none of the folder names is importable from it.
+    code = textwrap.dedent("""
+        import importlib.util
+        for name in ("collector", "descriptor", "datasets", "prompts", "trainer", "evaluator"):
+            spec = importlib.util.find_spec(name)
+            print(name, spec.origin if spec is not None else None)
+    """)
+    out = subprocess.run([sys.executable, "-P", "-c", code], cwd=tmp_path, capture_output=True, text=True,
+                         check=True).stdout.splitlines()
+    for line in out:
+        name, origin = line.split(" ", 1)
+        assert origin == "None" or ROOT not in Path(origin).resolve().parents, f"`import {name}` gives {origin}"
+    from promptdrive.collector import __version__
+
+    assert __version__ == distribution("promptdrive").version
