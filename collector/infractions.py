@@ -37,6 +37,7 @@ SIGNAL_REACH = 3.0  # [m] from the route: off the road the ego is not entering t
 LANE_MARGIN = 0.5  # [m] beyond half a lane width counts as outside the lanes
 WRONG_WAY = math.radians(120.0)  # heading difference to the lane that counts as driving against it
 GOAL_RADIUS = 10.0  # [m]
+COMPLETION_RADIUS = 10.0  # [m] route points count as completed only when passed this close (as CARLA's)
 LANE_CHANGE_COMMANDS = (COMMANDS["change_lane_left"], COMMANDS["change_lane_right"])
 COMPLETE_FRACTION = 0.99
 
@@ -103,7 +104,8 @@ class InfractionMonitor:
             new.append(Infraction(kind, round(time, 3), round(ego.x, 3), round(ego.y, 3), **kw))
 
         i = self.tracker.update(ego.x, ego.y)
-        self.max_index = max(self.max_index, i)
+        if self.tracker.distance < COMPLETION_RADIUS:
+            self.max_index = max(self.max_index, i)
         step = 0.0 if self._prev is None else math.hypot(ego.x - self._prev.x, ego.y - self._prev.y)
         self.driven_m += step
 

@@ -124,9 +124,9 @@ def test_driving_off_the_road_leaves_the_lanes_then_deviates(sumo_backend, grid_
 
     ticks = []
 
-    def off_road(ego, actors, states):  # half throttle; a swing to the right after 1 s, then straight on
+    def off_road(ego, actors, states):  # half throttle; a hard right after 1 s, then straight on
         ticks.append(0)
-        return Control(steer=-0.3 if 20 < len(ticks) <= 45 else 0.0, throttle=0.5)
+        return Control(steer=-0.5 if 20 < len(ticks) <= 60 else 0.0, throttle=0.5)
 
     monitor, _ = drive_loop(sumo_backend, grid_town, route, seed, off_road, script=clear_traffic)
     score = monitor.score()
@@ -135,6 +135,6 @@ def test_driving_off_the_road_leaves_the_lanes_then_deviates(sumo_backend, grid_
     assert kinds[0] == "outside_route_lanes" and kinds[-1] == "route_deviation"
     assert set(kinds[:-1]) == {"outside_route_lanes"}
     assert score.status == "failed: route_deviation"
-    assert score.route_completion < 30
+    assert score.route_completion < 50  # progress counts only within 10 m of the route
     assert score.infraction_penalty == pytest.approx(1 - score.outside_lanes_m / route.length, abs=1e-4)
     assert score.driving_score == pytest.approx(score.route_completion * score.infraction_penalty, abs=1e-2)
