@@ -10,6 +10,7 @@ import numpy as np
 
 from .backends.base import BACKEND_NAMES, DENSITIES
 from .logformat import WEATHER_PRESETS
+from .sensors.rig import SENSOR_CHOICES
 from .towns import TOWNS, towns_of
 
 TICK_HZ = 20  # the simulation and the expert run at 20 Hz
@@ -36,6 +37,10 @@ class CollectConfig:
     record_hz: float = 2.0
     # Background traffic: low, medium, high, or mixed (drawn per route from its seed).
     density: str = "mixed"
+    # Sensors rendered into the logs: none, camera, lidar or all.
+    sensors: str = "all"
+    # Also log the LiDAR as a Foxglove point cloud (bigger logs; for watching a route in Foxglove).
+    viewable: bool = False
 
     def __post_init__(self) -> None:
         if self.routes <= 0:
@@ -57,6 +62,10 @@ class CollectConfig:
         if not (0 < self.record_hz <= TICK_HZ and abs(ratio - round(ratio)) < 1e-9):
             raise ConfigError(f"--record-hz must divide the {TICK_HZ} Hz tick rate (e.g. 1, 2, 4, 5, 10, 20), "
                               f"got {self.record_hz}")
+        if self.sensors not in SENSOR_CHOICES:
+            raise ConfigError(f"--sensors {self.sensors!r} is unknown: expected one of {', '.join(SENSOR_CHOICES)}")
+        if self.viewable and self.sensors not in ("lidar", "all"):
+            raise ConfigError("--viewable adds the LiDAR point cloud: it needs --sensors lidar or all")
         if self.density not in (*DENSITIES, "mixed"):
             raise ConfigError(f"--density {self.density!r} is unknown: expected one of {', '.join(DENSITIES)}, mixed")
 

@@ -15,6 +15,7 @@ LOG_FORMAT_VERSION = 1
 PROFILE = "promptdrive"
 METADATA_ROUTE = "promptdrive.route"  # simulator, town, seed, config and its hash, versions
 METADATA_PLAN = "promptdrive.plan"  # the route itself (Route.to_json)
+METADATA_SENSORS = "promptdrive.sensors"  # calibration of every sensor and the weather preset, as JSON
 WORLD_FRAME = "map"
 EGO_FRAME = "ego"
 
@@ -35,6 +36,10 @@ TOPIC_WAYPOINTS = "/labels/waypoints"
 TOPIC_INFRACTION = "/events/infraction"
 TOPIC_SUMMARY = "/route/summary"
 TOPIC_ROUTE_MAP = "/map/route"
+TOPIC_CAMERA = "/camera/front"
+TOPIC_CAMERA_CALIBRATION = "/camera/calibration"
+TOPIC_LIDAR = "/lidar/range_image"
+TOPIC_POINTS = "/lidar/points"  # only with --viewable
 
 SCHEMA_OF_TOPIC = {
     TOPIC_POSE: "foxglove.PoseInFrame",
@@ -50,7 +55,13 @@ SCHEMA_OF_TOPIC = {
     TOPIC_INFRACTION: "promptdrive.Infraction",
     TOPIC_SUMMARY: "promptdrive.RouteSummary",
     TOPIC_ROUTE_MAP: "foxglove.SceneUpdate",
+    # Protobuf (Foxglove's own schemas): binary payloads stay compact.
+    TOPIC_CAMERA: "foxglove.CompressedImage",
+    TOPIC_CAMERA_CALIBRATION: "foxglove.CameraCalibration",
+    TOPIC_LIDAR: "foxglove.RawImage",  # mono16 range image: beams × azimuths, centimetres
+    TOPIC_POINTS: "foxglove.PointCloud",
 }
+PROTOBUF_TOPICS = frozenset({TOPIC_CAMERA, TOPIC_CAMERA_CALIBRATION, TOPIC_LIDAR, TOPIC_POINTS})
 
 
 # --- JSON schemas ------------------------------------------------------------------------------------------------
@@ -214,3 +225,5 @@ class Frame:
     waypoints: list[list[float]]  # 4 future ego positions at 0.5 s spacing, ego frame [m]
     waypoints_valid: int  # how many of them lie before the route's end (the rest repeat the last pose)
     infractions: list[dict] = field(default_factory=list)  # infractions from this frame until the next one
+    camera_jpeg: bytes | None = None  # the 160×704 front camera (three 60° views side by side), JPEG
+    range_cm: "np.ndarray | None" = None  # (beams, azimuths) uint16 LiDAR ranges [cm], 0 = no return

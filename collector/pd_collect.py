@@ -32,6 +32,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--route-length", type=float, default=d.route_length, help="mean route length [m]")
     p.add_argument("--record-hz", type=float, default=d.record_hz, help="frames recorded per simulated second")
     p.add_argument("--density", default=d.density, help=f"background traffic: {' | '.join(DENSITIES)} | mixed")
+    p.add_argument("--sensors", default=d.sensors, help="sensors in the logs: none | camera | lidar | all")
+    p.add_argument("--viewable", action="store_true", help="also log the LiDAR as a Foxglove point cloud")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no table")
     return p
 
@@ -44,6 +46,7 @@ def main(argv: list[str] | None = None) -> int:
         config = CollectConfig(
             routes=args.routes, simulator=args.sim, towns=[t for t in args.towns.split(",") if t],
             seed=args.seed, route_length=args.route_length, record_hz=args.record_hz, density=args.density,
+            sensors=args.sensors, viewable=args.viewable,
         )
         from .collect import collect, format_table, summarise
 

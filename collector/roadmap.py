@@ -38,6 +38,9 @@ class RoadMap:
     sidewalks: list[Lane] = field(default_factory=list)
     crossings: list[Lane] = field(default_factory=list)
     props: list[Actor] = field(default_factory=list)  # static boxes: traffic-light poles, stop-sign posts
+    areas: list[np.ndarray] = field(default_factory=list)  # (K, 2) polygons of junction surfaces
+    # Traffic-light poles: prop id -> (light id, link index) whose state its head shows.
+    prop_signals: dict[str, tuple[str, int]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         starts, ends, lane_idx = [], [], []

@@ -6,10 +6,17 @@ from __future__ import annotations
 import json
 import math
 import time as wallclock
+from collections import defaultdict
 from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
+from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+from google.protobuf.timestamp_pb2 import Timestamp
 
 from . import __version__
 from .backends.base import Backend
@@ -18,11 +25,14 @@ from .expert import Expert, ExpertDecision, RED_STATES, YELLOW_STATES
 from .geometry import world_to_ego, wrap_angle
 from .infractions import INFRACTION_KINDS, InfractionMonitor
 from .logformat import (
-    EGO_FRAME, LOG_FORMAT_VERSION, METADATA_PLAN, METADATA_ROUTE, TOPIC_AFFORDANCES, TOPIC_EGO, TOPIC_EXPERT,
-    TOPIC_GPS, TOPIC_INFRACTION, TOPIC_OBJECTS, TOPIC_POSE, TOPIC_ROUTE, TOPIC_ROUTE_MAP, TOPIC_SCENE,
-    TOPIC_SUMMARY, TOPIC_TF, TOPIC_WAYPOINTS, WORLD_FRAME,
+    EGO_FRAME, LOG_FORMAT_VERSION, METADATA_PLAN, METADATA_ROUTE, METADATA_SENSORS, TOPIC_AFFORDANCES, TOPIC_CAMERA,
+    TOPIC_CAMERA_CALIBRATION, TOPIC_EGO, TOPIC_EXPERT, TOPIC_GPS, TOPIC_INFRACTION, TOPIC_LIDAR, TOPIC_OBJECTS,
+    TOPIC_POINTS, TOPIC_POSE, TOPIC_ROUTE, TOPIC_ROUTE_MAP, TOPIC_SCENE, TOPIC_SUMMARY, TOPIC_TF, TOPIC_WAYPOINTS,
+    WORLD_FRAME,
 )
 from .roadmap import RoadMap
+from .sensors.rig import SensorFrame, SensorRig
+from .sensors.weather import PRESETS
 from .routes import COMMAND_NAMES, DENSE_SPACING, Route
 from .towns import TOWNS
 from .vehicle_model import EGO_LENGTH, BicycleModel
@@ -41,9 +51,26 @@ CLASS_COLOURS = {  # RGBA for the Foxglove scene
 }
 
 
-def run_route(backend: Backend, spec: RouteSpec, config: CollectConfig, run_name: str, log_path: Path) -> dict:
+class StageTimes:
+    """Wall time spent per stage of collection, accumulated over routes (benchmarks/collect.py prints it)."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = defaultdict(float)
+        self._last = wallclock.perf_counter()
+
+    def lap(self, stage: str) -> None:
+        """Charge the time since the previous lap to `stage`."""
+        now = wallclock.perf_counter()
+        self.seconds[stage] += now - self._last
+        self._last = now
+
+
+def run_route(backend: Backend, spec: RouteSpec, config: CollectConfig, run_name: str, log_path: Path,
+              times: StageTimes | None = None) -> dict:
     """Drive the route with the expert, write its log at `log_path` and return its row of the run's index."""
     started = wallclock.perf_counter()
+    lap = (times or StageTimes()).lap
+    lap("other")
     town = TOWNS[spec.town]
     route = backend.sample_route(town, spec.index, spec.seed, spec.length_m)
     ego = backend.start_route(town, route, spec.seed, spec.density)
@@ -52,6 +79,8 @@ def run_route(backend: Backend, spec: RouteSpec, config: CollectConfig, run_name
     monitor = InfractionMonitor(route, roadmap)
     model = BicycleModel(dt=backend.dt)
     per_frame = config.ticks_per_frame
+    rig = sensor_rig(config.sensors)
+    weather = PRESETS[spec.weather]
     max_ticks = int(math.ceil((monitor.timeout + 1.0) / backend.dt))
 
     trajectory: list[tuple[float, float, float]] = []  # ego pose at every tick, for the waypoint labels
@@ -60,19 +89,30 @@ def run_route(backend: Backend, spec: RouteSpec, config: CollectConfig, run_name
     actors = backend.actors(ego, OBJECT_RADIUS)
     states = backend.signal_states(route, 0.0)
     tick = 0
+    lap("start")
     while not monitor.done and tick < max_ticks:
         decision = expert.act(ego, actors, states)
         trajectory.append((ego.x, ego.y, ego.yaw))
+        lap("expert")
         if tick % per_frame == 0:
             t = tick * backend.dt
-            frames.append((tick, t, _frame_messages(len(frames), t, ego, decision, route, roadmap, expert, actors,
-                                                    states)))
+            msgs = _frame_messages(len(frames), t, ego, decision, route, roadmap, expert, actors, states)
+            lap("frame")
+            if rig.enabled:
+                shot = rig.capture(roadmap, ego, actors, backend.light_states(roadmap, ego), weather, spec.seed,
+                                   len(frames))
+                msgs.update(_sensor_messages(t, shot, config.viewable))
+                lap("sensors")
+            frames.append((tick, t, msgs))
         ego = model.step(ego, decision.control)
         backend.step(ego)
         tick += 1
+        lap("simulate")
         actors = backend.actors(ego, OBJECT_RADIUS)
         states = backend.signal_states(route, monitor.tracker.s)
+        lap("observe")
         events.extend(i.to_dict() for i in monitor.update(tick * backend.dt, ego, actors, states))
+        lap("monitor")
     trajectory.append((ego.x, ego.y, ego.yaw))
     score = monitor.score()
 
@@ -83,7 +123,10 @@ def run_route(backend: Backend, spec: RouteSpec, config: CollectConfig, run_name
         "config": json.dumps(config.to_dict(), sort_keys=True), "config_hash": config.digest,
         "log_format_version": str(LOG_FORMAT_VERSION), "promptdrive_version": __version__,
     }
-    _write_log(log_path, meta, route, frames, events, trajectory, backend.dt, score, tick)
+    sensors = {"calibration": json.dumps(rig.calibration(), sort_keys=True),
+               "weather": json.dumps(weather.to_dict(), sort_keys=True)}
+    _write_log(log_path, meta, sensors, route, frames, events, trajectory, backend.dt, score, tick)
+    lap("log")
     failure = "" if score.status == "completed" else score.status.removeprefix("failed: ")
     row = {
         "route": spec.index, "name": spec.name, "log": f"routes/{log_path.name}",
@@ -259,6 +302,79 @@ def _cube(a: Actor, t: float) -> dict:
     }
 
 
+# --- sensors -------------------------------------------------------------------------------------------------------
+
+_RIGS: dict[str, SensorRig] = {}
+
+
+def sensor_rig(sensors: str) -> SensorRig:
+    """One rig per process and sensor choice (its camera tables take a while to build)."""
+    if sensors not in _RIGS:
+        _RIGS[sensors] = SensorRig(sensors)
+    return _RIGS[sensors]
+
+
+def _proto_time(t: float) -> Timestamp:
+    ns = int(round(t * 1e9))
+    return Timestamp(seconds=ns // 1_000_000_000, nanos=ns % 1_000_000_000)
+
+
+def _sensor_messages(t: float, shot: SensorFrame, viewable: bool) -> dict:
+    msgs = {}
+    stamp = _proto_time(t)
+    if shot.jpeg is not None:
+        msgs[TOPIC_CAMERA] = CompressedImage(timestamp=stamp, frame_id="camera_front", data=shot.jpeg, format="jpeg")
+    if shot.range_cm is not None:
+        beams, azimuths = shot.range_cm.shape
+        msgs[TOPIC_LIDAR] = RawImage(timestamp=stamp, frame_id="lidar", width=azimuths, height=beams,
+                                     encoding="mono16", step=2 * azimuths,
+                                     data=shot.range_cm.astype("<u2").tobytes())
+        if viewable:
+            fields = [PackedElementField(name=n, offset=4 * k, type=PackedElementField.FLOAT32)
+                      for k, n in enumerate("xyz")]
+            msgs[TOPIC_POINTS] = PointCloud(timestamp=stamp, frame_id=EGO_FRAME, point_stride=12, fields=fields,
+                                            data=shot.points.astype("<f4").tobytes())
+    return msgs
+
+
+def _static_sensor_messages(calibration: dict) -> list[tuple]:
+    """At t = 0: each camera's calibration and the ego -> sensor transforms (they never move)."""
+    out = []
+    for cam in calibration.get("camera", {}).get("cameras", []):
+        fx, fy, cx, cy = cam["fx"], cam["fy"], cam["cx"], cam["cy"]
+        frame_id = f"camera_{cam['name']}"
+        out.append((TOPIC_CAMERA_CALIBRATION, 0.0, CameraCalibration(
+            timestamp=_proto_time(0.0), frame_id=frame_id, width=cam["width"], height=cam["height"],
+            distortion_model="plumb_bob", D=[0.0] * 5, K=[fx, 0, cx, 0, fy, cy, 0, 0, 1],
+            R=[1, 0, 0, 0, 1, 0, 0, 0, 1], P=[fx, 0, cx, 0, 0, fy, cy, 0, 0, 0, 1, 0])))
+        # Optical frame: z forward, x right, y down, turned by the camera's yaw about the ego's z axis.
+        out.append((TOPIC_TF, 0.0, _transform(EGO_FRAME, frame_id, cam["position"], _optical(cam["yaw_deg"]))))
+    lidar = calibration.get("lidar")
+    if lidar:
+        out.append((TOPIC_TF, 0.0, _transform(EGO_FRAME, "lidar", [lidar["x"], lidar["y"], lidar["z"]],
+                                              [0.0, 0.0, 0.0, 1.0])))
+    return out
+
+
+def _transform(parent: str, child: str, xyz: list[float], q: list[float]) -> dict:
+    return {"timestamp": _stamp(0.0), "parent_frame_id": parent, "child_frame_id": child,
+            "translation": {"x": xyz[0], "y": xyz[1], "z": xyz[2]},
+            "rotation": {"x": q[0], "y": q[1], "z": q[2], "w": q[3]}}
+
+
+def _optical(yaw_deg: float) -> list[float]:
+    """Quaternion (x, y, z, w) of an optical frame (z fwd, x right, y down) yawed by `yaw_deg` in the ego frame."""
+    yaw = math.radians(yaw_deg)
+    c, s = math.cos(yaw), math.sin(yaw)
+    # Columns: the optical x, y, z axes in the ego frame.
+    m = np.array([[s, 0.0, c], [-c, 0.0, s], [0.0, -1.0, 0.0]])
+    w = math.sqrt(max(0.0, 1 + m[0, 0] + m[1, 1] + m[2, 2])) / 2
+    x = math.copysign(math.sqrt(max(0.0, 1 + m[0, 0] - m[1, 1] - m[2, 2])) / 2, m[2, 1] - m[1, 2])
+    y = math.copysign(math.sqrt(max(0.0, 1 - m[0, 0] + m[1, 1] - m[2, 2])) / 2, m[0, 2] - m[2, 0])
+    z = math.copysign(math.sqrt(max(0.0, 1 - m[0, 0] - m[1, 1] + m[2, 2])) / 2, m[1, 0] - m[0, 1])
+    return [round(v, 9) for v in (x, y, z, w)]
+
+
 # --- the log -------------------------------------------------------------------------------------------------------
 
 def future_waypoints(trajectory: list[tuple[float, float, float]], tick: int, ticks_apart: int) -> tuple[list, int]:
@@ -272,12 +388,16 @@ def future_waypoints(trajectory: list[tuple[float, float, float]], tick: int, ti
     return np.round(world_to_ego(pts, x, y, yaw), 3).tolist(), valid
 
 
-def _write_log(path: Path, meta: dict, route: Route, frames: list, events: list[dict], trajectory: list,
-               dt: float, score, ticks: int) -> None:
+def _write_log(path: Path, meta: dict, sensors: dict, route: Route, frames: list, events: list[dict],
+               trajectory: list, dt: float, score, ticks: int) -> None:
     apart = int(round(WAYPOINT_DT / dt))
     with RouteLogWriter(path) as log:
         log.metadata(METADATA_ROUTE, meta)
         log.metadata(METADATA_PLAN, {"route": route.to_json()})
+        log.metadata(METADATA_SENSORS, sensors)
+        calibration = json.loads(sensors["calibration"])
+        for message in _static_sensor_messages(calibration):
+            log.write(*message)
         line = [{"x": _r(p[0]), "y": _r(p[1]), "z": 0.0} for p in route.dense[::2]]
         log.write(TOPIC_ROUTE_MAP, 0.0, {"deletions": [], "entities": [{
             "timestamp": _stamp(0.0), "frame_id": WORLD_FRAME, "id": "route", "lifetime": {"sec": 0, "nsec": 0},

@@ -1,5 +1,5 @@
-"""A thin writer over `mcap.writer.Writer`: a schema registered on a topic's first message, JSON messages, the
-library stamped in the header, and the file under its final name only once it is complete."""
+"""A thin writer over `mcap.writer.Writer`: a schema registered on a topic's first message, JSON or protobuf
+messages by topic, the library stamped in the header, and the file under its final name only once it is complete."""
 
 from __future__ import annotations
 
@@ -8,9 +8,10 @@ import os
 from pathlib import Path
 
 from mcap.writer import CompressionType, Writer
+from mcap_protobuf.schema import build_file_descriptor_set
 
 from . import __version__
-from .logformat import PROFILE, SCHEMA_OF_TOPIC, schema_bytes
+from .logformat import PROFILE, PROTOBUF_TOPICS, SCHEMA_OF_TOPIC, schema_bytes
 
 
 class RouteLogWriter:
@@ -33,18 +34,24 @@ class RouteLogWriter:
     def metadata(self, name: str, values: dict[str, str]) -> None:
         self._writer.add_metadata(name, values)
 
-    def write(self, topic: str, time_s: float, payload: dict) -> None:
+    def write(self, topic: str, time_s: float, payload) -> None:
+        """`payload`: a dict on JSON topics, a protobuf message on the topics of PROTOBUF_TOPICS."""
+        proto = topic in PROTOBUF_TOPICS
         channel = self._channels.get(topic)
         if channel is None:
             schema_name = SCHEMA_OF_TOPIC[topic]
             schema = self._schemas.get(schema_name)
             if schema is None:
-                schema = self._writer.register_schema(schema_name, "jsonschema", schema_bytes(schema_name))
+                if proto:
+                    data = build_file_descriptor_set(type(payload)).SerializeToString()
+                    schema = self._writer.register_schema(schema_name, "protobuf", data)
+                else:
+                    schema = self._writer.register_schema(schema_name, "jsonschema", schema_bytes(schema_name))
                 self._schemas[schema_name] = schema
-            channel = self._writer.register_channel(topic, "json", schema)
+            channel = self._writer.register_channel(topic, "protobuf" if proto else "json", schema)
             self._channels[topic] = channel
         t = int(round(time_s * 1e9))
-        data = json.dumps(payload, separators=(",", ":")).encode()
+        data = payload.SerializeToString() if proto else json.dumps(payload, separators=(",", ":")).encode()
         self._writer.add_message(channel, log_time=t, data=data, publish_time=t, sequence=self._sequence)
         self._sequence += 1
 

@@ -12,7 +12,9 @@ from mcap.reader import make_reader
 from promptdrive.collector.collect import collect
 from promptdrive.collector.config import CollectConfig
 from promptdrive.collector.geometry import world_to_ego
-from promptdrive.collector.logformat import SCHEMA_OF_TOPIC, TOPIC_EGO, TOPIC_POSE
+from google.protobuf.descriptor_pb2 import FileDescriptorSet
+
+from promptdrive.collector.logformat import PROTOBUF_TOPICS, SCHEMA_OF_TOPIC, TOPIC_POSE
 from promptdrive.collector.reader import LogError, RouteLog
 
 CONFIG = dict(routes=2, towns=["grid-small-v1"], route_length=120.0, seed=7)
@@ -46,8 +48,13 @@ def test_topics_schemas_header_and_metadata(run_dir):
     assert header.profile == "promptdrive" and header.library.startswith("promptdrive ")
     channels = {c.topic: summary.schemas[c.schema_id] for c in summary.channels.values()}
     for topic, schema in channels.items():
-        assert schema.name == SCHEMA_OF_TOPIC[topic] and schema.encoding == "jsonschema"
-        assert json.loads(schema.data)["title"] == schema.name
+        assert schema.name == SCHEMA_OF_TOPIC[topic]
+        if topic in PROTOBUF_TOPICS:  # a FileDescriptorSet that holds the message
+            assert schema.encoding == "protobuf"
+            fds = FileDescriptorSet.FromString(schema.data)
+            assert schema.name.split(".")[-1] in {m.name for f in fds.file for m in f.message_type}
+        else:
+            assert schema.encoding == "jsonschema" and json.loads(schema.data)["title"] == schema.name
     assert channels[TOPIC_POSE].name == "foxglove.PoseInFrame"
     assert {"/tf", "/ego/gps", "/perception/scene", "/map/route", "/labels/waypoints"} <= set(channels)
     route_meta = meta["promptdrive.route"]

@@ -50,6 +50,10 @@ class Backend(ABC):
     def signal_states(self, route: Route, s: float) -> dict[int, str]:
         """State characters (SUMO's link states: r, y, G, g, s) of the route's signals near arc length `s`."""
 
+    def light_states(self, roadmap: RoadMap, ego: EgoState, radius: float = 60.0) -> dict[str, str]:
+        """State characters of the traffic-light poles (`roadmap.prop_signals`) near the ego, for the camera."""
+        return {}
+
     @property
     @abstractmethod
     def time(self) -> float:

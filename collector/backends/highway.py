@@ -48,6 +48,7 @@ SPAWN_PERIOD = 1.0  # [s] how often traffic enters and far traffic leaves (highw
 CULL_DISTANCE = 300.0  # [m] traffic farther than this from the ego leaves the simulation
 EGO_LOOKAHEAD_MIN = 20.0  # [m] traffic brakes for the ego within max(this, EGO_LOOKAHEAD_TIME * speed) ahead
 EGO_LOOKAHEAD_TIME = 4.0  # [s]
+ARC_SAMPLING = 1.0  # [m] along a vehicle's predicted path when looking for the ego in it
 EGO_CORRIDOR_MARGIN = 0.5  # [m] beyond a vehicle's half-width (from its lane's centre) where the ego is in its path
 JUNCTION_MARGIN = 20.0  # [m] a route extends at least this far before and after its junction or merge
 
@@ -120,6 +121,12 @@ class _Traffic(IDMVehicle):
 
     ego: _Ego | None = None
 
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        # Collisions are checked against the ego only (as highway-env's highway-fast-v0 does): highway-env's
+        # traffic sometimes collides at the intersection, and its crashed cars stay forever, blocking the crossing.
+        self.check_collisions = False
+
     def act(self, action=None) -> None:
         super().act(action)
         if self.crashed or self.ego is None:
@@ -135,19 +142,36 @@ class _Traffic(IDMVehicle):
         self.speed = max(self.speed, 0.0)  # IDM keeps braking below a jam gap; highway-env would let it reverse
 
     def _ego_gap(self) -> float | None:
-        """Distance along its lanes (IDM's centre-to-centre convention) to the ego when a corner of the ego's box
-        reaches into its current, target or next lane ahead."""
+        """Distance along its path (IDM's centre-to-centre convention) to the ego when a corner of the ego's box
+        reaches into that path: its current, target or next lane ahead, or the arc its steering drives now (which
+        covers lane changes and the cut from the roundabout's inner lane to an exit)."""
         corners = self.ego.polygon()[:4]
         reach = max(EGO_LOOKAHEAD_MIN, EGO_LOOKAHEAD_TIME * self.speed)
         half = self.WIDTH / 2 + EGO_CORRIDOR_MARGIN
+        front = self.LENGTH / 2  # an ego beside it is not ahead: braking would not help, and it deadlocks merges
         gaps = []
         for lane in self._lanes_ahead():
             s_self = lane.local_coordinates(self.position)[0]
             for corner in corners:
                 s, lat = lane.local_coordinates(corner)
-                if abs(lat) < half and 0.0 <= s <= lane.length + self.LENGTH and 0.0 < s - s_self < reach:
+                if abs(lat) < half and 0.0 <= s <= lane.length + self.LENGTH and front < s - s_self < reach:
                     gaps.append(s - s_self)
+        u = np.arange(front, reach + ARC_SAMPLING, ARC_SAMPLING)
+        arc = self._steering_arc(u)
+        near = (np.linalg.norm(arc[:, None, :] - corners[None, :, :], axis=2) < half).any(axis=1)
+        if near.any():
+            gaps.append(float(u[near][0]))
         return min(gaps) + self.ego.LENGTH / 2 if gaps else None
+
+    def _steering_arc(self, u: np.ndarray) -> np.ndarray:
+        """Positions after driving distances `u` at the current steering (highway-env's bicycle model)."""
+        beta = math.atan(0.5 * math.tan(self.action["steering"]))
+        k = 2.0 * math.sin(beta) / self.LENGTH  # [1/m] curvature of the centre's path
+        h = self.heading
+        if abs(k) < 1e-6:
+            return self.position + u[:, None] * np.array([math.cos(h), math.sin(h)])
+        theta = h + k * u
+        return self.position + np.stack([np.sin(theta) - math.sin(h), math.cos(h) - np.cos(theta)], axis=1) / k
 
     def _lanes_ahead(self) -> list[AbstractLane]:
         """Its lane, the lane it is changing to, and the lane after that on its route (or the only road on)."""

@@ -79,8 +79,8 @@ def _netgenerate_args(p: dict) -> list[str]:
         args = ["--spider", "--spider.arm-number", str(p["arms"]), "--spider.circle-number", str(p["circles"]),
                 "--spider.space-radius", str(p["radius"]), "--spider.omit-center"]
     elif net == "rand":
-        args = ["--rand", "--rand.iterations", str(p["iterations"]), "--rand.min-distance", "70",
-                "--rand.max-distance", "180", "--rand.min-angle", "60", "--random-lanenumber"]
+        args = ["--rand", "--rand.iterations", str(p["iterations"]), "--rand.min-distance", str(p["min_distance"]),
+                "--rand.max-distance", str(p["max_distance"]), "--rand.min-angle", "60", "--random-lanenumber"]
     else:
         raise ValueError(f"unknown netgenerate kind {net!r}")
     args += ["-L", str(p["lanes"]), "-S", str(p["speed"]), "-j", p["junctions"], "--seed", str(p["seed"]),
@@ -204,6 +204,7 @@ def _load_net(net_path: str):
 def _roadmap(town_id: str, net_path: str) -> RoadMap:
     net = _load_net(net_path)
     lanes, sidewalks, crossings, props = [], [], [], []
+    prop_signals: dict[str, tuple[str, int]] = {}
     for edge in net.getEdges(withInternal=True):
         func = edge.getFunction()
         driving = [l for l in edge.getLanes() if l.allows("passenger")]
@@ -239,7 +240,12 @@ def _roadmap(town_id: str, net_path: str) -> RoadMap:
         cls_id = "tl_pole" if kind.startswith("traffic_light") else "stop_post"
         props.append(Actor(f"{cls_id}:{edge.getID()}", "static", float(pos[0]), float(pos[1]),
                            math.atan2(d[1], d[0]), *POLE_SIZE, 0.0))
-    return RoadMap(town_id, lanes, sidewalks, crossings, props)
+        links = [c for c in drive[0].getOutgoing() if c.getTLSID()]
+        if cls_id == "tl_pole" and links:
+            straight = [c for c in links if c.getDirection() == "s"] or links
+            prop_signals[props[-1].id] = (straight[0].getTLSID(), straight[0].getTLLinkIndex())
+    areas = [np.array(n.getShape(), dtype=np.float64) for n in net.getNodes() if len(n.getShape()) >= 3]
+    return RoadMap(town_id, lanes, sidewalks, crossings, props, areas, prop_signals)
 
 
 def _has_stop_link(lane) -> bool:
@@ -459,6 +465,18 @@ class SumoBackend(Backend):
             else:
                 states[k] = "s"
         return states
+
+    def light_states(self, roadmap: RoadMap, ego: EgoState, radius: float = 60.0) -> dict[str, str]:
+        props = {p.id: p for p in roadmap.props}
+        programs: dict[str, str] = {}
+        out = {}
+        for pid, (tls, link) in roadmap.prop_signals.items():
+            p = props[pid]
+            if math.hypot(p.x - ego.x, p.y - ego.y) <= radius:
+                if tls not in programs:
+                    programs[tls] = self.ls.trafficlight.getRedYellowGreenState(tls)
+                out[pid] = programs[tls][link]
+        return out
 
     @property
     def time(self) -> float:

@@ -1,0 +1,106 @@
+"""The sensor rig of a route: which sensors run, what they see, and their calibration for the log."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import cv2
+import numpy as np
+
+from ..geometry import world_to_ego, wrap_angle
+from ..roadmap import RoadMap
+from ..world import Actor, EgoState
+from .camera import CLASS_COLOURS, LAMP_COLOURS, Box, CameraRig
+from .lidar import LidarSpec, cast, encode_ranges, points_from_ranges
+from .scene import town_raster
+from .weather import PRESETS, Weather
+
+SENSOR_CHOICES = ("none", "camera", "lidar", "all")
+JPEG_QUALITY = 85
+VIEW_RADIUS = 60.0  # [m] boxes farther than this are not drawn (the backends report 50 m)
+# Traffic-light heads and stop-sign plates on their posts (the posts themselves are the map's props).
+LIGHT_HEAD = (0.35, 0.35, 0.9, 2.4)  # [m] length, width, height, bottom above the ground
+STOP_PLATE = (0.08, 0.75, 0.75, 1.7)
+STOP_RED = (40, 30, 200)  # BGR
+LIGHT_OF_STATE = {"r": "red", "R": "red", "u": "red", "y": "yellow", "Y": "yellow", "g": "green", "G": "green"}
+
+
+@dataclass
+class SensorFrame:
+    jpeg: bytes | None  # the 160×704 camera image, JPEG
+    range_cm: np.ndarray | None  # (beams, azimuths) uint16 LiDAR ranges [cm], 0 = no return
+    points: np.ndarray | None  # (N, 3) float32 ego-frame points, decoded from range_cm
+
+
+class SensorRig:
+    def __init__(self, sensors: str = "all", lidar: LidarSpec | None = None):
+        if sensors not in SENSOR_CHOICES:
+            raise ValueError(f"sensors {sensors!r}: expected one of {', '.join(SENSOR_CHOICES)}")
+        self.camera_on = sensors in ("camera", "all")
+        self.lidar_on = sensors in ("lidar", "all")
+        self.camera = CameraRig() if self.camera_on else None
+        self.lidar = lidar or LidarSpec()
+
+    @property
+    def enabled(self) -> bool:
+        return self.camera_on or self.lidar_on
+
+    def calibration(self) -> dict:
+        """Intrinsics and extrinsics of every sensor, for the log's metadata (ego frame: x fwd, y left, z up)."""
+        out: dict = {}
+        if self.camera_on:
+            out["camera"] = {"image_height": 160, "image_width": 704, "format": "jpeg",
+                             "cameras": [c.calibration() for c in self.camera.cameras]}
+        if self.lidar_on:
+            spec = self.lidar
+            out["lidar"] = {**asdict(spec), "elevations_deg": np.degrees(spec.elevations).round(6).tolist(),
+                            "azimuths_deg": np.degrees(spec.azimuth_angles).round(6).tolist(), "range_unit_m": 0.01}
+        return out
+
+    def capture(self, roadmap: RoadMap, ego: EgoState, actors: list[Actor], light_states: dict[str, str],
+                weather: Weather | str, seed: int, frame: int) -> SensorFrame:
+        weather = PRESETS[weather] if isinstance(weather, str) else weather
+        near = [a for a in actors if math.hypot(a.x - ego.x, a.y - ego.y) <= VIEW_RADIUS]
+        jpeg = range_cm = points = None
+        if self.camera_on:
+            boxes = scene_boxes(near, ego, light_states)
+            raster = town_raster(roadmap, weather.road_darkening)
+            img = self.camera.render(raster, ego.x, ego.y, ego.yaw, boxes, weather, variant=seed + frame)
+            ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+            jpeg = buf.tobytes()
+        if self.lidar_on:
+            boxes = lidar_boxes(near, ego)
+            rng = np.random.default_rng([seed, frame])
+            ranges = cast(self.lidar, boxes, dropout=weather.lidar_dropout, noise_std=weather.lidar_noise_m, rng=rng)
+            range_cm = encode_ranges(ranges)
+            points = points_from_ranges(self.lidar, range_cm.astype(np.float32) * 0.01)
+        return SensorFrame(jpeg, range_cm, points)
+
+
+def _ego_box(a: Actor, ego: EgoState) -> tuple[float, float, float]:
+    (x, y), = world_to_ego((a.x, a.y), ego.x, ego.y, ego.yaw)
+    return float(x), float(y), wrap_angle(a.yaw - ego.yaw)
+
+
+def scene_boxes(actors: list[Actor], ego: EgoState, light_states: dict[str, str]) -> list[Box]:
+    """Boxes the camera draws: every actor, plus light heads (in their state's colour) and stop-sign plates."""
+    boxes = []
+    for a in actors:
+        x, y, yaw = _ego_box(a, ego)
+        boxes.append(Box(x, y, yaw, a.length, a.width, a.height, 0.0, CLASS_COLOURS[a.cls]))
+        if a.id.startswith("tl_pole:"):
+            lamp = LAMP_COLOURS[LIGHT_OF_STATE.get(light_states.get(a.id, ""), "off")]
+            l, w, h, z0 = LIGHT_HEAD
+            boxes.append(Box(x, y, yaw, l, w, h, z0, lamp, emissive=True))
+        elif a.id.startswith("stop_post:"):
+            l, w, h, z0 = STOP_PLATE
+            boxes.append(Box(x, y, yaw, l, w, h, z0, STOP_RED))
+    return boxes
+
+
+def lidar_boxes(actors: list[Actor], ego: EgoState) -> np.ndarray:
+    """(N, 6) ego-frame boxes standing on the ground: x, y, yaw, length, width, height."""
+    if not actors:
+        return np.zeros((0, 6))
+    return np.array([(*_ego_box(a, ego), a.length, a.width, a.height) for a in actors], dtype=np.float64)
