@@ -278,6 +278,9 @@ def test_rain_dropout_noise_and_reproducibility():
     assert np.array_equal(noisy > 0, dry > 0)
     diff = (noisy - dry)[dry > 0].astype(np.float64)
     assert diff.std() == pytest.approx(0.05, rel=0.1) and abs(diff.mean()) < 0.005
+    # Heavy noise never turns a return into "no return" nor pushes it past max_range.
+    huge = cast(SPEC, CAR, noise_std=20.0, rng=np.random.default_rng(2))
+    assert np.array_equal(huge > 0, dry > 0) and huge.max() <= SPEC.max_range
     # Dry: the rng is neither needed nor touched.
     rng = np.random.default_rng(5)
     state = rng.bit_generator.state

@@ -287,7 +287,7 @@ def bev(
     by = np.floor((p[:, 1] + side_m) * pixels_per_m)
     k = np.flatnonzero((bx >= 0) & (bx < n_rows) & (by >= 0) & (by < n_cols))
     cell = (n_rows * n_cols - 1) - (bx[k] * n_cols + by[k]).astype(np.int64)
-    flat = (p[k, 2] >= split_height) * (n_rows * n_cols) + cell
+    flat = (p[k, 2] > split_height) * (n_rows * n_cols) + cell
     counts = np.bincount(flat, minlength=2 * n_rows * n_cols)
     np.minimum(counts, clip, out=counts)  # in place: a fresh 1 MB array costs more than the histogram
     return counts.astype(np.uint8).reshape(2, n_rows, n_cols)

@@ -12,7 +12,7 @@ from ..geometry import world_to_ego, wrap_angle
 from ..roadmap import RoadMap
 from ..world import Actor, EgoState
 from .camera import CLASS_COLOURS, LAMP_COLOURS, Box, CameraRig
-from .lidar import LidarSpec, cast, encode_ranges, points_from_ranges
+from .lidar import LidarSpec, cast, decode_ranges, encode_ranges, points_from_ranges
 from .scene import town_raster
 from .weather import PRESETS, Weather
 
@@ -74,7 +74,7 @@ class SensorRig:
             rng = np.random.default_rng([seed, frame])
             ranges = cast(self.lidar, boxes, dropout=weather.lidar_dropout, noise_std=weather.lidar_noise_m, rng=rng)
             range_cm = encode_ranges(ranges)
-            points = points_from_ranges(self.lidar, range_cm.astype(np.float32) * 0.01)
+            points = points_from_ranges(self.lidar, decode_ranges(range_cm))
         return SensorFrame(jpeg, range_cm, points)
 
 
