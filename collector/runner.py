@@ -100,7 +100,7 @@ def run_route(backend: Backend, spec: RouteSpec, config: CollectConfig, run_name
             lap("frame")
             if rig.enabled:
                 shot = rig.capture(roadmap, ego, actors, backend.light_states(roadmap, ego), weather, spec.seed,
-                                   len(frames))
+                                   len(frames), points=config.viewable)
                 msgs.update(_sensor_messages(t, shot, config.viewable))
                 lap("sensors")
             frames.append((tick, t, msgs))

@@ -30,7 +30,7 @@ LIGHT_OF_STATE = {"r": "red", "R": "red", "u": "red", "y": "yellow", "Y": "yello
 class SensorFrame:
     jpeg: bytes | None  # the 160×704 camera image, JPEG
     range_cm: np.ndarray | None  # (beams, azimuths) uint16 LiDAR ranges [cm], 0 = no return
-    points: np.ndarray | None  # (N, 3) float32 ego-frame points, decoded from range_cm
+    points: np.ndarray | None  # (N, 3) float32 ego-frame points decoded from range_cm, when asked for
 
 
 class SensorRig:
@@ -59,10 +59,11 @@ class SensorRig:
         return out
 
     def capture(self, roadmap: RoadMap, ego: EgoState, actors: list[Actor], light_states: dict[str, str],
-                weather: Weather | str, seed: int, frame: int) -> SensorFrame:
+                weather: Weather | str, seed: int, frame: int, points: bool = False) -> SensorFrame:
+        """Render every enabled sensor; `points` also decodes the LiDAR into ego-frame points (for viewers)."""
         weather = PRESETS[weather] if isinstance(weather, str) else weather
         near = [a for a in actors if math.hypot(a.x - ego.x, a.y - ego.y) <= VIEW_RADIUS]
-        jpeg = range_cm = points = None
+        jpeg = range_cm = cloud = None
         if self.camera_on:
             boxes = scene_boxes(near, ego, light_states)
             raster = town_raster(roadmap, weather.road_darkening)
@@ -74,8 +75,9 @@ class SensorRig:
             rng = np.random.default_rng([seed, frame])
             ranges = cast(self.lidar, boxes, dropout=weather.lidar_dropout, noise_std=weather.lidar_noise_m, rng=rng)
             range_cm = encode_ranges(ranges)
-            points = points_from_ranges(self.lidar, decode_ranges(range_cm))
-        return SensorFrame(jpeg, range_cm, points)
+            if points:
+                cloud = points_from_ranges(self.lidar, decode_ranges(range_cm))
+        return SensorFrame(jpeg, range_cm, cloud)
 
 
 def _ego_box(a: Actor, ego: EgoState) -> tuple[float, float, float]:

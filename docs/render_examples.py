@@ -1,0 +1,57 @@
+"""Renders the example frames shown in the README: the camera and the LiDAR BEV of a real SUMO route and of a
+highway-env route, taken from logs written by pd-collect.
+
+    python docs/render_examples.py            # writes docs/img/*.png
+"""
+
+from __future__ import annotations
+
+import sys
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from promptdrive.collector.collect import collect
+from promptdrive.collector.config import CollectConfig
+from promptdrive.collector.reader import RouteLog
+from promptdrive.collector.sensors.lidar import LidarSpec, bev, decode_ranges, points_from_ranges
+
+OUT = Path(__file__).resolve().parent / "img"
+
+
+def bev_image(range_cm: np.ndarray, spec: LidarSpec) -> np.ndarray:
+    """The 2-channel BEV as a picture: ground returns grey, obstacle returns orange, the ego at the bottom centre."""
+    grid = bev(points_from_ranges(spec, decode_ranges(range_cm))).astype(np.float32) / 5.0
+    img = np.zeros((256, 256, 3), np.float32)
+    img += grid[0][..., None] * np.array([170, 170, 170])
+    img = np.maximum(img, grid[1][..., None] * np.array([40, 160, 255]))
+    img = cv2.resize(img.astype(np.uint8), (320, 320), interpolation=cv2.INTER_NEAREST)
+    cv2.rectangle(img, (160 - 10, 320 - 28), (160 + 10, 319), (80, 220, 80), 1)  # the ego's box (4.6 × 2 m)
+    return img
+
+
+def frame_of(sim: str, town: str, seed: int, pick: float, weather_name: str | None = None):
+    out = Path(tempfile.mkdtemp(prefix="pd-examples-")) / "run"
+    collect(CollectConfig(routes=1, simulator=sim, towns=[town], seed=seed, route_length=300.0), out, 1, quiet=True)
+    log = RouteLog(next((out / "routes").glob("*.mcap")))
+    frames = list(log.frames())
+    f = frames[int(pick * (len(frames) - 1))]
+    camera = cv2.imdecode(np.frombuffer(f.camera_jpeg, np.uint8), cv2.IMREAD_COLOR)
+    return f, camera, bev_image(f.range_cm, LidarSpec())
+
+
+def main() -> int:
+    OUT.mkdir(exist_ok=True)
+    for name, sim, town, seed, pick in (("sumo", "sumo", "grid-v1", 0, 0.3), ("highway", "highway", "highway-v1", 0, 0.5)):
+        f, camera, bev_img = frame_of(sim, town, seed, pick)
+        cv2.imwrite(str(OUT / f"{name}-camera.png"), camera)
+        cv2.imwrite(str(OUT / f"{name}-bev.png"), bev_img)
+        print(f"{name}: {f.town} route {f.route} frame {f.index} ({f.weather}), {len(f.objects)} objects, "
+              f"reason: {f.reason} -> docs/img/{name}-camera.png, {name}-bev.png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
