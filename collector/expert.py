@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .geometry import world_to_ego, wrap_angle
+from .geometry import polyline_headings, world_to_ego, wrap_angle
 from .routes import COMMANDS, DENSE_SPACING, Route, RouteTracker
 from .vehicle_model import EGO_LENGTH, EGO_WIDTH, MAX_DECEL
 from .world import Actor, Control, EgoState
@@ -84,6 +84,7 @@ class Expert:
 
     def __post_init__(self) -> None:
         self.tracker = RouteTracker(self.route)
+        self.route_headings = polyline_headings(self.route.dense)
         self.turn_pid = PID(1.25, 0.75, 0.3, n=40)
         self.speed_pid = PID(5.0, 0.5, 1.0, n=40)
         self.stopped_time = 0.0  # [s] standing still

@@ -116,7 +116,8 @@ SCHEMAS: dict[str, dict] = {
         "far_command": _INT, "next_points": _XY_LIST, "progress_m": _NUM, "remaining_m": _NUM}),
     "promptdrive.Objects": _obj({"frame": _INT, "objects": {"type": "array", "items": _obj({
         "id": _STR, "cls": _STR, "x": _NUM, "y": _NUM, "z": _NUM, "length": _NUM, "width": _NUM, "height": _NUM,
-        "yaw": _NUM, "vx": _NUM, "vy": _NUM, "lane_relation": _STR, "distance": _NUM})}}),
+        "yaw": _NUM, "vx": _NUM, "vy": _NUM, "lane_relation": _STR, "distance": _NUM,
+        "along_route": _nullable(_NUM)})}}),
     "promptdrive.Affordances": _obj({
         "frame": _INT,
         "traffic_light": _nullable(_obj({"id": _STR, "state": _STR, "distance": _NUM})),
@@ -186,8 +187,9 @@ class ObjectFrame:
     yaw: float  # [rad] ego frame
     vx: float  # [m/s] ego frame
     vy: float
-    lane_relation: str  # same_lane | left | right | opposite | crossing | sidewalk | off_road
+    lane_relation: str  # same_lane | left | right | opposite | crossing | sidewalk | other
     distance: float  # [m] centre to centre
+    along_route: float | None  # [m] along the route from the ego's progress point (vehicles near the route)
 
 
 @dataclass

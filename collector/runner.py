@@ -198,7 +198,7 @@ def _frame_messages(index: int, t: float, ego: EgoState, decision: ExpertDecisio
         "next_points": np.round(world_to_ego(nxt, ego.x, ego.y, ego.yaw), 3).tolist() if len(nxt) else [],
         "progress_m": _r(i * DENSE_SPACING, 1), "remaining_m": _r(route.length - i * DENSE_SPACING, 1),
     }
-    objects = [_object(a, ego, route, roadmap, i) for a in actors]
+    objects = [_object(a, ego, route, expert.route_headings, roadmap, i) for a in actors]
     msgs[TOPIC_OBJECTS] = {"frame": index, "objects": objects}
     msgs[TOPIC_AFFORDANCES] = {"frame": index, **_affordances(ego, decision, route, roadmap, i, objects, states,
                                                                  expert.cleared_stop_signs)}
@@ -216,45 +216,44 @@ def _frame_messages(index: int, t: float, ego: EgoState, decision: ExpertDecisio
     return msgs
 
 
-def _object(a: Actor, ego: EgoState, route: Route, roadmap: RoadMap, i: int) -> dict:
+def _object(a: Actor, ego: EgoState, route: Route, headings: np.ndarray, roadmap: RoadMap, i: int) -> dict:
     (x, y), = world_to_ego((a.x, a.y), ego.x, ego.y, ego.yaw)
     yaw = wrap_angle(a.yaw - ego.yaw)
+    relation, along = lane_relation(a, route, headings, roadmap, i)
     return {
         "id": a.id, "cls": a.cls, "x": _r(x), "y": _r(y), "z": _r(a.height / 2), "length": _r(a.length, 2),
         "width": _r(a.width, 2), "height": _r(a.height, 2), "yaw": _r(yaw, 4),
         "vx": _r(a.speed * math.cos(yaw)), "vy": _r(a.speed * math.sin(yaw)),
-        "lane_relation": lane_relation(a, route, roadmap, i), "distance": _r(math.hypot(x, y), 2),
+        "lane_relation": relation, "distance": _r(math.hypot(x, y), 2),
+        "along_route": None if along is None else _r(along, 1),
     }
 
 
-def lane_relation(a: Actor, route: Route, roadmap: RoadMap, i: int) -> str:
-    """Where an actor is relative to the ego's lane of the route: same_lane, left, right, opposite, crossing,
-    sidewalk (a pedestrian off the road) or other (props and anyone off the route's road)."""
+def lane_relation(a: Actor, route: Route, headings: np.ndarray, roadmap: RoadMap, i: int) -> tuple[str, float | None]:
+    """Where an actor is relative to the ego's lane of the route — same_lane, left, right, opposite, crossing,
+    sidewalk (a pedestrian off the road) or other (props and anyone off the route's road) — and, for vehicles
+    beside the route, how far along the route from the ego's progress point they are [m]."""
     if a.cls == "static":
-        return "other"
+        return "other", None
     if a.cls == "pedestrian":
         lane, dist, _ = roadmap.nearest_lane(a.x, a.y)
-        return "crossing" if lane is not None and dist <= lane.width / 2 else "sidewalk"
+        return ("crossing" if lane is not None and dist <= lane.width / 2 else "sidewalk"), None
     lo = max(0, i - 60)
-    window = route.dense[lo : i + 80]
-    k = int(np.argmin(((window - (a.x, a.y)) ** 2).sum(axis=1)))
-    j = lo + k
-    p = route.dense[j]
-    q = route.dense[min(j + 1, len(route.dense) - 1)] if j + 1 < len(route.dense) else p
-    r = route.dense[j - 1] if q is p else p
-    heading = math.atan2(q[1] - r[1], q[0] - r[0]) if (q is not p or r is not p) else 0.0
-    dyaw = abs(wrap_angle(a.yaw - heading))
+    j = lo + int(np.argmin(((route.dense[lo : i + 80] - (a.x, a.y)) ** 2).sum(axis=1)))
+    p, heading = route.dense[j], headings[j]
     lateral = -math.sin(heading) * (a.x - p[0]) + math.cos(heading) * (a.y - p[1])
     half = route.width[j] / 2
     if abs(lateral) > 7 * half:
-        return "other"
+        return "other", None
+    along = (j - i) * DENSE_SPACING
+    dyaw = abs(wrap_angle(a.yaw - heading))
     if dyaw > math.radians(135):
-        return "opposite"
+        return "opposite", along
     if dyaw > math.radians(45):
-        return "crossing"
+        return "crossing", along
     if abs(lateral) <= half:
-        return "same_lane"
-    return "left" if lateral > 0 else "right"
+        return "same_lane", along
+    return ("left" if lateral > 0 else "right"), along
 
 
 def _affordances(ego: EgoState, decision: ExpertDecision, route: Route, roadmap: RoadMap, i: int,
@@ -272,10 +271,12 @@ def _affordances(ego: EgoState, decision: ExpertDecision, route: Route, roadmap:
         elif sig.kind == "stop_sign" and stop is None and k not in cleared_stops:
             stop = {"id": sig.id, "distance": _r(max(dist, 0.0), 2)}
     lead = None
-    ahead = [o for o in objects if o["cls"] in VEHICLE_CLASSES and o["lane_relation"] == "same_lane" and o["x"] > 0]
+    # The lead: the nearest vehicle ahead in the ego's lane, the gap measured along the route.
+    ahead = [o for o in objects if o["cls"] in VEHICLE_CLASSES and o["lane_relation"] == "same_lane"
+             and o["along_route"] is not None and o["along_route"] > 0]
     if ahead:
-        o = min(ahead, key=lambda o: o["x"])
-        gap = o["x"] - EGO_LENGTH / 2 - o["length"] / 2
+        o = min(ahead, key=lambda o: o["along_route"])
+        gap = o["along_route"] - EGO_LENGTH / 2 - o["length"] / 2
         rel = o["vx"] - ego.speed
         lead = {"id": o["id"], "gap": _r(gap, 2), "relative_speed": _r(rel),
                 "ttc": _r(gap / -rel, 2) if rel < -1e-3 and gap > 0 else None}

@@ -98,9 +98,13 @@ def test_frames_tell_the_truth_about_the_ego_and_objects(run_dir):
             for o in f.objects:
                 assert o.distance == pytest.approx(math.hypot(o.x, o.y), abs=0.01) and o.distance <= 50.0
             lead = f.affordances.lead_vehicle
-            if lead is not None:
+            if lead is not None:  # the nearest vehicle ahead in the ego's lane, its gap along the route
                 ahead = next(o for o in f.objects if o.id == lead["id"])
-                assert ahead.x > 0 and ahead.lane_relation == "same_lane"
+                assert ahead.lane_relation == "same_lane" and ahead.along_route > 0
+                assert lead["gap"] == pytest.approx(ahead.along_route - 2.3 - ahead.length / 2, abs=0.02)
+                others = [o.along_route for o in f.objects if o.lane_relation == "same_lane" and o.cls != "pedestrian"
+                          and o.along_route is not None and o.along_route > 0]
+                assert ahead.along_route == min(others)
             light = f.affordances.traffic_light
             if light is not None:
                 assert light["state"] in ("red", "yellow", "green") and light["distance"] >= 0
