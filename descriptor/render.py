@@ -1,0 +1,110 @@
+"""Template rendering: facts -> (system, prompt, target) through the Jinja templates of `prompts/`.
+
+Templates run sandboxed and an undefined variable is an error. Each declares an id, a version and its number of
+phrasings in a header comment; the phrasing of a sample is picked from a hash of its id, so the same corpus always
+gets the same text and a model does not see one sentence only. Numbers go through the codec's filters.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+from jinja2 import StrictUndefined, TemplateError
+from jinja2.sandbox import SandboxedEnvironment
+
+from .codec import NumberCodec
+from .facts import Facts
+
+TEMPLATE_NAMES = ("system", "prompt", "target")
+MM_TOKENS = "<mm_tokens>"  # where the trainer puts the joint camera + LiDAR tokens
+DEFAULT_DIR = Path(__file__).resolve().parents[1] / "prompts"
+_HEADER = re.compile(r"\{#-?\s*id:\s*(\w+)\s+version:\s*(\d+)\s+variants:\s*(\d+)\s*-?#\}")
+
+COMMAND_TEXT = {
+    "follow_lane": "follow the lane", "left": "turn left at the next junction",
+    "right": "turn right at the next junction", "straight": "go straight through the next junction",
+    "change_lane_left": "change to the left lane", "change_lane_right": "change to the right lane", "void": "drive on",
+}
+RELATION_TEXT = {
+    "same_lane": "ahead in my lane", "left": "in the lane to my left", "right": "in the lane to my right",
+    "opposite": "in the oncoming lane", "crossing": "crossing my path", "sidewalk": "on the sidewalk",
+    "other": "nearby",
+}
+
+
+class TemplateProblem(ValueError):
+    """A template that cannot be used; the message names its file."""
+
+
+@dataclass(frozen=True)
+class Template:
+    id: str
+    version: int
+    variants: int
+    path: Path
+    source: str
+
+    @property
+    def sha256(self) -> str:
+        return hashlib.sha256(self.source.encode()).hexdigest()
+
+    def variant_of(self, sample_id: str) -> int:
+        digest = hashlib.sha256(f"{self.id}:{sample_id}".encode()).hexdigest()
+        return int(digest[:8], 16) % self.variants
+
+
+@dataclass
+class Rendered:
+    system: str
+    prompt: str
+    target: str
+    template_ids: dict[str, str]  # name -> "id@version"
+    template_hashes: dict[str, str]  # name -> sha256 of the template source
+    variants: dict[str, int]
+
+
+def load_templates(folder: str | Path | None = None) -> dict[str, Template]:
+    folder = Path(folder) if folder is not None else DEFAULT_DIR
+    out = {}
+    for name in TEMPLATE_NAMES:
+        path = folder / f"{name}.j2"
+        if not path.is_file():
+            raise TemplateProblem(f"{path}: missing (a template folder holds {', '.join(n + '.j2' for n in TEMPLATE_NAMES)})")
+        source = path.read_text()
+        m = _HEADER.search(source)
+        if not m:
+            raise TemplateProblem(f"{path}: no header comment like '{{#- id: {name}  version: 1  variants: 2 -#}}'")
+        out[name] = Template(m.group(1), int(m.group(2)), int(m.group(3)), path, source)
+    return out
+
+
+class Renderer:
+    def __init__(self, folder: str | Path | None = None, codec: NumberCodec | None = None):
+        self.codec = codec or NumberCodec()
+        self.templates = load_templates(folder)
+        env = SandboxedEnvironment(undefined=StrictUndefined, autoescape=False, trim_blocks=True, lstrip_blocks=True)
+        c = self.codec
+        env.filters.update(speed=c.speed, dist=c.distance, control=lambda v: c.number(v, c.control_decimals))
+        env.globals.update(codec=c, relation_text=RELATION_TEXT, mm_tokens=MM_TOKENS)
+        self._compiled = {}
+        for name, t in self.templates.items():
+            try:
+                self._compiled[name] = env.from_string(t.source)
+            except TemplateError as e:
+                raise TemplateProblem(f"{t.path}: {e}") from e
+
+    def render(self, facts: Facts) -> Rendered:
+        out, variants = {}, {}
+        for name, t in self.templates.items():
+            variants[name] = t.variant_of(facts.sample_id)
+            try:
+                out[name] = self._compiled[name].render(f=facts, variant=variants[name],
+                                                        command_text=COMMAND_TEXT[facts.command]).strip()
+            except TemplateError as e:
+                raise TemplateProblem(f"{t.path}: {e} (sample {facts.sample_id})") from e
+        return Rendered(out["system"], out["prompt"], out["target"],
+                        {n: f"{t.id}@{t.version}" for n, t in self.templates.items()},
+                        {n: t.sha256 for n, t in self.templates.items()}, variants)
