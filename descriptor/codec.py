@@ -75,7 +75,8 @@ class NumberCodec:
         m = re.search(rf"target point\s*[:=]?\s*{_PAIR}", text, re.IGNORECASE)
         if m:
             out.target_point = (float(m.group(1)), float(m.group(2)))
-        m = re.search(rf"\bspeed\b[^\d\-+]{{0,12}}({_NUM})\s*m/s", text, re.IGNORECASE)
+        m = re.search(rf"(?:\bspeed\b[^\d\-+]{{0,12}}|\b(?:moves|moving|driving|drives) at\s+)({_NUM})\s*m/s", text,
+                      re.IGNORECASE)
         if m:
             out.speed = float(m.group(1))
         out.missing = [k for k in ("waypoints", "steer", "throttle", "brake") if getattr(out, k) is None]

@@ -45,6 +45,7 @@ def test_negative_zero_is_written_as_zero():
     ("I would brake: 0.8 and throttle=0", "brake", 0.8),
     ("Steer -0.25 now.", "steer", -0.25),
     ("my speed is 4 m/s", "speed", 4.0),
+    ("The car moves at 4.5 m/s (throttle 0.2)", "speed", 4.5),
 ])
 def test_parses_text_it_did_not_write(text, field, value):
     assert getattr(codec.parse(text), field) == value

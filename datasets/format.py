@@ -1,0 +1,238 @@
+"""The corpus format, in one place: version, paths, the Arrow schema, info.json, the dataset card, the shard
+writer and the split rule. Nothing here imports a simulator, torch or the descriptor.
+
+A corpus folder:
+    info.json                        CorpusInfo: version, counts, splits, fields, features, templates, source, shards
+    README.md                        the dataset card, with the Hugging Face YAML header
+    data/{split}-{index:05d}.parquet shards of at most ~256 MB, zstd, a row group per ROW_GROUP_ROWS rows
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import warnings
+import zlib
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+CORPUS_VERSION = "1.0"
+INFO_FILE = "info.json"
+CARD_FILE = "README.md"
+SHARD_PATH = "data/{split}-{index:05d}.parquet"
+SPLITS = ("train", "validation", "test")
+MAX_SHARD_BYTES = 256 * 2**20
+ROW_GROUP_ROWS = 256
+TASKS = {1: "drive", 2: "re-query", 3: "correction"}
+# Splits by town and route, never by frame: every frame of a route lands in the same split.
+SPLIT_RULE = "test: towns in test_towns; otherwise crc32(town/route) % 100 < 10 -> validation, else train"
+
+_F32 = pa.float32()
+_XY = pa.list_(_F32, 2)
+OBJECT = pa.struct([("id", pa.string()), ("cls", pa.string()), ("relation", pa.string()), ("x", _F32), ("y", _F32),
+                    ("distance", _F32), ("speed", _F32), ("closing_ttc", _F32), ("why", pa.string())])
+FACTS = pa.struct([
+    ("speed", _F32), ("accel", _F32), ("speed_limit", _F32), ("command", pa.string()), ("target_x", _F32),
+    ("target_y", _F32), ("target_distance", _F32), ("objects", pa.list_(OBJECT)), ("traffic_light", pa.string()),
+    ("traffic_light_distance", _F32), ("stop_sign_distance", _F32), ("in_junction", pa.bool_()),
+    ("lane_index", pa.int8()), ("lane_count", pa.int8()), ("lead_id", pa.string()), ("lead_gap", _F32),
+    ("lead_relative_speed", _F32), ("lead_ttc", _F32), ("hazards", pa.list_(pa.string())), ("reason", pa.string()),
+])
+SCHEMA = pa.schema([
+    ("sample_id", pa.string()), ("run", pa.string()), ("route", pa.int32()), ("town", pa.string()),
+    ("frame", pa.int32()), ("split", pa.string()), ("task", pa.int8()), ("weather", pa.string()),
+    # The camera as Hugging Face's Image struct: JPEG bytes (path unused).
+    ("camera", pa.struct([("bytes", pa.binary()), ("path", pa.string())])),
+    ("lidar_range_cm", pa.binary()),  # (32, 720) uint16 little-endian, beams × azimuths, 0 = no return
+    ("lidar_bev", pa.binary()),  # (2, 256, 256) uint8 TransFuser BEV (ground, above 0.2 m), counts clipped at 5
+    ("speed", _F32), ("accel", _F32), ("yaw_rate", _F32), ("x", _F32), ("y", _F32), ("yaw", _F32),
+    ("latitude", pa.float64()), ("longitude", pa.float64()), ("speed_limit", _F32), ("target_speed", _F32),
+    ("command", pa.string()), ("far_target", _XY),
+    ("waypoints", pa.list_(_XY, 4)),  # 4 future positions at 0.5 s, ego frame [m]
+    ("waypoints_valid", pa.int8()),
+    ("steer", _F32), ("throttle", _F32), ("brake", _F32),  # the expert's controls
+    ("facts", FACTS),
+    ("system", pa.string()), ("prompt", pa.string()), ("target", pa.string()),
+    ("template_ids", pa.string()),  # "system@1,prompt@1,target@1"
+    ("template_hash", pa.string()),  # sha256 over the three templates' sources
+    ("uncertainty", pa.int8()),  # null for task 1; 1 = an error sample of the base driving model (tasks 2, 3)
+])
+
+
+class CorpusVersionError(RuntimeError):
+    """A corpus written by another format version."""
+
+
+def features_of(schema: pa.Schema = SCHEMA) -> dict:
+    """Hugging Face `datasets` features (its JSON form) for the schema: the camera decodes as an Image."""
+    def feat(t: pa.DataType) -> dict:
+        if pa.types.is_struct(t):
+            return {t.field(i).name: feat(t.field(i).type) for i in range(t.num_fields)}
+        if pa.types.is_fixed_size_list(t):
+            return {"feature": feat(t.value_type), "length": t.list_size, "_type": "List"}
+        if pa.types.is_list(t):
+            return {"feature": feat(t.value_type), "_type": "List"}
+        name = {"float": "float32", "double": "float64", "bool": "bool"}.get(str(t), str(t))
+        return {"dtype": name, "_type": "Value"}
+
+    out = {f.name: feat(f.type) for f in schema}
+    out["camera"] = {"_type": "Image"}
+    return out
+
+
+def schema_with_features() -> pa.Schema:
+    return SCHEMA.with_metadata({b"huggingface": json.dumps({"info": {"features": features_of()}}).encode()})
+
+
+def split_of(town: str, route: int, test_towns: tuple[str, ...] = ()) -> str:
+    """The split of a route (see SPLIT_RULE): stable, and the same for every frame of the route."""
+    if town in test_towns:
+        return "test"
+    return "validation" if zlib.crc32(f"{town}/{route}".encode()) % 100 < 10 else "train"
+
+
+@dataclass
+class CorpusInfo:
+    version: str = CORPUS_VERSION
+    counts: dict = field(default_factory=dict)  # split -> rows
+    task_counts: dict = field(default_factory=dict)  # task id -> rows
+    split_rule: str = SPLIT_RULE
+    test_towns: list = field(default_factory=list)
+    fields: list = field(default_factory=lambda: SCHEMA.names)
+    features: dict = field(default_factory=features_of)
+    templates: dict = field(default_factory=dict)  # name -> {"id", "version", "sha256"}
+    source_run: str = ""
+    source_config_hash: str = ""
+    skipped_logs: list = field(default_factory=list)  # [{"path", "problem"}]
+    shards: list = field(default_factory=list)  # [{"path", "split", "rows", "bytes", "sha256"}]
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "CorpusInfo":
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            warnings.warn(f"info.json: unknown keys {unknown} (written by a newer PromptDrive?)", stacklevel=2)
+        return cls(**{k: v for k, v in d.items() if k in known})
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), indent=1, sort_keys=True) + "\n"
+
+
+def open_corpus(root: str | Path) -> CorpusInfo:
+    """Read a corpus's info.json and check its format version."""
+    path = Path(root) / INFO_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no corpus here (pd-describe writes {INFO_FILE})")
+    info = CorpusInfo.from_dict(json.loads(path.read_text()))
+    if info.version != CORPUS_VERSION:
+        major = info.version.split(".")[0]
+        hint = (f"rebuild it from its logs with `pd-describe {info.source_run or 'RUN'} --out {root}`"
+                if major < CORPUS_VERSION.split(".")[0] else "upgrade promptdrive to read it")
+        raise CorpusVersionError(f"{path}: corpus format {info.version}, this PromptDrive reads {CORPUS_VERSION}; "
+                                 f"{hint}")
+    return info
+
+
+def write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+class ShardWriter:
+    """Streams rows of one split into shards of at most `max_bytes`, each written under a temporary name and
+    renamed when closed; memory holds one row group at most."""
+
+    def __init__(self, root: Path, split: str, max_bytes: int = MAX_SHARD_BYTES, row_group_rows: int = ROW_GROUP_ROWS):
+        self.root, self.split, self.max_bytes, self.row_group_rows = Path(root), split, max_bytes, row_group_rows
+        self.shards: list[dict] = []
+        self._rows: list[dict] = []
+        self._writer = None
+        self._tmp = None
+        self._shard_rows = 0
+        self._schema = schema_with_features()
+
+    def add(self, row: dict) -> None:
+        self._rows.append(row)
+        if len(self._rows) >= self.row_group_rows:
+            self._flush()
+
+    def _flush(self) -> None:
+        if not self._rows:
+            return
+        if self._writer is None:
+            rel = SHARD_PATH.format(split=self.split, index=len(self.shards))
+            final = self.root / rel
+            final.parent.mkdir(parents=True, exist_ok=True)
+            self._tmp = final.with_name(f"{final.name}.tmp-{os.getpid()}")
+            self._rel = rel
+            self._writer = pq.ParquetWriter(self._tmp, self._schema, compression="zstd")
+            self._shard_rows = 0
+        self._writer.write_table(pa.Table.from_pylist(self._rows, schema=self._schema),
+                                 row_group_size=self.row_group_rows)
+        self._shard_rows += len(self._rows)
+        self._rows = []
+        if self._tmp.stat().st_size >= self.max_bytes:
+            self._close_shard()
+
+    def _close_shard(self) -> None:
+        self._writer.close()
+        final = self.root / self._rel
+        os.replace(self._tmp, final)
+        self.shards.append({"path": self._rel, "split": self.split, "rows": self._shard_rows,
+                            "bytes": final.stat().st_size, "sha256": _sha256(final)})
+        self._writer = None
+
+    def close(self) -> list[dict]:
+        self._flush()
+        if self._writer is not None:
+            self._close_shard()
+        return self.shards
+
+    def abort(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            self._tmp.unlink(missing_ok=True)
+            self._writer = None
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def card_text(info: CorpusInfo, name: str) -> str:
+    """The dataset card: the Hugging Face YAML header (configs, splits, features, licence), then what it holds."""
+    splits = [s for s in SPLITS if info.counts.get(s)]
+    lines = ["---", "license: apache-2.0", "task_categories:", "- text-generation", "- robotics", "tags:",
+             "- autonomous-driving", "- multimodal", "- sumo", "- highway-env", "configs:", "- config_name: default",
+             "  data_files:"]
+    for s in splits:
+        lines += [f"  - split: {s}", f"    path: data/{s}-*.parquet"]
+    lines += ["dataset_info:", "  splits:"]
+    for s in splits:
+        size = sum(sh["bytes"] for sh in info.shards if sh["split"] == s)
+        lines += [f"  - name: {s}", f"    num_bytes: {size}", f"    num_examples: {info.counts[s]}"]
+    lines += ["---", "", f"# {name}", "",
+              "Driving frames compiled into prompts and targets by PromptDrive `pd-describe`, for training language",
+              "models with multi-modal prefix tokens to drive (task 1: drive).", "",
+              f"- corpus format {info.version}; source run `{info.source_run}` (config {info.source_config_hash})",
+              "- rows: " + ", ".join(f"{s} {info.counts[s]}" for s in splits),
+              f"- split rule: {info.split_rule}",
+              "- templates: " + ", ".join(f"{k} {v['id']}@{v['version']} ({v['sha256'][:12]})"
+                                          for k, v in sorted(info.templates.items())), "",
+              "## Load it", "", "```python",
+              "import pyarrow.dataset as ds; t = ds.dataset('data', format='parquet').to_table()",
+              "import duckdb; duckdb.sql(\"SELECT prompt, target FROM 'data/*.parquet' LIMIT 3\")",
+              "import polars as pl; pl.scan_parquet('data/*.parquet').select('prompt', 'target').head(3).collect()",
+              "from datasets import load_dataset; load_dataset('parquet', data_files={'train': 'data/train-*.parquet'})",
+              "```", "", "## Columns", ""]
+    lines += [f"- `{f.name}`: {f.type}" for f in SCHEMA]
+    return "\n".join(lines) + "\n"

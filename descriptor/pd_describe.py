@@ -1,0 +1,66 @@
+"""pd-describe: compiles route logs into a Parquet corpus of prompts and targets (task 1), or shows one frame.
+
+    pd-describe runs/demo --out corpora/demo                       # the corpus of a run
+    pd-describe runs/demo/routes/route-00003.mcap --frame 42       # the prompt and target of one frame
+    pd-describe runs/demo/routes/route-00003.mcap --frame 42 --json  # ... and its facts
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from promptdrive.collector.reader import LogError
+
+from .render import TemplateProblem
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="pd-describe", description=__doc__.split("\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("source", type=Path, help="a run folder (pd-collect --out) or, with --frame, one route log")
+    p.add_argument("--out", type=Path, default=None, help="corpus folder (default: corpora/<run name>)")
+    p.add_argument("--templates", type=Path, default=None, help="template folder (default: the shipped prompts/)")
+    p.add_argument("--test-towns", default="", help="comma-separated towns held out as the test split")
+    p.add_argument("--frame", type=int, default=None, help="show this frame of the log given as source")
+    p.add_argument("--json", action="store_true", help="with --frame: also print the frame's facts as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.frame is not None:
+            from .describe import describe_frame
+
+            if not args.source.is_file():
+                raise ValueError(f"{args.source}: --frame needs a route log (.mcap), not a folder")
+            facts, text = describe_frame(args.source, args.frame, args.templates)
+            print(f"[system]\n{text.system}\n\n[prompt]\n{text.prompt}\n\n[target]\n{text.target}")
+            if args.json:
+                print("\n[facts]\n" + json.dumps(facts.to_dict(), indent=1))
+            return 0
+        if not (args.source / "routes").is_dir():
+            raise ValueError(f"{args.source}: not a run folder (expected {args.source / 'routes'}/ of pd-collect)")
+        from .describe import describe_run
+
+        out = args.out or Path("corpora") / args.source.name
+        tests = tuple(t for t in args.test_towns.split(",") if t)
+        info = describe_run(args.source, out, args.templates, tests, quiet=args.quiet)
+    except (ValueError, TemplateProblem, LogError, IndexError) as e:
+        print(f"pd-describe: error: {e}", file=sys.stderr)
+        return 2
+    for skipped in info.skipped_logs:
+        print(f"pd-describe: skipped {skipped['path']}: {skipped['problem']}", file=sys.stderr)
+    counts = ", ".join(f"{s} {n}" for s, n in info.counts.items() if n)
+    print(f"corpus:  {out}  ({counts} rows; {len(info.skipped_logs)} logs skipped)")
+    print(f"shards:  {out / 'data'}")
+    print(f"card:    {out / 'README.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

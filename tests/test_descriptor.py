@@ -1,0 +1,100 @@
+"""The descriptor: golden text of a committed log, and the truth of every description against the log."""
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from promptdrive.collector.reader import RouteLog
+from promptdrive.descriptor.codec import NumberCodec
+from promptdrive.descriptor.facts import facts_of
+from promptdrive.descriptor.render import COMMAND_TEXT, Renderer, TemplateProblem
+
+GOLDEN = Path(__file__).parent / "data" / "golden"
+codec = NumberCodec()
+
+
+def golden_text(log_path: Path, renderer: Renderer) -> str:
+    """Every frame's system, prompt and target, as the golden file holds them."""
+    parts = []
+    for frame in RouteLog(log_path).frames():
+        text = renderer.render(facts_of(frame))
+        parts.append(f"=== frame {frame.index} ===\n[system]\n{text.system}\n[prompt]\n{text.prompt}\n"
+                     f"[target]\n{text.target}\n")
+    return "".join(parts)
+
+
+def test_golden_log_renders_byte_for_byte():
+    # Regenerate after an intended change of templates or facts:
+    #   python -c "from tests.test_descriptor import *; (GOLDEN / 'route-00000.txt').write_text(golden_text(
+    #   GOLDEN / 'route-00000.mcap', Renderer()))"
+    expected = (GOLDEN / "route-00000.txt").read_text()
+    assert golden_text(GOLDEN / "route-00000.mcap", Renderer()) == expected
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return list(RouteLog(GOLDEN / "route-00000.mcap").frames())
+
+
+def test_every_description_is_true(frames):
+    renderer = Renderer()
+    for frame in frames:
+        facts = facts_of(frame)
+        text = renderer.render(facts)
+        got = codec.parse(text.target)
+        # The action: waypoints and controls as the log has them, at the codec's precision.
+        assert got.missing == [] and got.problems == []
+        assert got.waypoints == [tuple(codec.rounded("waypoint", v) for v in p) for p in frame.waypoints]
+        assert (got.steer, got.throttle, got.brake) == tuple(
+            codec.rounded("control", v) for v in (frame.ego.steer, frame.ego.throttle, frame.ego.brake))
+        assert frame.reason in text.target
+        # The self status and the command.
+        status = codec.parse(text.prompt)
+        assert status.speed == codec.rounded("speed", frame.ego.speed)
+        assert status.target_point == tuple(codec.rounded("waypoint", v) for v in frame.plan.far_target)
+        assert COMMAND_TEXT[frame.plan.command_name] in text.prompt
+        # Every object mentioned is in the log with that class, place and distance.
+        mentioned = re.findall(r"(car|truck|bus|bicycle|motorcycle|pedestrian) ([a-z ]+?) at (\d+\.\d) m", text.target)
+        assert len(mentioned) == len(facts.objects)
+        for (cls, _, dist), fact in zip(mentioned, facts.objects):
+            logged = next(o for o in frame.objects if o.id == fact.id)
+            assert logged.cls == cls and float(dist) == codec.rounded("distance", logged.distance)
+        light = frame.affordances.traffic_light
+        if light is None:
+            assert "traffic light" not in text.target
+        else:
+            assert f"{light['state']} traffic light in {codec.distance(light['distance'])}" in text.target
+        assert ("clear" in text.target or "nothing in the way" in text.target) == (not facts.objects and not light
+                                                                                  and not facts.lead_id
+                                                                                  and not facts.in_junction
+                                                                                  and facts.stop_sign_distance is None)
+
+
+def test_golden_log_covers_the_interesting_cases(frames):
+    reasons = {f.reason.split(" ")[0] for f in frames}
+    assert {"braking:", "cruising", "accelerating"} <= reasons
+    assert any(f.affordances.traffic_light for f in frames) and any(f.objects for f in frames)
+
+
+def test_phrasings_vary_by_sample_and_stay_fixed_per_sample(frames):
+    renderer = Renderer()
+    variants = {renderer.render(facts_of(f)).variants["prompt"] for f in frames}
+    assert len(variants) == renderer.templates["prompt"].variants
+    once = renderer.render(facts_of(frames[3]))
+    assert once == renderer.render(facts_of(frames[3]))
+
+
+def test_undefined_variables_and_unsafe_templates_are_errors(tmp_path, frames):
+    for name in ("system", "prompt", "target"):
+        (tmp_path / f"{name}.j2").write_text((Path(Renderer().templates[name].path)).read_text())
+    (tmp_path / "target.j2").write_text("{#- id: target  version: 2  variants: 1 -#}{{ f.no_such_field }}")
+    with pytest.raises(TemplateProblem, match="target.j2"):
+        Renderer(tmp_path).render(facts_of(frames[0]))
+    (tmp_path / "target.j2").write_text("{#- id: target  version: 2  variants: 1 -#}{{ ''.__class__.__mro__ }}")
+    with pytest.raises(TemplateProblem, match="target.j2"):
+        Renderer(tmp_path).render(facts_of(frames[0]))
+    (tmp_path / "target.j2").write_text("no header")
+    with pytest.raises(TemplateProblem, match="no header comment"):
+        Renderer(tmp_path)
