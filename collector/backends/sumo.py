@@ -252,10 +252,6 @@ def _has_stop_link(lane) -> bool:
     return any(c.getState() in ("s", "w") for c in lane.getOutgoing())
 
 
-def _lane_at(shape: np.ndarray, spacing: float = DENSE_SPACING) -> np.ndarray:
-    return resample_polyline(shape, spacing)
-
-
 def _via_chain(net, conn) -> list:
     """Internal lanes a connection runs through, in order (an internal lane's own connection may have a via)."""
     chain = []
@@ -322,8 +318,8 @@ def _pieces(net, edges: list, start_offset: float, end_at: float) -> list[RouteP
             conn = min(options, key=lambda c: (abs(c.getFromLane().getIndex() - lane_in.getIndex()),
                                                 c.getFromLane().getIndex()))
         lane_out = conn.getFromLane() if conn else lane_in
-        a = _lane_at(np.array(lane_in.getShape()))
-        b = _lane_at(np.array(lane_out.getShape()))
+        a = resample_polyline(np.array(lane_in.getShape()), DENSE_SPACING)
+        b = resample_polyline(np.array(lane_out.getShape()), DENSE_SPACING)
         n = min(len(a), len(b))
         lo = int(start_offset) if k == 0 else 0
         hi = min(n, int(end_at) + 1) if last else n
