@@ -3,6 +3,7 @@
     pd-describe runs/demo --out corpora/demo                       # the corpus of a run
     pd-describe runs/demo/routes/route-00003.mcap --frame 42       # the prompt and target of one frame
     pd-describe runs/demo/routes/route-00003.mcap --frame 42 --json  # ... and its facts
+    pd-describe --lint [--templates DIR] [RUN]                     # check templates against real frames
 """
 
 from __future__ import annotations
@@ -20,12 +21,15 @@ from .render import TemplateProblem
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="pd-describe", description=__doc__.split("\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("source", type=Path, help="a run folder (pd-collect --out) or, with --frame, one route log")
+    p.add_argument("source", type=Path, nargs="?", default=None,
+                   help="a run folder (pd-collect --out) or, with --frame, one route log")
     p.add_argument("--out", type=Path, default=None, help="corpus folder (default: corpora/<run name>)")
     p.add_argument("--templates", type=Path, default=None, help="template folder (default: the shipped prompts/)")
     p.add_argument("--test-towns", default="", help="comma-separated towns held out as the test split")
     p.add_argument("--frame", type=int, default=None, help="show this frame of the log given as source")
     p.add_argument("--json", action="store_true", help="with --frame: also print the frame's facts as JSON")
+    p.add_argument("--lint", action="store_true", help="lint the templates against real frames (the source's, "
+                   "or the sample logs shipped in prompts/samples/); exit status 1 on problems")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -33,6 +37,17 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        if args.lint:
+            from .lint import SAMPLE_LOGS, frames_of, lint
+            from .render import Renderer
+
+            logs = SAMPLE_LOGS if args.source is None else (
+                [args.source] if args.source.is_file() else sorted((args.source / "routes").glob("*.mcap")))
+            report = lint(frames_of(logs), Renderer(args.templates))
+            print(report.summary())
+            return 0 if report.ok else 1
+        if args.source is None:
+            raise ValueError("give a run folder to describe (or --lint)")
         if args.frame is not None:
             from .describe import describe_frame
 

@@ -9,9 +9,11 @@ import pytest
 from promptdrive.collector.reader import RouteLog
 from promptdrive.descriptor.codec import NumberCodec
 from promptdrive.descriptor.facts import facts_of
+from promptdrive.descriptor.lint import SAMPLE_LOGS
 from promptdrive.descriptor.render import COMMAND_TEXT, Renderer, TemplateProblem
 
 GOLDEN = Path(__file__).parent / "data" / "golden"
+SAMPLE_LOG = SAMPLE_LOGS[0]  # the small real log shipped for the template lint
 codec = NumberCodec()
 
 
@@ -28,14 +30,14 @@ def golden_text(log_path: Path, renderer: Renderer) -> str:
 def test_golden_log_renders_byte_for_byte():
     # Regenerate after an intended change of templates or facts:
     #   python -c "from tests.test_descriptor import *; (GOLDEN / 'route-00000.txt').write_text(golden_text(
-    #   GOLDEN / 'route-00000.mcap', Renderer()))"
+    #   SAMPLE_LOG, Renderer()))"
     expected = (GOLDEN / "route-00000.txt").read_text()
-    assert golden_text(GOLDEN / "route-00000.mcap", Renderer()) == expected
+    assert golden_text(SAMPLE_LOG, Renderer()) == expected
 
 
 @pytest.fixture(scope="module")
 def frames():
-    return list(RouteLog(GOLDEN / "route-00000.mcap").frames())
+    return list(RouteLog(SAMPLE_LOG).frames())
 
 
 def test_every_description_is_true(frames):
@@ -98,3 +100,21 @@ def test_undefined_variables_and_unsafe_templates_are_errors(tmp_path, frames):
     (tmp_path / "target.j2").write_text("no header")
     with pytest.raises(TemplateProblem, match="no header comment"):
         Renderer(tmp_path)
+
+
+def test_lint_passes_the_shipped_templates_and_catches_broken_ones(tmp_path, capsys):
+    from promptdrive.descriptor.pd_describe import main
+
+    assert main(["--lint"]) == 0
+    assert "lint: ok" in capsys.readouterr().out
+    for name in ("system", "prompt", "target"):
+        (tmp_path / f"{name}.j2").write_text(Renderer().templates[name].source)
+    # A target that forgets the controls, and a prompt that drops the token placeholder and leaks a brace.
+    target = Renderer().templates["target"].source.replace("; {{ codec.controls(f.steer, f.throttle, f.brake) }}", "")
+    target = target.replace(", with {{ codec.controls(f.steer, f.throttle, f.brake) }}", "")
+    (tmp_path / "target.j2").write_text(target)
+    (tmp_path / "prompt.j2").write_text(Renderer().templates["prompt"].source.replace("{{ mm_tokens }}", "{{ '{{' }}"))
+    assert main(["--lint", "--templates", str(tmp_path)]) == 1
+    out = capsys.readouterr().out
+    assert "cannot read back ['steer', 'throttle', 'brake']" in out
+    assert "no <mm_tokens> placeholder" in out and "unrendered '{{'" in out
