@@ -32,20 +32,21 @@ def bev_image(range_cm: np.ndarray, spec: LidarSpec) -> np.ndarray:
     return img
 
 
-def frame_of(sim: str, town: str, seed: int, pick: float, weather_name: str | None = None):
+def frame_of(sim: str, town: str, seed: int):
+    """The frame of a fresh one-route run with the most road users in front of the ego (within 40 m)."""
     out = Path(tempfile.mkdtemp(prefix="pd-examples-")) / "run"
     collect(CollectConfig(routes=1, simulator=sim, towns=[town], seed=seed, route_length=300.0), out, 1, quiet=True)
     log = RouteLog(next((out / "routes").glob("*.mcap")))
     frames = list(log.frames())
-    f = frames[int(pick * (len(frames) - 1))]
+    f = max(frames, key=lambda f: sum(o.cls != "static" and 0 < o.x < 40 and abs(o.y) < 15 for o in f.objects))
     camera = cv2.imdecode(np.frombuffer(f.camera_jpeg, np.uint8), cv2.IMREAD_COLOR)
     return f, camera, bev_image(f.range_cm, LidarSpec())
 
 
 def main() -> int:
     OUT.mkdir(exist_ok=True)
-    for name, sim, town, seed, pick in (("sumo", "sumo", "grid-v1", 0, 0.3), ("highway", "highway", "highway-v1", 0, 0.5)):
-        f, camera, bev_img = frame_of(sim, town, seed, pick)
+    for name, sim, town, seed in (("sumo", "sumo", "grid-v1", 1), ("highway", "highway", "highway-v1", 6)):
+        f, camera, bev_img = frame_of(sim, town, seed)
         cv2.imwrite(str(OUT / f"{name}-camera.png"), camera)
         cv2.imwrite(str(OUT / f"{name}-bev.png"), bev_img)
         print(f"{name}: {f.town} route {f.route} frame {f.index} ({f.weather}), {len(f.objects)} objects, "

@@ -12,8 +12,9 @@ import numpy as np
 from ..geometry import polyline_headings, resample_polyline
 from ..roadmap import RoadMap
 
-RESOLUTION = 0.25  # [m] per raster pixel, coarser for towns whose raster would exceed MAX_PIXELS a side
-MAX_PIXELS = 4096
+RESOLUTION = 0.25  # [m] per raster pixel, coarser for towns whose raster would exceed the limits below
+MAX_PIXELS = 16_000_000  # per raster (48 MB)
+MAX_SIDE = 32_000  # [px] cv2.remap reads sources up to 32767 pixels a side
 MARGIN = 60.0  # [m] of terrain around the town's roads
 TERRAIN = (80, 125, 95)  # BGR
 ASPHALT = (78, 78, 82)
@@ -70,7 +71,7 @@ def build_raster(roadmap: RoadMap, road_darkening: float = 1.0) -> TownRaster:
     pts = np.concatenate([l.centre for l in roadmap.lanes + roadmap.sidewalks])
     x0, y0 = pts.min(axis=0) - MARGIN
     x1, y1 = pts.max(axis=0) + MARGIN
-    res = max(RESOLUTION, max(x1 - x0, y1 - y0) / MAX_PIXELS)
+    res = max(RESOLUTION, max(x1 - x0, y1 - y0) / MAX_SIDE, math.sqrt((x1 - x0) * (y1 - y0) / MAX_PIXELS))
     w, h = int(math.ceil((x1 - x0) / res)), int(math.ceil((y1 - y0) / res))
     img = np.empty((h, w, 3), np.uint8)
     img[:] = TERRAIN
