@@ -16,7 +16,7 @@ import warnings
 from dataclasses import dataclass, replace
 
 import gymnasium as gym
-import highway_env
+import highway_env  # noqa: F401  (registers highway-v0, merge-v0, roundabout-v0, intersection-v0)
 import numpy as np
 from highway_env.road.lane import AbstractLane
 from highway_env.road.road import RoadNetwork
@@ -32,8 +32,6 @@ from ..vehicle_model import EGO_LENGTH, EGO_WIDTH
 from ..world import Actor, EgoState
 from .base import DENSITIES, Backend
 
-highway_env._register_highway_envs()
-
 LANE_SAMPLING = 1.0  # [m] between polyline points of a sampled lane
 CONNECTOR_SAMPLING = 0.25  # [m] along a connector curve (the route resamples it to 1 m)
 CAR_HEIGHT = 1.5  # [m] highway-env boxes are flat; heights for the sensors
@@ -48,12 +46,19 @@ SPAWN_PERIOD = 1.0  # [s] how often traffic enters and far traffic leaves (highw
 CULL_DISTANCE = 300.0  # [m] traffic farther than this from the ego leaves the simulation
 EGO_LOOKAHEAD_MIN = 20.0  # [m] traffic brakes for the ego within max(this, EGO_LOOKAHEAD_TIME * speed) ahead
 EGO_LOOKAHEAD_TIME = 4.0  # [s]
+EGO_PREDICTION = (0.5, 1.0, 1.5, 2.0)  # [s] where the ego will be at constant velocity, also kept clear
 ARC_SAMPLING = 1.0  # [m] along a vehicle's predicted path when looking for the ego in it
+ARC_MIN_SPEED = 1.0  # [m/s] below this highway-env's steering is meaningless (it divides by the speed)
 EGO_CORRIDOR_MARGIN = 0.5  # [m] beyond a vehicle's half-width (from its lane's centre) where the ego is in its path
+EGO_STANDING_MARGIN = 0.2  # [m] the same for a standing ego, which traffic may pass closely: the expert, yielding,
+# sometimes stops with a corner in the path of the car it yields to, and both would wait forever
+STANDING_SPEED = 0.1  # [m/s]
 JUNCTION_MARGIN = 20.0  # [m] a route extends at least this far before and after its junction or merge
 
 HIGHWAY_START = (250.0, 750.0)  # [m] range of the route start along the motorway (room for traffic behind)
 HIGHWAY_END_MARGIN = 50.0  # [m] a route ends this far before the motorway's end
+HIGHWAY_FILL_BEHIND = (20.0, 200.0)  # [m] range behind the ego where the backend adds traffic at the start
+HIGHWAY_ENTRY_BEHIND = 150.0  # [m] where new traffic enters behind the ego later
 MERGE_CHANGE = (15.0, 45.0)  # [m] along the parallel stretch b->c where the ego moves onto the main road
 RING_JOIN = 3.0  # [m] along the ring where a roundabout connector meets it
 RING = ("se", "ex", "ee", "nx", "ne", "wx", "we", "sx")  # roundabout nodes, in driving order (counter-clockwise)
@@ -82,6 +87,16 @@ ENV_CONFIG = {
 IDM_PARAMETERS = {"DISTANCE_WANTED": 10.0, "COMFORT_ACC_MAX": 3.0, "COMFORT_ACC_MIN": -5.0}
 
 
+def _in_crossing(index: tuple[str, str, int]) -> bool:
+    """On one of intersection-v0's lanes through the crossing (inner right -> inner left node)."""
+    return index[0].startswith("ir") and index[1].startswith("il")
+
+
+def _is_junction_lane(index: tuple[str, str, int]) -> bool:
+    """In intersection-v0's crossing or on roundabout-v0's ring (node names are unique to each scenario)."""
+    return _in_crossing(index) or (index[0] in RING and index[1] in RING)
+
+
 def _to_world(p: np.ndarray) -> np.ndarray:
     """highway-env (x, y-down) points -> world (x, y-up); the same map goes back."""
     return np.asarray(p, dtype=np.float64) * (1.0, -1.0)
@@ -105,11 +120,16 @@ class _Ego(Vehicle):
         if self.next_pose is not None:
             self.position, self.heading, self.speed = self.next_pose
             self.next_pose = None
-        else:
-            # Copies that highway-env's RegulatedRoad rolls forward to predict conflicts: constant velocity.
-            self.position = self.position + self.velocity * dt
         self.target_speed = self.speed
         self.on_state_update()
+
+    def predict_trajectory_constant_speed(self, times: np.ndarray) -> tuple[list, list]:
+        """No prediction, so intersection-v0's RegulatedRoad leaves the ego out of its right-of-way rule.
+
+        That rule stops a lower-priority car for as long as a conflict with the ego is predicted, and with an ego
+        that waits for that car (the expert yields) both wait forever. _Traffic brakes for the ego instead.
+        """
+        return [], []
 
 
 class _Traffic(IDMVehicle):
@@ -128,6 +148,10 @@ class _Traffic(IDMVehicle):
         self.check_collisions = False
 
     def act(self, action=None) -> None:
+        if getattr(self, "is_yielding", False) and _in_crossing(self.lane_index):
+            # Clear the crossing rather than stop in it: intersection-v0's RegulatedRoad stops a car wherever it
+            # predicts a conflict, and a car stopped in the crossing can block the one it yields to for good.
+            self.target_speed = self.lane.speed_limit
         super().act(action)
         if self.crashed or self.ego is None:
             return
@@ -135,33 +159,68 @@ class _Traffic(IDMVehicle):
         if gap is not None:
             free = self.acceleration(self, front_vehicle=None)
             follow = free - self.COMFORT_ACC_MAX * (self.desired_gap(self, self.ego) / max(gap, 0.1)) ** 2
-            self.action["acceleration"] = float(np.clip(min(self.action["acceleration"], follow), -self.ACC_MAX, self.ACC_MAX))
+            accel = min(self.action["acceleration"], follow)
+            self.action["acceleration"] = float(np.clip(accel, -self.ACC_MAX, self.ACC_MAX))
 
     def step(self, dt: float) -> None:
         super().step(dt)
         self.speed = max(self.speed, 0.0)  # IDM keeps braking below a jam gap; highway-env would let it reverse
 
     def _ego_gap(self) -> float | None:
-        """Distance along its path (IDM's centre-to-centre convention) to the ego when a corner of the ego's box
-        reaches into that path: its current, target or next lane ahead, or the arc its steering drives now (which
-        covers lane changes and the cut from the roundabout's inner lane to an exit)."""
-        corners = self.ego.polygon()[:4]
+        """Distance along its path (IDM's centre-to-centre convention) to the ego, when the ego's box now or within
+        EGO_PREDICTION (at constant velocity) reaches into that path ahead of its front bumper."""
+        ego = self.ego
         reach = max(EGO_LOOKAHEAD_MIN, EGO_LOOKAHEAD_TIME * self.speed)
-        half = self.WIDTH / 2 + EGO_CORRIDOR_MARGIN
-        front = self.LENGTH / 2  # an ego beside it is not ahead: braking would not help, and it deadlocks merges
-        gaps = []
-        for lane in self._lanes_ahead():
+        if np.linalg.norm(ego.position - self.position) > reach + EGO_PREDICTION[-1] * ego.speed + ego.LENGTH:
+            return None
+        # Where the ego will be matters only when it is ahead (predicted straight on along a bend, a follower would
+        # show up in its leader's path), and not to a car already in the crossing, which clears it rather than stop
+        # in the ego's way.
+        predict = (np.dot(ego.position - self.position, self.direction) > 0.0
+                   and not _in_crossing(self.lane_index))
+        times = (0.0, *EGO_PREDICTION) if predict else (0.0,)
+        points = np.concatenate([ego.polygon()[:4] + t * ego.velocity for t in times])
+        # An ego beside it is not ahead: braking would not help, and it deadlocks merges.
+        ahead = [d for d in self._path_distances(points, reach) if self.LENGTH / 2 < d < reach]
+        return min(ahead) + ego.LENGTH / 2 if ahead else None
+
+    def _path_distances(self, points: np.ndarray, reach: float) -> list[float]:
+        """Distances along its path to the points that lie in it, the path being its lane, the lane it changes to,
+        the gap highway-env's vehicles steer across where the next lane of their route starts off the end of this
+        one (the roundabout's inner lane to an exit), that next lane, and the arc its steering drives now."""
+        standing = self.ego.speed < STANDING_SPEED
+        half = self.WIDTH / 2 + (EGO_STANDING_MARGIN if standing else EGO_CORRIDOR_MARGIN)
+        net = self.road.network
+        out = []
+        for index in dict.fromkeys([self.lane_index, self.target_lane_index]):
+            lane = net.get_lane(index)
             s_self = lane.local_coordinates(self.position)[0]
-            for corner in corners:
-                s, lat = lane.local_coordinates(corner)
-                if abs(lat) < half and 0.0 <= s <= lane.length + self.LENGTH and front < s - s_self < reach:
-                    gaps.append(s - s_self)
-        u = np.arange(front, reach + ARC_SAMPLING, ARC_SAMPLING)
-        arc = self._steering_arc(u)
-        near = (np.linalg.norm(arc[:, None, :] - corners[None, :, :], axis=2) < half).any(axis=1)
-        if near.any():
-            gaps.append(float(u[near][0]))
-        return min(gaps) + self.ego.LENGTH / 2 if gaps else None
+            out += [s - s_self for s, lat in map(lane.local_coordinates, points)
+                    if abs(lat) < half and 0.0 <= s <= lane.length + self.LENGTH]
+        target = net.get_lane(self.target_lane_index)
+        _, end, k = self.target_lane_index
+        planned = next((r for r in self.route or [] if r[0] == end), None)
+        if planned is not None:
+            count = len(net.graph[planned[0]][planned[1]])
+            nxt = net.get_lane((planned[0], planned[1], planned[2] if planned[2] is not None else min(k, count - 1)))
+            remaining = target.length - target.local_coordinates(self.position)[0]
+            a, b = target.position(target.length, 0.0), nxt.position(0.0, 0.0)
+            jump = float(np.linalg.norm(b - a))
+            ahead = []
+            if jump > ARC_SAMPLING:
+                t = np.clip((points - a) @ (b - a) / jump**2, 0.0, 1.0)
+                inside = np.linalg.norm(a + t[:, None] * (b - a) - points, axis=1) < half
+                ahead += list(remaining + t[inside] * jump)
+            ahead += [remaining + jump + s for s, lat in map(nxt.local_coordinates, points)
+                      if abs(lat) < half and 0.0 <= s <= nxt.length]
+            if ahead and _is_junction_lane(planned) and not _is_junction_lane(self.target_lane_index):
+                ahead = [remaining]  # give way at the entry rather than stop inside, where it may block the ego
+            out += ahead
+        if self.speed > ARC_MIN_SPEED:
+            u = np.arange(0.0, reach + ARC_SAMPLING, ARC_SAMPLING)
+            near = (np.linalg.norm(self._steering_arc(u)[:, None, :] - points[None, :, :], axis=2) < half).any(axis=1)
+            out += list(u[near])
+        return out
 
     def _steering_arc(self, u: np.ndarray) -> np.ndarray:
         """Positions after driving distances `u` at the current steering (highway-env's bicycle model)."""
@@ -172,19 +231,6 @@ class _Traffic(IDMVehicle):
             return self.position + u[:, None] * np.array([math.cos(h), math.sin(h)])
         theta = h + k * u
         return self.position + np.stack([np.sin(theta) - math.sin(h), math.cos(h) - np.cos(theta)], axis=1) / k
-
-    def _lanes_ahead(self) -> list[AbstractLane]:
-        """Its lane, the lane it is changing to, and the lane after that on its route (or the only road on)."""
-        net = self.road.network
-        indices = [self.lane_index, self.target_lane_index]
-        _, end, k = self.target_lane_index
-        planned = next((r for r in self.route or [] if r[0] == end), None)
-        roads = list(net.graph.get(end, {}))
-        nxt = planned[:2] if planned else (end, roads[0]) if len(roads) == 1 else None
-        if nxt is not None:
-            count = len(net.graph[nxt[0]][nxt[1]])
-            indices.append((*nxt, planned[2] if planned and planned[2] is not None else min(k, count - 1)))
-        return [net.get_lane(i) for i in dict.fromkeys(indices)]
 
 
 def _lane_id(index: tuple[str, str, int]) -> str:
@@ -238,6 +284,7 @@ def _ring_lane(net: RoadNetwork, node: str, lane: int = 1) -> tuple[tuple[str, s
 
 
 def _ring_lane_into(net: RoadNetwork, node: str, lane: int = 1) -> tuple[tuple[str, str, int], AbstractLane]:
+    """The ring lane arriving at `node`."""
     prev = RING[(RING.index(node) - 1) % len(RING)]
     return (prev, node, lane), net.get_lane((prev, node, lane))
 
@@ -257,14 +304,6 @@ def _roundabout_connectors(net: RoadNetwork) -> dict[str, np.ndarray]:
     return out
 
 
-def _is_junction_lane(env_id: str, index: tuple[str, str, int]) -> bool:
-    if env_id == "roundabout-v0":
-        return index[0] in RING and index[1] in RING
-    if env_id == "intersection-v0":
-        return index[0].startswith("ir") and index[1].startswith("il")
-    return False
-
-
 def _highway_path(net: RoadNetwork, rng: np.random.Generator, length_m: float) -> list[_Segment]:
     """Along one lane of the motorway."""
     lanes = net.graph["0"]["1"]
@@ -276,14 +315,14 @@ def _highway_path(net: RoadNetwork, rng: np.random.Generator, length_m: float) -
 
 def _merge_path(net: RoadNetwork) -> tuple[list[_Segment], tuple[float, float]]:
     """Ramp, converging ramp, the parallel lane, a change left onto the main road, the main road to its end."""
-    g = net.get_lane
-    ramp, converge, parallel, main, after = (g(i) for i in (("j", "k", 0), ("k", "b", 0), ("b", "c", 2), ("b", "c", 1),
-                                                             ("c", "d", 1)))
+    ramp, converge, parallel, main, after = (net.get_lane(i) for i in (
+        ("j", "k", 0), ("k", "b", 0), ("b", "c", 2), ("b", "c", 1), ("c", "d", 1)))
     a, b = MERGE_CHANGE
     s = np.linspace(a, b, math.ceil((b - a) / LANE_SAMPLING) + 1)
     u = ((s - a) / (b - a))[:, None]
     w = 3 * u**2 - 2 * u**3  # smoothstep from the parallel lane's centre to the main lane's
-    change = np.array([parallel.position(v, 0.0) for v in s]) * (1 - w) + np.array([main.position(v, 0.0) for v in s]) * w
+    change = (1 - w) * np.array([parallel.position(v, 0.0) for v in s]) + w * np.array(
+        [main.position(v, 0.0) for v in s])
     segments = [
         _segment(_sample_lane(ramp), ramp, ["j:k:0"]),
         _segment(_sample_lane(converge), converge, ["k:b:0"]),
@@ -316,7 +355,8 @@ def _roundabout_path(net: RoadNetwork, rng: np.random.Generator) -> tuple[list[_
     segments = [
         _segment(_sample_lane(g(road_in)), g(road_in), [_lane_id(road_in)]),
         _segment(_sample_lane(g(bend_in)), g(bend_in), [_lane_id(bend_in)]),
-        _segment(np.concatenate(parts), ring[0][1], [_lane_id(i) for i, _ in ring], True, ROUNDABOUT_EXIT_COMMANDS[turn]),
+        _segment(np.concatenate(parts), ring[0][1], [_lane_id(i) for i, _ in ring], in_junction=True,
+                 command=ROUNDABOUT_EXIT_COMMANDS[turn]),
         _segment(_sample_lane(g(bend_out)), g(bend_out), [_lane_id(bend_out)]),
         _segment(_sample_lane(g(road_out)), g(road_out), [_lane_id(road_out)]),
     ]
@@ -416,6 +456,7 @@ class HighwayBackend(Backend):
         self._env_id = ""
         self._ego: _Ego | None = None
         self._ids: dict[RoadObject, str] = {}
+        self._density = "medium"
         self._tick = 0
 
     # --- static: map and routes -------------------------------------------------------------------------------
@@ -429,7 +470,7 @@ class HighwayBackend(Backend):
             env_id, net = _env_id(town), _network(town)
             lanes = [
                 Lane(_lane_id(idx), _to_world(_sample_lane(lane)), float(lane.width_at(0.0)), float(lane.speed_limit),
-                     _is_junction_lane(env_id, idx))
+                     _is_junction_lane(idx))
                 for idx, lane in net.lanes_dict().items()
             ]
             if env_id == "roundabout-v0":
@@ -489,7 +530,8 @@ class HighwayBackend(Backend):
             shift = np.array([self._ego.position[0] - placed.position[0], 0.0])
             for v in road.vehicles[1:]:
                 v.position = v.position + shift
-        road.vehicles = [v for v in road.vehicles if v is self._ego or not self._too_close_to_ego(v.position, v.heading)]
+        road.vehicles = [v for v in road.vehicles
+                         if v is self._ego or not self._too_close_to_ego(v.position, v.heading)]
         self._ids, self._tick = {}, 0
         self._cull()
         if env_id != "intersection-v0":  # intersection-v0's config counts its initial traffic
@@ -557,26 +599,31 @@ class HighwayBackend(Backend):
         return aligned and -REAR_CLEARANCE < lon < 0.0 and abs(lat) < REAR_CORRIDOR
 
     def _spawn(self, initial: bool) -> None:
-        """One vehicle at a random place of the scenario (`initial`) or at one of its entry points, if there is room."""
+        """One vehicle somewhere in the scene (`initial`) or at one of its entry points, if there is room.
+
+        intersection-v0 spawns its own traffic (see `step`).
+        """
         road, rng = self._env.road, self._env.np_random
         net = road.network
         destination = None
         if self._env_id == "highway-v0":
-            k = int(rng.integers(len(net.graph["0"]["1"])))
-            behind = rng.uniform(2 * START_CLEARANCE, SPAWN_CLEARANCE + REAR_CLEARANCE + 100.0) if initial else 150.0
-            index, s = ("0", "1", k), self._ego.position[0] - behind
+            # Behind the ego: highway-env lays its own traffic out ahead of it.
+            behind = rng.uniform(*HIGHWAY_FILL_BEHIND) if initial else HIGHWAY_ENTRY_BEHIND
+            index = ("0", "1", int(rng.integers(len(net.graph["0"]["1"]))))
+            s = self._ego.position[0] - behind
         elif self._env_id == "merge-v0":
-            roads = [("a", "b"), ("b", "c"), ("c", "d")] if initial else [("a", "b")]
-            a, b = roads[int(rng.integers(len(roads)))]
-            index = (a, b, int(rng.integers(2)))  # the two main-road lanes
+            start, end = (("a", "b"), ("b", "c"), ("c", "d"))[int(rng.integers(3))] if initial else ("a", "b")
+            index = (start, end, int(rng.integers(2)))  # one of the two main-road lanes
             s = rng.uniform(0.0, net.get_lane(index).length) if initial else 0.0
-        elif self._env_id == "roundabout-v0":
-            arm = ARMS[int(rng.integers(len(ARMS)))]
-            index = _ring_lane(net, RING[int(rng.integers(len(RING)))], int(rng.integers(2)))[0] if initial else (f"{arm}er", f"{arm}es", 0)
-            s = rng.uniform(0.0, net.get_lane(index).length) if initial else 0.0
-            destination = f"{ARMS[int(rng.integers(len(ARMS)))]}xr"
+            destination = "d"
         else:
-            raise ValueError(f"{self._env_id} spawns its own traffic")
+            if initial:
+                index = _ring_lane(net, RING[int(rng.integers(len(RING)))], int(rng.integers(2)))[0]
+                s = rng.uniform(0.0, net.get_lane(index).length)
+            else:
+                arm = ARMS[int(rng.integers(len(ARMS)))]
+                index, s = (f"{arm}er", f"{arm}es", 0), 0.0
+            destination = f"{ARMS[int(rng.integers(len(ARMS)))]}xr"
         speed = float(rng.uniform(*SPEEDS[self._env_id]))
         lane = net.get_lane(index)
         position, heading = lane.position(s, 0.0), lane.heading_at(s)
