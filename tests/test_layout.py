@@ -41,7 +41,8 @@ def test_only_promptdrive_is_a_top_level_name(tmp_path):
                          check=True).stdout.splitlines()
     for line in out:
         name, origin = line.split(" ", 1)
-        assert origin == "None" or ROOT not in Path(origin).resolve().parents, f"`import {name}` gives {origin}"
+        # Another package of that name (Hugging Face's datasets in a venv) is fine; our own folder is not.
+        assert origin == "None" or (ROOT / name) not in Path(origin).resolve().parents, f"`import {name}` gives {origin}"
     from promptdrive.collector import __version__
 
     assert __version__ == distribution("promptdrive").version
