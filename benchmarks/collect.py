@@ -29,6 +29,7 @@ def main() -> None:
     p.add_argument("--workers", type=int, default=2, help="worker processes")
     p.add_argument("--route-length", type=float, default=400.0, help="mean route length [m]")
     p.add_argument("--sim", default="sumo", help="sumo | highway")
+    p.add_argument("--sensors", default="all", help="none | camera | lidar | all")
     p.add_argument("--split-routes", type=int, default=6, help="routes in the single-process stage split")
     p.add_argument("--keep", type=Path, default=None, help="keep the run in this folder")
     args = p.parse_args()
@@ -36,7 +37,8 @@ def main() -> None:
           f"{platform.python_version()}, {platform.system()} {platform.release()}")
 
     out = args.keep or Path(tempfile.mkdtemp(prefix="pd-bench-")) / "run"
-    config = CollectConfig(routes=args.routes, simulator=args.sim, route_length=args.route_length, seed=0)
+    config = CollectConfig(routes=args.routes, simulator=args.sim, route_length=args.route_length, seed=0,
+                           sensors=args.sensors)
     # Towns are built (and cached) before the clock starts.
     for town in config.towns:
         preparer = make_backend(args.sim)
@@ -49,7 +51,8 @@ def main() -> None:
     frames = sum(r["frames"] for r in rows)
     busy = sum(r["wall_time_s"] for r in rows)  # seconds of worker time
     size = sum(f.stat().st_size for f in (out / "routes").glob("*.mcap"))
-    print(f"\npool run: {len(rows)} routes x ~{args.route_length:.0f} m, {args.workers} workers ({args.sim})")
+    print(f"\npool run: {len(rows)} routes x ~{args.route_length:.0f} m, {args.workers} workers ({args.sim}, "
+          f"sensors {args.sensors})")
     print(f"  wall time            {wall:8.1f} s")
     print(f"  routes/minute        {60 * len(rows) / wall:8.1f}")
     print(f"  sim steps/s per core {ticks / busy:8.0f}   ({ticks} steps of 0.05 s)")

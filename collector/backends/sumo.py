@@ -28,7 +28,7 @@ from .base import DENSITIES, Backend
 
 os.environ.setdefault("LIBSUMO_AS_TRACI", "quiet")  # libsumo prints a pyarrow ABI notice otherwise; both work
 
-TOWN_FORMAT = 5  # bump when the files built for a town change
+TOWN_FORMAT = 6  # bump when the files built for a town change
 WARM_TIMES = (120, 160, 200)  # [s] simulation times at which warm states are saved
 TRIP_HORIZON = 1500.0  # [s] background trips depart until then
 EGO_ID = "ego"
@@ -50,8 +50,9 @@ VEHICLE_TYPES = (
 PEDESTRIAN_SIZE = (0.5, 0.5, 1.75)  # [m] length, width, height of the box a person is drawn and hit as
 _SIZES = {**{t[0]: t[2:5] for t in VEHICLE_TYPES}, "pedestrian": PEDESTRIAN_SIZE}
 POLE_SIZE = (0.3, 0.3, 3.0)  # [m] traffic-light pole or stop-sign post
+SUMO_STEP = 0.1  # [s] background traffic moves at 10 Hz; the ego, the expert and the monitor tick at 20 Hz
 SIM_ARGS = [
-    "--step-length", "0.05",
+    "--step-length", str(SUMO_STEP),
     "--no-step-log", "true", "--no-warnings", "true", "--duration-log.disable", "true",
     "--collision.action", "none",  # the infraction monitor judges collisions; SUMO must not teleport anyone
     "--ignore-route-errors", "true",
@@ -363,7 +364,9 @@ class SumoBackend(Backend):
 
         self.ls = libsumo
         self._started = False
-        self._t0 = 0.0
+        self._ticks = 0  # of the runner (20 Hz) since the route started
+        self._ticks_per_sumo_step = int(round(SUMO_STEP / self.dt))
+        self._movers: list[Actor] | None = None
         self._roadmap: RoadMap | None = None
         self._types: dict[str, str] = {}
 
@@ -410,7 +413,8 @@ class SumoBackend(Backend):
         self.ls.vehicle.subscribeContext(EGO_ID, tc.CMD_GET_PERSON_VARIABLE, 60.0, variables)
         self.ls.simulation.step()
         self._tc = tc
-        self._t0 = self.ls.simulation.getTime()
+        self._ticks = 0
+        self._movers = None
         return ego
 
     def _place(self, ego: EgoState) -> None:
@@ -421,27 +425,40 @@ class SumoBackend(Backend):
         self.ls.vehicle.setSpeed(EGO_ID, ego.speed)
 
     def step(self, ego: EgoState) -> None:
-        self._place(ego)
-        self.ls.simulation.step()
+        # SUMO advances every SUMO_STEP; between its steps the others are extrapolated (see actors).
+        self._ticks += 1
+        if self._ticks % self._ticks_per_sumo_step == 0:
+            self._place(ego)
+            self.ls.simulation.step()
+            self._movers = None
+
+    def _sumo_movers(self) -> list[Actor]:
+        """Everyone SUMO reported around the ego at its last step, converted once per step."""
+        if self._movers is None:
+            tc = self._tc
+            movers = []
+            results = self.ls.vehicle.getContextSubscriptionResults(EGO_ID) or {}
+            for aid, r in results.items():
+                cls = r[tc.VAR_TYPE]
+                if aid == EGO_ID or cls not in _SIZES:
+                    continue
+                length, width, height = _SIZES[cls]
+                yaw = math.radians(90.0 - r[tc.VAR_ANGLE])
+                fx, fy = r[tc.VAR_POSITION]
+                movers.append(Actor(aid, cls, fx - math.cos(yaw) * length / 2, fy - math.sin(yaw) * length / 2,
+                                    wrap_angle(yaw), length, width, height, max(0.0, r[tc.VAR_SPEED])))
+            self._movers = movers
+        return self._movers
 
     def actors(self, ego: EgoState, radius: float = 50.0) -> list[Actor]:
-        tc = self._tc
-        sizes = _SIZES
+        ahead = (self._ticks % self._ticks_per_sumo_step) * self.dt  # [s] since SUMO's last step
         out = []
-        results = self.ls.vehicle.getContextSubscriptionResults(EGO_ID) or {}
-        for aid in sorted(results):
-            if aid == EGO_ID:
-                continue
-            r = results[aid]
-            cls = r[tc.VAR_TYPE]
-            if cls not in sizes:
-                continue
-            length, width, height = sizes[cls]
-            yaw = math.radians(90.0 - r[tc.VAR_ANGLE])
-            fx, fy = r[tc.VAR_POSITION]
-            x, y = fx - math.cos(yaw) * length / 2, fy - math.sin(yaw) * length / 2
-            if math.hypot(x - ego.x, y - ego.y) <= radius:
-                out.append(Actor(aid, cls, x, y, wrap_angle(yaw), length, width, height, max(0.0, r[tc.VAR_SPEED])))
+        for a in self._sumo_movers():
+            if ahead:
+                a = Actor(a.id, a.cls, a.x + a.vx * ahead, a.y + a.vy * ahead, a.yaw, a.length, a.width, a.height,
+                          a.speed)
+            if math.hypot(a.x - ego.x, a.y - ego.y) <= radius:
+                out.append(a)
         for prop in self._roadmap.props:
             if math.hypot(prop.x - ego.x, prop.y - ego.y) <= radius:
                 out.append(prop)
@@ -476,7 +493,7 @@ class SumoBackend(Backend):
 
     @property
     def time(self) -> float:
-        return round(self.ls.simulation.getTime() - self._t0, 6)
+        return round(self._ticks * self.dt, 6)
 
     def close(self) -> None:
         if self._started:
