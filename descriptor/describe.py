@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import multiprocessing as mp
 import shutil
 import sys
 import tempfile
@@ -25,29 +26,32 @@ TASK_DRIVE = 1
 
 
 def describe_run(run: Path, out: Path, templates: Path | None = None, test_towns: tuple[str, ...] = (),
-                 quiet: bool = False) -> CorpusInfo:
-    """Build the corpus of `run` into `out` (written beside it, then renamed into place)."""
+                 quiet: bool = False, workers: int = 1) -> CorpusInfo:
+    """Build the corpus of `run` into `out` (written beside it, then renamed into place).
+
+    Logs are described in `workers` processes; their rows are written in log order, so the shards do not depend
+    on the number of workers. A log that cannot be read is skipped whole and listed in info.json."""
     run, out = Path(run), Path(out)
     logs = sorted((run / "routes").glob("*.mcap"))
-    renderer = Renderer(templates)
+    renderer = Renderer(templates)  # fails early, here, on a bad template folder
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}-", dir=out.parent))
     writers = {s: ShardWriter(tmp, s) for s in SPLITS}
     info = CorpusInfo(test_towns=list(test_towns), source_run=str(run),
                       templates={n: {"id": t.id, "version": t.version, "sha256": t.sha256}
                                  for n, t in renderer.templates.items()})
-    spec = LidarSpec()
+    jobs = [(path, templates, test_towns) for path in logs]
+    pool = mp.get_context("spawn").Pool(workers) if workers > 1 and len(logs) > 1 else None
     try:
-        for path in tqdm(logs, unit="log", desc="describe", disable=quiet, file=sys.stderr):
-            try:
-                log = RouteLog(path)
-                info.source_config_hash = log.metadata["config_hash"]
-                for frame in log.frames():
-                    facts = facts_of(frame)
-                    row = corpus_row(frame, facts, renderer.render(facts), spec, test_towns)
-                    writers[row["split"]].add(row)
-            except LogError as e:
-                info.skipped_logs.append({"path": str(path), "problem": e.problem})
+        results = pool.imap(log_rows, jobs) if pool is not None else map(log_rows, jobs)
+        for path, rows, problem, config_hash in tqdm(results, total=len(jobs), unit="log", desc="describe",
+                                                     disable=quiet, file=sys.stderr):
+            if rows is None:
+                info.skipped_logs.append({"path": str(path), "problem": problem})
+                continue
+            info.source_config_hash = config_hash
+            for row in rows:
+                writers[row["split"]].add(row)
         for s, w in writers.items():
             info.shards += w.close()
             info.counts[s] = sum(sh["rows"] for sh in w.shards)
@@ -63,7 +67,31 @@ def describe_run(run: Path, out: Path, templates: Path | None = None, test_towns
             w.abort()
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    finally:
+        if pool is not None:
+            pool.terminate()
     return info
+
+
+_RENDERERS: dict = {}  # per process: template folder -> Renderer
+
+
+def log_rows(job: tuple) -> tuple[Path, list[dict] | None, str, str]:
+    """All corpus rows of one log, or None and the problem when the log cannot be read (worker entry)."""
+    path, templates, test_towns = job
+    renderer = _RENDERERS.get(templates)
+    if renderer is None:
+        renderer = _RENDERERS[templates] = Renderer(templates)
+    spec = LidarSpec()
+    try:
+        log = RouteLog(path)
+        rows = []
+        for frame in log.frames():
+            facts = facts_of(frame)
+            rows.append(corpus_row(frame, facts, renderer.render(facts), spec, test_towns))
+        return path, rows, "", log.metadata["config_hash"]
+    except LogError as e:
+        return path, None, e.problem, ""
 
 
 def corpus_row(frame: Frame, facts: Facts, text: Rendered, spec: LidarSpec, test_towns: tuple[str, ...]) -> dict:

@@ -1,6 +1,6 @@
 """pd-describe: compiles route logs into a Parquet corpus of prompts and targets (task 1), or shows one frame.
 
-    pd-describe runs/demo --out corpora/demo                       # the corpus of a run
+    pd-describe runs/demo --out corpora/demo --workers 2           # the corpus of a run
     pd-describe runs/demo/routes/route-00003.mcap --frame 42       # the prompt and target of one frame
     pd-describe runs/demo/routes/route-00003.mcap --frame 42 --json  # ... and its facts
     pd-describe --lint [--templates DIR] [RUN]                     # check templates against real frames
@@ -26,6 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=None, help="corpus folder (default: corpora/<run name>)")
     p.add_argument("--templates", type=Path, default=None, help="template folder (default: the shipped prompts/)")
     p.add_argument("--test-towns", default="", help="comma-separated towns held out as the test split")
+    p.add_argument("--workers", type=int, default=2, help="processes describing logs (the output does not depend on it)")
     p.add_argument("--frame", type=int, default=None, help="show this frame of the log given as source")
     p.add_argument("--json", action="store_true", help="with --frame: also print the frame's facts as JSON")
     p.add_argument("--lint", action="store_true", help="lint the templates against real frames (the source's, "
@@ -64,7 +65,9 @@ def main(argv: list[str] | None = None) -> int:
 
         out = args.out or Path("corpora") / args.source.name
         tests = tuple(t for t in args.test_towns.split(",") if t)
-        info = describe_run(args.source, out, args.templates, tests, quiet=args.quiet)
+        if args.workers < 1:
+            raise ValueError(f"--workers must be at least 1, got {args.workers}")
+        info = describe_run(args.source, out, args.templates, tests, quiet=args.quiet, workers=args.workers)
     except (ValueError, TemplateProblem, LogError, IndexError) as e:
         print(f"pd-describe: error: {e}", file=sys.stderr)
         return 2

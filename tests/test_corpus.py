@@ -24,7 +24,7 @@ def run(tmp_path_factory):
 @pytest.fixture(scope="module")
 def corpus(run):
     out = run.parent / "corpus"
-    assert main([str(run), "--out", str(out), "--quiet"]) == 0
+    assert main([str(run), "--out", str(out), "--quiet", "--workers", "2"]) == 0
     return out
 
 
@@ -78,9 +78,9 @@ def test_sensor_columns_round_trip(corpus, run):
     assert np.asarray(row["waypoints"]) == pytest.approx(np.asarray(frame.waypoints), abs=1e-6)  # float32
 
 
-def test_rebuild_is_byte_identical(corpus, run, tmp_path):
+def test_rebuild_is_byte_identical_whatever_the_workers(corpus, run, tmp_path):
     again = tmp_path / "again"
-    assert main([str(run), "--out", str(again), "--quiet"]) == 0
+    assert main([str(run), "--out", str(again), "--quiet", "--workers", "1"]) == 0
     for a in shards(corpus):
         assert a.read_bytes() == (again / a.relative_to(corpus)).read_bytes()
     assert (corpus / "info.json").read_text().replace(str(corpus), "") == \
@@ -97,6 +97,8 @@ def test_a_corrupt_log_is_skipped_and_reported(run, tmp_path, capsys):
     assert "route-00001.mcap" in err and "skipped" in err
     info = open_corpus(tmp_path / "c")
     assert [Path(s["path"]).name for s in info.skipped_logs] == ["route-00001.mcap"]
+    # Skipped whole: only the readable route's frames are in the corpus.
+    assert sum(info.counts.values()) == json.loads((run / "routes" / "route-00000.json").read_text())["frames"]
 
 
 def test_an_old_corpus_names_the_way_to_rebuild(corpus, tmp_path):
