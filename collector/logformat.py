@@ -10,6 +10,10 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import numpy as np
 
 LOG_FORMAT_VERSION = 1
 PROFILE = "promptdrive"
@@ -228,4 +232,4 @@ class Frame:
     waypoints_valid: int  # how many of them lie before the route's end (the rest repeat the last pose)
     infractions: list[dict] = field(default_factory=list)  # infractions from this frame until the next one
     camera_jpeg: bytes | None = None  # the 160×704 front camera (three 60° views side by side), JPEG
-    range_cm: "np.ndarray | None" = None  # (beams, azimuths) uint16 LiDAR ranges [cm], 0 = no return
+    range_cm: np.ndarray | None = None  # (beams, azimuths) uint16 LiDAR ranges [cm], 0 = no return

@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"pd-collect: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"\npd-collect: interrupted; finished routes are kept, rerun the same command to resume", file=sys.stderr)
+        print("\npd-collect: interrupted; finished routes are kept, rerun the same command to resume", file=sys.stderr)
         return 130
     if not args.quiet:
         print(format_table(summarise(rows)))

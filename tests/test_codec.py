@@ -1,6 +1,5 @@
 """The number codec: parse(format(x)) == x at the codec's precision, and parsing of text it did not write."""
 
-import math
 
 import pytest
 from hypothesis import given, settings

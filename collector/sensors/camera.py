@@ -151,7 +151,6 @@ class CameraRig:
         cached = self._per_weather.get(weather.name)
         if cached is not None:
             return cached
-        h, w = IMAGE_HEIGHT, IMAGE_WIDTH
         # Sky: a gradient from the zenith colour to the horizon colour, by elevation; haze below the horizon.
         k = np.clip(self.elevation / math.radians(20.0), 0, 1)[..., None]
         sky = (1 - k) * np.array(weather.sky_horizon) + k * np.array(weather.sky_top)
