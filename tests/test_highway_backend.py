@@ -185,3 +185,24 @@ def test_density_changes_traffic(backend):
     assert counts["low"] < counts["high"]
     with pytest.raises(ValueError):
         backend.start_route(town, route, 2, "rush-hour")
+
+
+def test_building_a_map_mid_route_leaves_the_route_alone(backend, monkeypatch):
+    """The first map or route of intersection-v0 resets a throwaway env (which retunes IDM) while a route runs."""
+    from promptdrive.collector.backends import highway
+
+    town = TOWNS["highway-v1"]
+    route = backend.sample_route(town, 0, 4, LENGTH)
+    reference = drive(backend, town, route, 4, "high", max_ticks=80)[1]
+
+    ego = backend.start_route(town, route, 4, "high")
+    expert, model = Expert(route), BicycleModel()
+    seen = []
+    for tick in range(80):
+        if tick == 40:
+            monkeypatch.setattr(highway, "_NETWORKS", {})
+            backend.sample_route(TOWNS["intersection-v1"], 0, 4, LENGTH)
+        ego = model.step(ego, expert.act(ego, backend.actors(ego), {}).control)
+        backend.step(ego)
+        seen.append(backend.actors(ego))
+    assert seen == reference

@@ -7,6 +7,12 @@ through `env.step` (no rewards, no rendering: see DESIGN.md section 10).
 highway-env's y axis points down the screen. The world frame here is right-handed (geometry.py), so every position
 crosses the boundary as (x, -y) and every heading as -heading. Drawn that way, the world looks as highway-env draws
 its screen, and its roundabout turns counter-clockwise (right-hand traffic).
+
+Traffic is highway-env's IDM/MOBIL (`_Traffic`) with these changes, each needed for the expert, which drives at
+walking pace and yields to everyone, to finish its routes: it brakes for the ego wherever the ego reaches into its
+path (not only as a leader on its lane), gives way at a junction's entry rather than inside, never reverses, and
+collides with the ego only. The backend also adds traffic behind the ego and at the scenario's entries, every
+second, and removes traffic far away.
 """
 
 from __future__ import annotations
@@ -82,8 +88,9 @@ ENV_CONFIG = {
     # and on the roundabout a vehicle ahead on the exit road looks a metre away (full braking, then reversing).
     "neighbour_vehicles_connected_lanes": False,
 }
-# highway-env 1.12's IDMVehicle parameters. intersection-v0's reset overwrites three of them on the traffic class,
-# so they are restored before every reset: a route must not depend on what ran before it in the process.
+# highway-env 1.12's IDMVehicle parameters. intersection-v0's reset overwrites three of them on the traffic class;
+# `_reset` moves its values onto that route's vehicles and restores the class, so that no route depends on what
+# ran before it in the process.
 IDM_PARAMETERS = {"DISTANCE_WANTED": 10.0, "COMFORT_ACC_MAX": 3.0, "COMFORT_ACC_MIN": -5.0}
 
 
@@ -117,6 +124,7 @@ class _Ego(Vehicle):
         """The runner drives."""
 
     def step(self, dt: float) -> None:
+        """Take the pose the runner set for this tick, as the others make their moves."""
         if self.next_pose is not None:
             self.position, self.heading, self.speed = self.next_pose
             self.next_pose = None
@@ -213,7 +221,8 @@ class _Traffic(IDMVehicle):
                 ahead += list(remaining + t[inside] * jump)
             ahead += [remaining + jump + s for s, lat in map(nxt.local_coordinates, points)
                       if abs(lat) < half and 0.0 <= s <= nxt.length]
-            if ahead and _is_junction_lane(planned) and not _is_junction_lane(self.target_lane_index):
+            entering = _is_junction_lane(planned) and not _is_junction_lane(self.target_lane_index)
+            if ahead and entering and remaining > self.LENGTH / 2:
                 ahead = [remaining]  # give way at the entry rather than stop inside, where it may block the ego
             out += ahead
         if self.speed > ARC_MIN_SPEED:
@@ -422,6 +431,17 @@ _NETWORKS: dict[str, RoadNetwork] = {}
 _ROADMAPS: dict[str, RoadMap] = {}
 
 
+def _reset(env: gym.Env, seed: int) -> dict[str, float]:
+    """Reset the environment; returns the IDM parameters its reset chose for its traffic."""
+    for key, value in IDM_PARAMETERS.items():
+        setattr(_Traffic, key, value)
+    env.reset(seed=seed)
+    tuned = {key: getattr(_Traffic, key) for key in IDM_PARAMETERS}
+    for key, value in IDM_PARAMETERS.items():
+        setattr(_Traffic, key, value)
+    return tuned
+
+
 def _make_env(env_id: str) -> gym.Env:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)  # gymnasium: "merge-v0 is out of date"
@@ -433,7 +453,7 @@ def _network(town: TownSpec) -> RoadNetwork:
     env_id = _env_id(town)
     if env_id not in _NETWORKS:
         env = _make_env(env_id)
-        env.reset(seed=NETWORK_SEED)
+        _reset(env, NETWORK_SEED)
         _NETWORKS[env_id] = env.road.network
         env.close()
     return _NETWORKS[env_id]
@@ -457,6 +477,7 @@ class HighwayBackend(Backend):
         self._ego: _Ego | None = None
         self._ids: dict[RoadObject, str] = {}
         self._density = "medium"
+        self._idm = dict(IDM_PARAMETERS)
         self._tick = 0
 
     # --- static: map and routes -------------------------------------------------------------------------------
@@ -512,9 +533,7 @@ class HighwayBackend(Backend):
         elif env_id == "intersection-v0":
             config.update(initial_vehicle_count=INTERSECTION_COUNT[density], spawn_probability=ENTRY_RATE[density])
         env.configure(config)
-        for key, value in IDM_PARAMETERS.items():
-            setattr(_Traffic, key, value)
-        env.reset(seed=seed % 2**31)
+        self._idm = _reset(env, seed % 2**31)
         road = env.road
         placed = env.vehicle  # highway-env's own ego: its traffic was laid out around it
         road.vehicles.remove(placed)
@@ -642,10 +661,14 @@ class HighwayBackend(Backend):
         road.vehicles = [v for v in road.vehicles if np.linalg.norm(v.position - self._ego.position) <= CULL_DISTANCE]
 
     def _register(self) -> None:
-        """Stable ids in order of appearance; every traffic vehicle learns where the ego is."""
+        """Stable ids in order of appearance; every new traffic vehicle learns the route's IDM parameters and where
+        the ego is."""
         road = self._env.road
         for obj in road.vehicles + road.objects:
-            if obj is not self._ego and obj not in self._ids:
-                self._ids[obj] = f"hw{len(self._ids)}"
+            if obj is self._ego or obj in self._ids:
+                continue
+            self._ids[obj] = f"hw{len(self._ids)}"
             if isinstance(obj, _Traffic):
+                for key, value in self._idm.items():
+                    setattr(obj, key, value)
                 obj.ego = self._ego
