@@ -61,6 +61,8 @@ def main() -> None:
     print(f"  1000 routes would take {1000 / (len(rows) / wall) / 60:.1f} min on {args.workers} workers")
     print(format_table(summarise(rows)))
 
+    if args.split_routes <= 0:
+        return
     # Stage split in one process, on the first routes of the same plan.
     backend = make_backend(args.sim)
     times = StageTimes()

@@ -36,7 +36,8 @@ class Backend(ABC):
 
     @abstractmethod
     def start_route(self, town: TownSpec, route: Route, seed: int, density: str) -> EgoState:
-        """Reset the simulation to a state that depends only on (town, seed, density) and place the ego at the start."""
+        """Reset the simulation to a state that depends only on (town, route, seed, density), never on what ran
+        before in the process, and place the ego at the route's start."""
 
     @abstractmethod
     def step(self, ego: EgoState) -> None:
