@@ -71,10 +71,6 @@ class PinholeCamera:
     cx: float  # [px] in this camera's own columns
     cy: float
 
-    @property
-    def K(self) -> np.ndarray:
-        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
-
     def to_camera(self, p: np.ndarray) -> np.ndarray:
         """(..., 3) ego-frame points in this camera's OpenCV frame."""
         c, s = math.cos(self.yaw), math.sin(self.yaw)
@@ -82,11 +78,13 @@ class PinholeCamera:
         forward, left = c * dx + s * dy, -s * dx + c * dy
         return np.stack([-left, -dz, forward], axis=-1)
 
-    def project(self, p: np.ndarray) -> np.ndarray:
-        """(..., 3) ego-frame points -> (..., 2) pixel (u, v) in the combined image (valid where depth > 0)."""
+    def project(self, p: np.ndarray, local: bool = False) -> np.ndarray:
+        """(..., 3) ego-frame points -> (..., 2) pixel (u, v) in the combined image, or in this camera's own
+        columns with `local`; valid where the depth exceeds NEAR."""
         q = self.to_camera(p)
-        z = np.maximum(q[..., 2], 1e-9)
-        return np.stack([self.col0 + self.cx + self.fx * q[..., 0] / z, self.cy + self.fy * q[..., 1] / z], axis=-1)
+        z = np.maximum(q[..., 2], NEAR)
+        u0 = 0.0 if local else self.col0
+        return np.stack([u0 + self.cx + self.fx * q[..., 0] / z, self.cy + self.fy * q[..., 1] / z], axis=-1)
 
     def calibration(self) -> dict:
         c, s = math.cos(self.yaw / 2), math.sin(self.yaw / 2)
@@ -239,8 +237,7 @@ class CameraRig:
         for cam in self.cameras:
             q = cam.to_camera(corners)  # (B, 8, 3)
             in_front = q[..., 2] > NEAR
-            z = np.maximum(q[..., 2], NEAR)
-            uv = np.stack([cam.cx + cam.fx * q[..., 0] / z, cam.cy + cam.fy * q[..., 1] / z], axis=-1)
+            uv = cam.project(corners, local=True)
             visible = in_front.any(axis=1) & ~np.all(in_front & (uv[..., 0] < 0), axis=1) \
                 & ~np.all(in_front & (uv[..., 0] > cam.width), axis=1)
             if not visible.any():
