@@ -45,23 +45,45 @@ def test_info_card_and_shards(corpus, run):
     assert table.schema.metadata[b"huggingface"]
 
 
-def test_pyarrow_duckdb_polars_and_hugging_face_read_the_same_rows(corpus):
-    import duckdb
-    import polars as pl
+@pytest.fixture(scope="module")
+def expected_rows(corpus):
+    """(sample_id, prompt, target) of every row, as the shards hold them (read with pyarrow.parquet)."""
+    rows = []
+    for shard in shards(corpus):
+        t = pq.read_table(shard, columns=["sample_id", "prompt", "target"])
+        rows += zip(*(t.column(c).to_pylist() for c in ("sample_id", "prompt", "target")))
+    assert rows
+    return sorted(rows)
+
+
+def test_pyarrow_dataset_reads_the_rows(corpus, expected_rows):
     import pyarrow.dataset as ds
+
+    t = ds.dataset(corpus / "data", format="parquet").to_table(columns=["sample_id", "prompt", "target"])
+    assert sorted(zip(*(t.column(c).to_pylist() for c in ("sample_id", "prompt", "target")))) == expected_rows
+
+
+def test_duckdb_reads_the_rows(corpus, expected_rows):
+    import duckdb
+
+    got = duckdb.sql(f"SELECT sample_id, prompt, target FROM '{corpus}/data/*.parquet'").fetchall()
+    assert sorted(got) == expected_rows
+
+
+def test_polars_reads_the_rows(corpus, expected_rows):
+    import polars as pl
+
+    got = pl.scan_parquet(f"{corpus}/data/*.parquet").select("sample_id", "prompt", "target").collect()
+    assert sorted(got.iter_rows()) == expected_rows
+
+
+def test_hugging_face_datasets_reads_the_rows_and_decodes_the_camera(corpus, expected_rows):
     from datasets import load_dataset
 
-    arrow = ds.dataset(corpus / "data", format="parquet").to_table(columns=["sample_id", "prompt", "target"])
-    expect = sorted(zip(*(arrow.column(c).to_pylist() for c in ("sample_id", "prompt", "target"))))
-    duck = sorted(duckdb.sql(f"SELECT sample_id, prompt, target FROM '{corpus}/data/*.parquet'").fetchall())
-    polars = sorted(pl.scan_parquet(f"{corpus}/data/*.parquet").select("sample_id", "prompt", "target")
-                    .collect().iter_rows())
     hf = load_dataset("parquet", data_files={"train": str(corpus / "data" / "train-*.parquet")})["train"]
-    assert duck == expect and polars == expect
-    assert sorted(zip(hf["sample_id"], hf["prompt"], hf["target"])) == [r for r in expect if r]  # all train here
-    image = hf[0]["camera"]
-    assert image.size == (704, 160)  # decoded by datasets as a PIL image
-    folder = load_dataset(str(corpus))["train"]
+    assert sorted(zip(hf["sample_id"], hf["prompt"], hf["target"])) == expected_rows  # every row is train here
+    assert hf[0]["camera"].size == (704, 160)  # a PIL image
+    folder = load_dataset(str(corpus))["train"]  # the folder, through the card's configs
     assert folder.num_rows == hf.num_rows
 
 
