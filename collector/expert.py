@@ -95,6 +95,10 @@ class Expert:
         n = len(self.route.dense)
         turning = np.isin(self.route.command, (COMMANDS["left"], COMMANDS["right"])) & self.route.in_junction
         self.next_turn = np.minimum.accumulate(np.where(turning, np.arange(n), n)[::-1])[::-1]
+        # For every dense point inside a junction, the index where that junction starts (-1 outside junctions).
+        inside = self.route.in_junction
+        starts = np.where(inside & ~np.concatenate([[False], inside[:-1]]), np.arange(n), -1)
+        self.junction_start = np.where(inside, np.maximum.accumulate(starts), -1)
 
     def act(self, ego: EgoState, actors: list[Actor], signal_states: dict[int, str]) -> ExpertDecision:
         """`signal_states` maps an index of `route.signals` to its current link state (SUMO characters)."""
@@ -236,6 +240,12 @@ class Expert:
             gap = STOP_GAP_PEDESTRIAN if pedestrian else STOP_GAP_VEHICLE
             lead_speed = a.speed if aligned and t_actor == 0 else 0.0
             target = _stop_speed(dist - gap, lead_speed)
+            # Yield to crossing traffic at the junction's entry, not inside it where the ego would block the other.
+            entry = int(self.junction_start[min(i + j, len(route.dense) - 1)])
+            if not aligned and entry > 0 and not route.in_junction[min(i + int(EGO_LENGTH / 2), len(route.dense) - 1)]:
+                to_entry = (entry - i) * DENSE_SPACING - EGO_LENGTH / 2 - STOP_LINE_MARGIN
+                if to_entry > -0.5:
+                    target = min(target, _stop_speed(to_entry, 0.0))
             kind = "pedestrian" if pedestrian else "vehicle"
             noun = {"pedestrian": "a pedestrian", "bicycle": "a cyclist"}.get(a.cls, f"a {a.cls}")
             if aligned and t_actor == 0:
