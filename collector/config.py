@@ -9,8 +9,8 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from .backends.base import BACKEND_NAMES, DENSITIES
-from .logformat import WEATHER_PRESETS
 from .sensors.rig import SENSOR_CHOICES
+from .sensors.weather import PRESETS
 from .towns import TOWNS, towns_of
 
 TICK_HZ = 20  # the simulation and the expert run at 20 Hz
@@ -105,7 +105,7 @@ def plan_routes(config: CollectConfig) -> list[RouteSpec]:
         rng = np.random.default_rng(seed)
         length = config.route_length * float(rng.uniform(1 - ROUTE_LENGTH_SPREAD, 1 + ROUTE_LENGTH_SPREAD))
         density = config.density if config.density != "mixed" else DENSITIES[int(rng.integers(len(DENSITIES)))]
-        weather = WEATHER_PRESETS[int(rng.integers(len(WEATHER_PRESETS)))]
+        weather = tuple(PRESETS)[int(rng.integers(len(PRESETS)))]
         town = config.towns[k % len(config.towns)]
         specs.append(RouteSpec(k, config.simulator, town, seed, round(length, 1), density, weather))
     return specs

@@ -23,8 +23,6 @@ METADATA_SENSORS = "promptdrive.sensors"  # calibration of every sensor and the 
 WORLD_FRAME = "map"
 EGO_FRAME = "ego"
 
-# Weather and lighting presets a route is given (the sensors render them).
-WEATHER_PRESETS = ("clear_noon", "cloudy", "wet", "rain", "fog", "sunset", "night")
 
 # Topics: name -> schema name.
 TOPIC_POSE = "/ego/pose"

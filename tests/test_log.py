@@ -89,15 +89,26 @@ def test_future_waypoints_are_the_later_logged_poses_in_the_ego_frame(run_dir):
     assert np.ptp(np.asarray(frames[-1].waypoints), axis=0) == pytest.approx([0, 0], abs=1e-9)
 
 
-def test_frames_tell_the_truth_about_the_ego_and_objects(run_dir):
-    for name in ("route-00000", "route-00001"):
-        for f in RouteLog(run_dir / "routes" / f"{name}.mcap").frames():
+@pytest.fixture(scope="module")
+def busy_log(tmp_path_factory):
+    """A grid-v1 route in heavy traffic: it follows lead vehicles and passes traffic lights (seed chosen for that)."""
+    out = tmp_path_factory.mktemp("busy") / "run"
+    collect(CollectConfig(routes=1, towns=["grid-v1"], route_length=150.0, seed=3, density="high", sensors="none"),
+            out, workers=1, quiet=True)
+    return out / "routes" / "route-00000.mcap"
+
+
+def test_frames_tell_the_truth_about_the_ego_and_objects(run_dir, busy_log):
+    leads = lights = 0
+    for path in (run_dir / "routes" / "route-00000.mcap", run_dir / "routes" / "route-00001.mcap", busy_log):
+        for f in RouteLog(path).frames():
             assert f.ego.latitude == pytest.approx(math.degrees(f.ego.y / 6378137.0), abs=1e-8)  # y is rounded to mm
             assert 0 <= f.ego.throttle <= 0.75 and 0 <= f.ego.brake <= 1 and -1 <= f.ego.steer <= 1
             for o in f.objects:
                 assert o.distance == pytest.approx(math.hypot(o.x, o.y), abs=0.01) and o.distance <= 50.0
             lead = f.affordances.lead_vehicle
             if lead is not None:  # the nearest vehicle ahead in the ego's lane, its gap along the route
+                leads += 1
                 ahead = next(o for o in f.objects if o.id == lead["id"])
                 assert ahead.lane_relation == "same_lane" and ahead.along_route > 0
                 assert lead["gap"] == pytest.approx(ahead.along_route - 2.3 - ahead.length / 2, abs=0.02)
@@ -106,7 +117,9 @@ def test_frames_tell_the_truth_about_the_ego_and_objects(run_dir):
                 assert ahead.along_route == min(others)
             light = f.affordances.traffic_light
             if light is not None:
+                lights += 1
                 assert light["state"] in ("red", "yellow", "green") and light["distance"] >= 0
+    assert leads > 0 and lights > 0  # the checks above ran
 
 
 def test_a_cut_log_is_reported_with_its_path(run_dir, tmp_path):
