@@ -13,7 +13,8 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass, field
 
-_NUM = r"[-+]?\d+(?:\.\d+)?"
+NUMBER = r"[-+]?\d+(?:\.\d+)?"  # one number as the codec writes it (and as models may)
+_NUM = NUMBER
 _PAIR = rf"[\(\[]\s*({_NUM})\s*,\s*({_NUM})\s*[\)\]]"
 
 

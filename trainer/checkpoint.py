@@ -1,0 +1,122 @@
+"""Checkpoints: safetensors for every tensor (weights, optimizer moments, RNG state) and JSON for the rest; no pickle,
+and loading refuses anything else.
+
+    <out>/checkpoints/step-000200/model.safetensors       the model (shared tensors handled by safetensors)
+                                  optimizer.safetensors   AdamW moments, as "<param index>.<name>"
+                                  state.json              kind, step, preset, data, optimizer groups, format
+    <out>/checkpoints/latest                              the newest step folder's name
+    <out>/tokenizer.json                                  (lm) the BPE tokenizer
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, load_model, save_file, save_model
+
+CHECKPOINT_VERSION = 1
+KEEP = 3  # newest checkpoints kept
+
+
+class CheckpointProblem(ValueError):
+    """A checkpoint that does not fit: names the file and the difference."""
+
+
+def checkpoint_dir(out: Path) -> Path:
+    return Path(out) / "checkpoints"
+
+
+def latest(out: Path) -> Path | None:
+    pointer = checkpoint_dir(out) / "latest"
+    if not pointer.is_file():
+        return None
+    path = checkpoint_dir(out) / pointer.read_text().strip()
+    if not (path / "state.json").is_file():
+        raise CheckpointProblem(f"{pointer}: points at {path.name}, which holds no state.json")
+    return path
+
+
+def save(out: Path, step: int, model: torch.nn.Module, optimizer: torch.optim.Optimizer, state: dict,
+         generator: torch.Generator) -> Path:
+    """Writes step-<step>/ under a temporary name, renames it, then moves the `latest` pointer."""
+    root = checkpoint_dir(out)
+    root.mkdir(parents=True, exist_ok=True)
+    final = root / f"step-{step:06d}"
+    tmp = root / f".{final.name}.tmp-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    save_model(model, str(tmp / "model.safetensors"))
+    opt = optimizer.state_dict()
+    tensors = {f"{i}.{k}": v.contiguous() for i, s in opt["state"].items() for k, v in s.items()
+               if isinstance(v, torch.Tensor)}
+    tensors["rng.torch"] = torch.get_rng_state()
+    tensors["rng.generator"] = generator.get_state()
+    save_file(tensors, str(tmp / "optimizer.safetensors"))
+    meta = dict(state, step=step, checkpoint_version=CHECKPOINT_VERSION, optimizer_groups=opt["param_groups"])
+    (tmp / "state.json").write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
+    if final.exists():
+        shutil.rmtree(final)
+    tmp.rename(final)
+    pointer = root / "latest"
+    pointer_tmp = root / f".latest.tmp-{os.getpid()}"
+    pointer_tmp.write_text(final.name + "\n")
+    os.replace(pointer_tmp, pointer)
+    for old in sorted(root.glob("step-*"))[:-KEEP]:
+        shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def read_state(path: Path) -> dict:
+    state = json.loads((path / "state.json").read_text())
+    if state.get("checkpoint_version") != CHECKPOINT_VERSION:
+        raise CheckpointProblem(f"{path / 'state.json'}: checkpoint format {state.get('checkpoint_version')}, "
+                                f"this PromptDrive reads {CHECKPOINT_VERSION}")
+    return state
+
+
+def check_compatible(path: Path, state: dict, expected: dict) -> None:
+    """The checkpoint's kind and model sizes must be the run's (training settings may change)."""
+    expected = json.loads(json.dumps(expected))  # tuples as JSON lists, as the checkpoint holds them
+    for key in ("kind", "lm_path"):
+        if state.get(key) != expected.get(key):
+            raise CheckpointProblem(f"{path}: a checkpoint of {key}={state.get(key)!r}, this run is "
+                                    f"{key}={expected.get(key)!r}; use another --out or the same settings")
+    for section in ("encoder", "lm"):
+        have, want = state["preset"][section], expected["preset"][section]
+        diff = sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))
+        if diff and (section == "encoder" or state["kind"] == "lm"):
+            raise CheckpointProblem(f"{path}: model sizes differ from this run's in {section}: "
+                                    + ", ".join(f"{k} ({have.get(k)} there, {want.get(k)} here)" for k in diff))
+
+
+def load(path: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer | None,
+         generator: torch.Generator | None) -> dict:
+    """Restores model (strictly), optimizer and RNG from a step folder; returns its state.json."""
+    others = sorted(p.name for p in path.iterdir() if p.suffix in (".pt", ".pth", ".bin", ".pkl", ".ckpt"))
+    if others:
+        raise CheckpointProblem(f"{path}: holds {others}; PromptDrive loads safetensors only (no pickle)")
+    state = read_state(path)
+    try:
+        missing, unexpected = load_model(model, str(path / "model.safetensors"), strict=False)
+    except RuntimeError as e:
+        raise CheckpointProblem(f"{path / 'model.safetensors'}: does not fit the model: {str(e)[:300]}") from None
+    if missing or unexpected:
+        raise CheckpointProblem(f"{path / 'model.safetensors'}: does not fit the model "
+                                f"(missing {sorted(missing)[:5]}, unexpected {sorted(unexpected)[:5]})")
+    tensors = load_file(str(path / "optimizer.safetensors"))
+    if optimizer is not None:
+        opt_state: dict = {}
+        for key, value in tensors.items():
+            if key.startswith("rng."):
+                continue
+            index, name = key.split(".", 1)
+            opt_state.setdefault(int(index), {})[name] = value
+        optimizer.load_state_dict({"state": opt_state, "param_groups": state["optimizer_groups"]})
+    torch.set_rng_state(tensors["rng.torch"])
+    if generator is not None:
+        generator.set_state(tensors["rng.generator"])
+    return state

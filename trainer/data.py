@@ -1,0 +1,239 @@
+"""Streams corpus shards into torch without loading a corpus into memory.
+
+The rows of a split are cut into units of at most UNIT_ROWS rows (a slice of one row group). Every epoch the
+units are shuffled with the seed and dealt to the (rank, worker) streams; each stream shuffles the rows of a unit,
+decodes them (JPEG camera, LiDAR range image -> points -> pillars or BEV), applies the angular viewpoint
+augmentation and yields whole batches. Batch k of a rank comes from DataLoader worker k % workers, so a run
+resumed at step s skips exactly the batches it had consumed, without decoding them.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+import torch
+
+from promptdrive.collector.routes import COMMANDS
+from promptdrive.collector.sensors.camera import IMAGE_HEIGHT, IMAGE_WIDTH
+from promptdrive.collector.sensors.lidar import LidarSpec, bev, decode_ranges, points_from_ranges
+from promptdrive.datasets.format import SCHEMA, open_corpus
+
+UNIT_ROWS = 64
+# The BEV grid the LiDAR is pillared on: TransFuser's 32 m ahead, ±16 m to the side, 8 cells per metre (256×256).
+BEV_AHEAD_M, BEV_SIDE_M, BEV_PER_M = 32.0, 16.0, 8.0
+BEV_SIZE = int(BEV_AHEAD_M * BEV_PER_M)
+PILLAR_FEATURES = 9  # x, y, z, offsets from the pillar's mean (3) and from its centre (2), range
+# Horizontal pixels per degree of the three 60° views side by side (the camera covers 180° in IMAGE_WIDTH).
+CAMERA_PX_PER_DEG = IMAGE_WIDTH / 180.0
+COMMAND_INDEX = {name: i for i, name in enumerate(COMMANDS)}  # the route command as an embedding index
+
+DRIVER_COLUMNS = ["sample_id", "camera", "lidar_range_cm", "speed", "command", "far_target", "waypoints",
+                  "waypoints_valid", "steer", "throttle", "brake", "uncertainty"]
+LM_COLUMNS = DRIVER_COLUMNS + ["system", "prompt", "target", "facts"]
+
+
+class CorpusProblem(ValueError):
+    """A corpus that cannot feed training: names the folder or file and what was expected."""
+
+
+@dataclass(frozen=True)
+class Unit:
+    shard: str
+    row_group: int
+    start: int  # rows [start, stop) of the row group
+    stop: int
+
+
+def split_units(root: str | Path, split: str) -> list[Unit]:
+    """The units of `split`, in shard and row order (checks the corpus's version on the way)."""
+    root = Path(root)
+    if not root.exists():
+        raise CorpusProblem(f"--data {root}: no such folder (build a corpus with pd-describe RUN --out {root})")
+    info = open_corpus(root)
+    shards = [s for s in info.shards if s["split"] == split]
+    if not shards:
+        have = ", ".join(f"{k} {v}" for k, v in info.counts.items() if v) or "no rows"
+        raise CorpusProblem(f"{root}: no {split!r} rows in this corpus ({have})")
+    units = []
+    for s in shards:
+        path = root / s["path"]
+        if not path.is_file():
+            raise CorpusProblem(f"{path}: shard listed in info.json is missing")
+        file = pq.ParquetFile(path)
+        meta = file.metadata
+        missing = sorted(set(SCHEMA.names) - set(file.schema_arrow.names))
+        if missing:
+            raise CorpusProblem(f"{path}: columns {missing} missing; expected the corpus schema")
+        for g in range(meta.num_row_groups):
+            n = meta.row_group(g).num_rows
+            units += [Unit(str(path), g, a, min(a + UNIT_ROWS, n)) for a in range(0, n, UNIT_ROWS)]
+    return units
+
+
+def rotation(theta: float) -> np.ndarray:
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, -s], [s, c]], dtype=np.float32)
+
+
+def shift_camera(image: np.ndarray, degrees: float) -> np.ndarray:
+    """The camera of an ego yawed `degrees` to the left: the content moves right (zeros fill the edge)."""
+    px = int(round(degrees * CAMERA_PX_PER_DEG))
+    if px == 0:
+        return image
+    out = np.zeros_like(image)
+    if px > 0:
+        out[..., px:] = image[..., :-px]
+    else:
+        out[..., :px] = image[..., -px:]
+    return out
+
+
+def pillarize(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """PointPillars point features on the BEV grid: (M, 9) float32 features of the points inside it, and (M,)
+    int64 flat pillar indices (row * BEV_SIZE + col; row 0 is the far end, col 0 the left edge, as `bev`)."""
+    rows = np.floor((BEV_AHEAD_M - points[:, 0]) * BEV_PER_M)
+    cols = np.floor((BEV_SIDE_M - points[:, 1]) * BEV_PER_M)
+    inside = (rows >= 0) & (rows < BEV_SIZE) & (cols >= 0) & (cols < BEV_SIZE)
+    p, rows, cols = points[inside], rows[inside].astype(np.int64), cols[inside].astype(np.int64)
+    idx = rows * BEV_SIZE + cols
+    counts = np.bincount(idx, minlength=BEV_SIZE * BEV_SIZE).astype(np.float32)
+    feats = np.empty((len(p), PILLAR_FEATURES), dtype=np.float32)
+    feats[:, :3] = p
+    for k in range(3):
+        mean = np.bincount(idx, weights=p[:, k], minlength=BEV_SIZE * BEV_SIZE) / np.maximum(counts, 1)
+        feats[:, 3 + k] = p[:, k] - mean[idx]
+    feats[:, 6] = p[:, 0] - (BEV_AHEAD_M - (rows + 0.5) / BEV_PER_M)
+    feats[:, 7] = p[:, 1] - (BEV_SIDE_M - (cols + 0.5) / BEV_PER_M)
+    feats[:, 8] = np.hypot(p[:, 0], p[:, 1])
+    return feats, idx
+
+
+def decode_row(row: dict, lidar_input: str, spec: LidarSpec, degrees: float) -> dict:
+    """One corpus row as arrays, seen from an ego yawed `degrees` to the left (0: as logged)."""
+    out = {"sample_id": row["sample_id"]}
+    cam = row["camera"]
+    if cam is None or cam["bytes"] is None:
+        raise CorpusProblem(f"row {row['sample_id']}: no camera image (collect with --sensors all)")
+    img = cv2.imdecode(np.frombuffer(cam["bytes"], np.uint8), cv2.IMREAD_COLOR)
+    if img is None or img.shape[:2] != (IMAGE_HEIGHT, IMAGE_WIDTH):
+        raise CorpusProblem(f"row {row['sample_id']}: camera is not a {IMAGE_HEIGHT}×{IMAGE_WIDTH} JPEG")
+    out["image"] = shift_camera(np.ascontiguousarray(img[..., ::-1].transpose(2, 0, 1)), degrees)  # RGB, CHW
+    if row["lidar_range_cm"] is None:
+        raise CorpusProblem(f"row {row['sample_id']}: no LiDAR range image (collect with --sensors all)")
+    ranges = np.frombuffer(row["lidar_range_cm"], "<u2").reshape(spec.beams, spec.azimuths)
+    points = points_from_ranges(spec, decode_ranges(ranges))
+    rot = rotation(-math.radians(degrees))
+    if degrees:
+        points = points.copy()
+        points[:, :2] = points[:, :2] @ rot.T
+    if lidar_input == "pillars":
+        out["pillar_features"], out["pillar_index"] = pillarize(points)
+    else:
+        out["bev"] = bev(points)
+    wps = np.asarray(row["waypoints"], dtype=np.float32).reshape(4, 2)
+    out["waypoints"] = wps @ rot.T
+    out["far_target"] = np.asarray(row["far_target"], dtype=np.float32) @ rot.T
+    out["waypoints_valid"] = np.float32(row["waypoints_valid"])
+    out["speed"] = np.float32(row["speed"])
+    out["command"] = np.int64(COMMAND_INDEX.get(row["command"], 0))
+    out["controls"] = np.array([row["steer"], row["throttle"], row["brake"]], dtype=np.float32)
+    out["uncertainty"] = np.float32(-1 if row["uncertainty"] is None else row["uncertainty"])
+    for key in ("system", "prompt", "target", "facts"):
+        if key in row:
+            out[key] = row[key]
+    out["augment_deg"] = np.float32(degrees)
+    return out
+
+
+def collate(samples: list[dict]) -> dict:
+    """Stacks arrays; pillar points of the batch are concatenated, their indices offset per sample."""
+    batch: dict = {}
+    for key in samples[0]:
+        values = [s[key] for s in samples]
+        if key == "pillar_index":
+            batch[key] = torch.from_numpy(np.concatenate([v + i * BEV_SIZE * BEV_SIZE for i, v in enumerate(values)]))
+        elif key == "pillar_features":
+            batch[key] = torch.from_numpy(np.concatenate(values))
+        elif isinstance(values[0], np.ndarray | np.generic):
+            batch[key] = torch.from_numpy(np.stack(values))
+        else:
+            batch[key] = values
+    return batch
+
+
+class CorpusStream(torch.utils.data.IterableDataset):
+    """Batches of one split, streamed (see the module's doc). `infinite` streams epoch after epoch (training);
+    otherwise one pass in corpus order, without augmentation (evaluation)."""
+
+    def __init__(self, root: str | Path, split: str = "train", columns: list[str] = DRIVER_COLUMNS,
+                 batch_size: int = 8, seed: int = 0, augment_deg: float = 0.0, lidar_input: str = "pillars",
+                 infinite: bool = True, start_batch: int = 0, rank: int = 0, world: int = 1, workers: int = 1):
+        self.units = split_units(root, split)
+        if len(self.units) < world:
+            raise CorpusProblem(f"{root}: {split} has {len(self.units)} units of ≤{UNIT_ROWS} rows, fewer than "
+                                f"the {world} ranks training on it")
+        self.columns, self.batch_size, self.seed = list(columns), batch_size, seed
+        self.augment_deg, self.lidar_input, self.infinite = augment_deg, lidar_input, infinite
+        self.start_batch, self.rank, self.world = start_batch, rank, world
+        # Every stream needs at least one unit, or the DataLoader's round robin (and resuming) breaks.
+        # 0 workers: decode in the training process.
+        self.workers = min(workers, len(self.units) // world)
+        self.spec = LidarSpec()
+
+    def rows(self) -> int:
+        return sum(u.stop - u.start for u in self.units)
+
+    def _stream_units(self, stream: int, streams: int, epoch: int) -> list[Unit]:
+        if not self.infinite:
+            return self.units[stream::streams]
+        order = np.random.default_rng([self.seed, epoch]).permutation(len(self.units))
+        return [self.units[i] for i in order[stream::streams]]
+
+    def __iter__(self):
+        info = torch.utils.data.get_worker_info()
+        worker = info.id if info is not None else 0
+        workers = info.num_workers if info is not None else 1
+        stream, streams = self.rank * workers + worker, self.world * workers
+        # Batches this worker yielded before `start_batch` (global batch k comes from worker k % workers).
+        skip_rows = max(0, -(-(self.start_batch - worker) // workers)) * self.batch_size
+        pending: list[dict] = []
+        epoch = 0
+        cached: tuple = (None, None)
+        while True:
+            for unit in self._stream_units(stream, streams, epoch):
+                n = unit.stop - unit.start
+                if skip_rows >= n:
+                    skip_rows -= n
+                    continue
+                key = (unit.shard, unit.row_group)
+                if cached[0] != key:
+                    cached = (key, pq.ParquetFile(unit.shard).read_row_group(unit.row_group, columns=self.columns))
+                rows = cached[1].slice(unit.start, n).to_pylist()
+                order = (np.random.default_rng([self.seed, epoch, unit.row_group, unit.start]).permutation(n)
+                         if self.infinite else np.arange(n))
+                for j in order[skip_rows:]:
+                    row = rows[j]
+                    degrees = 0.0
+                    if self.augment_deg and self.infinite:
+                        rng = np.random.default_rng([self.seed, epoch, unit.row_group, unit.start + int(j), 1])
+                        degrees = float(rng.uniform(-self.augment_deg, self.augment_deg))
+                    pending.append(decode_row(row, self.lidar_input, self.spec, degrees))
+                    if len(pending) == self.batch_size:
+                        yield collate(pending)
+                        pending = []
+                skip_rows = 0
+            epoch += 1
+            if not self.infinite:
+                if pending:
+                    yield collate(pending)
+                return
+
+
+def make_loader(stream: CorpusStream) -> torch.utils.data.DataLoader:
+    return torch.utils.data.DataLoader(stream, batch_size=None, num_workers=stream.workers,
+                                       prefetch_factor=4 if stream.workers else None)

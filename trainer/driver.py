@@ -1,0 +1,61 @@
+"""The base driving model: the joint token encoder, then a small transformer decoder whose queries (one per
+waypoint, one for the controls, one for the uncertainty) read the joint tokens, conditioned on the ego's speed, the
+route command and the far target point (as InterFuser's and TransFuser's inputs)."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .data import COMMAND_INDEX
+from .encoder import JointTokenEncoder
+from .presets import EncoderConfig
+
+WAYPOINTS = 4
+
+
+class DrivingModel(nn.Module):
+    def __init__(self, cfg: EncoderConfig):
+        super().__init__()
+        d = cfg.token_dim
+        self.encoder = JointTokenEncoder(cfg)
+        self.command = nn.Embedding(len(COMMAND_INDEX), d)
+        self.measurements = nn.Sequential(nn.Linear(3, d), nn.ReLU(), nn.Linear(d, d))  # speed, far target x, y
+        self.queries = nn.Parameter(torch.zeros(WAYPOINTS + 2, d))
+        layer = nn.TransformerDecoderLayer(d, cfg.encoder_heads, 4 * d, cfg.dropout, batch_first=True, norm_first=True)
+        self.decoder = nn.TransformerDecoder(layer, 2)
+        self.waypoint_head = nn.Linear(d, 2)  # a step from the previous waypoint
+        self.control_head = nn.Linear(d, 3)
+        self.uncertainty_head = nn.Linear(d, 1)
+        nn.init.trunc_normal_(self.queries, std=0.02)
+
+    def condition(self, batch: dict) -> torch.Tensor:
+        m = torch.stack([batch["speed"], batch["far_target"][:, 0] / 50, batch["far_target"][:, 1] / 50], 1)
+        return self.command(batch["command"]) + self.measurements(m)
+
+    def forward(self, batch: dict) -> dict[str, torch.Tensor]:
+        tokens = self.encoder(batch)
+        queries = self.queries[None] + self.condition(batch)[:, None]
+        h = self.decoder(queries, tokens)
+        waypoints = torch.cumsum(self.waypoint_head(h[:, :WAYPOINTS]), 1)
+        c = self.control_head(h[:, WAYPOINTS])
+        controls = torch.stack([torch.tanh(c[:, 0]), torch.sigmoid(c[:, 1]), torch.sigmoid(c[:, 2])], 1)
+        return {"waypoints": waypoints, "controls": controls,
+                "uncertainty_logit": self.uncertainty_head(h[:, WAYPOINTS + 1])[:, 0]}
+
+
+def driver_loss(out: dict, batch: dict, waypoint_weight: float = 1.0, control_weight: float = 0.5,
+                uncertainty_weight: float = 0.1) -> tuple[torch.Tensor, dict[str, float]]:
+    """L1 on the valid waypoints and on the controls, binary cross-entropy on the uncertainty label where the row
+    has one (task 1 rows do not)."""
+    valid = batch["waypoints_valid"] > 0
+    wp = (out["waypoints"] - batch["waypoints"]).abs().mean((1, 2))
+    wp_l1 = wp[valid].mean() if valid.any() else wp.sum() * 0
+    ctl_l1 = (out["controls"] - batch["controls"]).abs().mean()
+    labelled = batch["uncertainty"] >= 0
+    unc = (F.binary_cross_entropy_with_logits(out["uncertainty_logit"][labelled], batch["uncertainty"][labelled])
+           if labelled.any() else out["uncertainty_logit"].sum() * 0)
+    loss = waypoint_weight * wp_l1 + control_weight * ctl_l1 + uncertainty_weight * unc
+    return loss, {"waypoint_l1": float(wp_l1.detach()), "control_l1": float(ctl_l1.detach()),
+                  "uncertainty_bce": float(unc.detach()) + 0.0}

@@ -1,0 +1,264 @@
+"""The training loop of `pd-train`: one process per GPU (or one CPU process), DistributedDataParallel under
+torchrun, checkpoints and resume, metrics as JSON lines and a plot of the loss curves.
+
+    <out>/metrics.jsonl   {"step", "loss", ...} every log_every steps; {"step", "val_loss", ...} at checkpoints
+    <out>/loss.png        the curves
+    <out>/checkpoints/    see checkpoint.py
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import torch
+import torch.distributed as dist
+from tqdm import tqdm
+
+from promptdrive.datasets.format import open_corpus
+
+from . import checkpoint
+from .data import DRIVER_COLUMNS, LM_COLUMNS, CorpusStream, make_loader
+from .driver import DrivingModel, driver_loss
+from .lm import HFCausalLM, MultiModalLM, TextTokenizer, TinyCausalLM, load_hf_tokenizer, train_tokenizer
+from .presets import Preset
+from .rl import rl_loss
+
+METRICS_FILE = "metrics.jsonl"
+PLOT_FILE = "loss.png"
+TOKENIZER_FILE = "tokenizer.json"
+
+
+@dataclass
+class RunSpec:
+    kind: str  # "driver" or "lm"
+    data: Path
+    out: Path
+    preset: Preset
+    preset_name: str = "tiny"
+    seed: int = 0
+    lm_path: str | None = None
+    device: str | None = None
+    quiet: bool = False
+    val_batches: int = 4
+
+
+def _dist() -> tuple[int, int, int]:
+    """(rank, world, local rank); starts the process group under torchrun."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    return int(os.environ.get("RANK", "0")), world, int(os.environ.get("LOCAL_RANK", "0"))
+
+
+def _to(batch: dict, device: torch.device) -> dict:
+    return {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+
+
+def corpus_texts(data: Path, split: str = "train"):
+    """system + prompt + target of every row of a split, streamed (for training the tokenizer)."""
+    info = open_corpus(data)
+    for shard in info.shards:
+        if shard["split"] != split:
+            continue
+        for rb in pq.ParquetFile(Path(data) / shard["path"]).iter_batches(columns=["system", "prompt", "target"]):
+            d = rb.to_pydict()
+            yield from (f"{s}\n{p}\n{t}" for s, p, t in zip(d["system"], d["prompt"], d["target"]))
+
+
+def build_model(spec: RunSpec, tokenizer: TextTokenizer | None) -> torch.nn.Module:
+    if spec.kind == "driver":
+        return DrivingModel(spec.preset.encoder)
+    lm = (HFCausalLM(spec.lm_path, tokenizer) if spec.lm_path
+          else TinyCausalLM(spec.preset.lm, len(tokenizer)))
+    return MultiModalLM(spec.preset.encoder, lm, tokenizer)
+
+
+def lm_tokenizer(spec: RunSpec, rank: int) -> TextTokenizer:
+    """The LM's tokenizer: the HF model's own, or a BPE trained on the corpus (once, by rank 0) and kept in --out."""
+    if spec.lm_path:
+        return load_hf_tokenizer(spec.lm_path)
+    path = spec.out / TOKENIZER_FILE
+    if rank == 0 and not path.is_file():
+        tok = train_tokenizer(corpus_texts(spec.data), spec.preset.lm.vocab_size)
+        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+        tok.save(tmp)
+        os.replace(tmp, path)
+    if dist.is_initialized():
+        dist.barrier()
+    return TextTokenizer.load(path)
+
+
+def train(spec: RunSpec) -> dict:
+    """Trains to `spec.preset.train.steps`, resuming from the newest checkpoint in `spec.out`; returns the last
+    metrics."""
+    rank, world, local = _dist()
+    device = torch.device(spec.device or (f"cuda:{local}" if torch.cuda.is_available() else "cpu"))
+    spec.out.mkdir(parents=True, exist_ok=True)
+    cfg = spec.preset.train
+    info = open_corpus(spec.data)  # fails first on a missing or foreign corpus
+    expected = {"kind": spec.kind, "preset": spec.preset.to_dict(), "lm_path": spec.lm_path}
+    ckpt = checkpoint.latest(spec.out)
+    state = None
+    if ckpt is not None:
+        state = checkpoint.read_state(ckpt)
+        checkpoint.check_compatible(ckpt, state, expected)
+    torch.manual_seed(spec.seed)
+    tokenizer = lm_tokenizer(spec, rank) if spec.kind == "lm" else None
+    model = build_model(spec, tokenizer).to(device)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    generator = torch.Generator().manual_seed(spec.seed + 1000 * rank)
+    step = 0
+    if ckpt is not None:
+        checkpoint.load(ckpt, model, optimizer, generator)
+        step = state["step"]
+        for group in optimizer.param_groups:  # training settings may change on resume
+            group["lr"], group["weight_decay"] = cfg.lr, cfg.weight_decay
+    metrics_path = spec.out / METRICS_FILE
+    if rank == 0:
+        _truncate_metrics(metrics_path, step)
+    net = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
+    stream = CorpusStream(spec.data, "train", LM_COLUMNS if spec.kind == "lm" else DRIVER_COLUMNS, cfg.batch_size,
+                          spec.seed, cfg.augment_deg if spec.kind == "driver" else 0.0,
+                          spec.preset.encoder.lidar_input, start_batch=step, rank=rank, world=world,
+                          workers=cfg.num_workers)
+    has_val = info.counts.get("validation", 0) > 0
+    run_state = {"kind": spec.kind, "preset": spec.preset.to_dict(), "preset_name": spec.preset_name,
+                 "lm_path": spec.lm_path, "data": str(spec.data), "seed": spec.seed, "world": world,
+                 "corpus_version": info.version, "corpus_source": info.source_run}
+    last: dict = {}
+    bar = tqdm(total=cfg.steps, initial=step, unit="step", desc=f"pd-train {spec.kind}", file=sys.stderr,
+               disable=spec.quiet or rank != 0, dynamic_ncols=True)
+    window_start, window_samples = time.perf_counter(), 0
+    model.train()
+    loader = iter(make_loader(stream))
+    while step < cfg.steps:
+        batch = _to(next(loader), device)
+        for group in optimizer.param_groups:
+            group["lr"] = cfg.lr * min(1.0, (step + 1) / max(1, cfg.warmup_steps))  # warm-up, then constant
+        if spec.kind == "driver":
+            out = net(batch)
+            loss, parts = driver_loss(out, batch, cfg.waypoint_weight, cfg.control_weight, cfg.uncertainty_weight)
+        else:
+            loss, aux = net(batch)
+            parts = {"mle": float(loss.detach())}
+            if cfg.rl_weight > 0:
+                rl, rl_parts = rl_loss(model, batch, aux, cfg.rl_samples, cfg.rl_rollouts, cfg.rl_clip,
+                                       cfg.rl_max_new_tokens, generator)
+                loss = loss + cfg.rl_weight * rl
+                parts.update(rl_parts, rl=float(rl.detach()))
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"step {step + 1}: loss is {float(loss)}; lower --set lr (now {cfg.lr})")
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        optimizer.step()
+        step += 1
+        window_samples += len(batch["sample_id"]) * world
+        bar.update(1)
+        bar.set_postfix(loss=f"{float(loss.detach()):.3f}")
+        if step % cfg.log_every == 0 or step == cfg.steps:
+            now = time.perf_counter()
+            last = {"step": step, "loss": float(loss.detach()), **parts, "lr": optimizer.param_groups[0]["lr"],
+                    "samples_per_s": window_samples / max(now - window_start, 1e-9)}
+            window_start, window_samples = now, 0
+            if rank == 0:
+                _append_metrics(metrics_path, last)
+        if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+            if has_val:
+                val = evaluate(spec, model, device, stream.lidar_input)
+                last.update(val)
+                if rank == 0:
+                    _append_metrics(metrics_path, {"step": step, **val})
+            if rank == 0:
+                checkpoint.save(spec.out, step, model, optimizer, run_state, generator)
+            if world > 1:
+                dist.barrier()
+    bar.close()
+    if rank == 0:
+        plot_metrics(metrics_path, spec.out / PLOT_FILE)
+    if world > 1:
+        dist.destroy_process_group()
+    return last
+
+
+@torch.no_grad()
+def evaluate(spec: RunSpec, model: torch.nn.Module, device: torch.device, lidar_input: str) -> dict:
+    """Loss on the first batches of the validation split (corpus order, no augmentation)."""
+    stream = CorpusStream(spec.data, "validation", LM_COLUMNS if spec.kind == "lm" else DRIVER_COLUMNS,
+                          spec.preset.train.batch_size, spec.seed, 0.0, lidar_input, infinite=False, workers=0)
+    model.eval()
+    totals: dict = {}
+    n = 0
+    for k, batch in enumerate(stream):
+        if k >= spec.val_batches:
+            break
+        batch = _to(batch, device)
+        if spec.kind == "driver":
+            loss, parts = driver_loss(model(batch), batch)
+        else:
+            loss, _ = model(batch)
+            parts = {}
+        for key, v in {"loss": float(loss), **parts}.items():
+            totals[key] = totals.get(key, 0.0) + v
+        n += 1
+    model.train()
+    return {f"val_{k}": v / max(n, 1) for k, v in totals.items()}
+
+
+def read_metrics(path: Path) -> list[dict]:
+    if not path.is_file():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def _append_metrics(path: Path, row: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(row, sort_keys=True) + "\n")
+
+
+def _truncate_metrics(path: Path, step: int) -> None:
+    """On resume, forget what was logged after the checkpoint (those steps run again)."""
+    rows = [r for r in read_metrics(path) if r["step"] <= step]
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in rows))
+    os.replace(tmp, path)
+
+
+def plot_metrics(path: Path, png: Path) -> None:
+    """Training and validation losses against the step, one panel per quantity."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = read_metrics(path)
+    keys = [k for k in ("loss", "waypoint_l1", "control_l1", "mle", "rl", "rl_reward") if any(k in r for r in rows)]
+    if not keys:
+        return
+    fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3.2), squeeze=False)
+    for ax, key in zip(axes[0], keys):
+        for name, label in ((key, "train"), (f"val_{key}", "validation")):
+            pts = [(r["step"], r[name]) for r in rows if name in r and r[name] is not None
+                   and not math.isnan(r[name])]
+            if pts:
+                ax.plot(*zip(*pts), marker="." if label == "validation" else None, label=label)
+        ax.set_xlabel("step")
+        ax.set_title(key)
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    tmp = png.with_name(f".{png.stem}.tmp-{os.getpid()}.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    os.replace(tmp, png)
+
+
+def with_steps(preset: Preset, steps: int | None) -> Preset:
+    return preset if steps is None else replace(preset, train=replace(preset.train, steps=steps))

@@ -1,0 +1,92 @@
+"""pd-train: trains the base driving model or the LM with multi-modal prefix tokens on a PromptDrive corpus.
+
+    pd-train driver --data corpora/demo --out ckpt/driver --preset tiny --steps 200
+    pd-train lm --data corpora/demo --out ckpt/lm --preset tiny --rl-weight 0.1
+    pd-train lm --data corpora/demo --out ckpt/vicuna --lm /models/vicuna-7b --preset paper   # a local HF causal LM
+    torchrun --nproc_per_node 4 -m promptdrive.trainer.pd_train driver --data ... --out ...   # DDP
+
+Running the same command again resumes from the newest checkpoint in --out (a larger --steps trains on).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="pd-train", description=__doc__.split("\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("model", choices=("driver", "lm"), help="the base driving model, or the LM")
+    p.add_argument("--data", type=Path, required=True, help="a corpus folder (pd-describe --out)")
+    p.add_argument("--out", type=Path, required=True, help="checkpoints, metrics.jsonl and loss.png go here")
+    p.add_argument("--preset", default="tiny", help="model and training sizes: tiny (a CPU, minutes) or paper")
+    p.add_argument("--steps", type=int, default=None, help="optimizer steps in all (default: the preset's)")
+    p.add_argument("--batch-size", type=int, default=None, help="rows per step and rank (default: the preset's)")
+    p.add_argument("--lr", type=float, default=None, help="learning rate (default: the preset's)")
+    p.add_argument("--rl-weight", type=float, default=None, help="lm: λ of the reward-guided loss (0: MLE only)")
+    p.add_argument("--workers", type=int, default=None, help="data-loading processes per rank (0: in the trainer)")
+    p.add_argument("--lm", dest="lm_path", default=None, help="lm: a local Hugging Face causal LM folder instead "
+                   "of the small decoder")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override any preset field, e.g. --set encoder.c1=32 --set train.log_every=1")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 ... (default: the local GPU if any)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        import torch  # noqa: F401
+        import safetensors  # noqa: F401
+    except ImportError as e:
+        print(f"pd-train: error: {e.name} is not installed; install the trainer with "
+              "pip install 'promptdrive[train]' (torch==2.13.0)", file=sys.stderr)
+        return 2
+    from promptdrive.datasets.format import CorpusVersionError
+
+    from .checkpoint import CheckpointProblem
+    from .data import CorpusProblem
+    from .loop import RunSpec, train, with_steps
+    from .presets import PRESETS
+
+    try:
+        if args.preset not in PRESETS:
+            raise ValueError(f"--preset {args.preset!r}: expected one of {', '.join(PRESETS)}")
+        overrides = list(args.overrides)
+        for flag, key in (("batch_size", "train.batch_size"), ("lr", "train.lr"), ("rl_weight", "train.rl_weight"),
+                          ("workers", "train.num_workers")):
+            if getattr(args, flag) is not None:
+                overrides.append(f"{key}={getattr(args, flag)}")
+        preset = with_steps(PRESETS[args.preset].with_overrides(overrides), args.steps)
+        t = preset.train
+        for name, value, low in (("--steps", t.steps, 1), ("--batch-size", t.batch_size, 1),
+                                 ("--workers", t.num_workers, 0)):
+            if value < low:
+                raise ValueError(f"{name} must be at least {low}, got {value}")
+        if t.rl_weight < 0:
+            raise ValueError(f"--rl-weight must be ≥ 0, got {t.rl_weight}")
+        if t.rl_weight > 0 and args.model != "lm":
+            raise ValueError("--rl-weight applies to the lm only")
+        if args.lm_path and args.model != "lm":
+            raise ValueError("--lm applies to pd-train lm only")
+        if args.lm_path and not Path(args.lm_path, "config.json").is_file():
+            raise ValueError(f"--lm {args.lm_path}: not a Hugging Face model folder (no config.json)")
+        spec = RunSpec(args.model, args.data, args.out, preset, args.preset, args.seed, args.lm_path, args.device,
+                       args.quiet)
+        last = train(spec)
+    except (ValueError, FileNotFoundError, CorpusVersionError, CorpusProblem, CheckpointProblem, ImportError) as e:
+        print(f"pd-train: error: {e}", file=sys.stderr)
+        return 2
+    shown = ", ".join(f"{k} {v:.4g}" for k, v in last.items() if k not in ("step", "lr") and isinstance(v, float))
+    print(f"{args.model}: step {last.get('step')}; {shown}")
+    print(f"checkpoints: {args.out / 'checkpoints'}  metrics: {args.out / 'metrics.jsonl'}  "
+          f"plot: {args.out / 'loss.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,114 @@
+"""Model and training sizes: the `paper` preset carries the paper's constants (DESIGN.md section 8), `tiny` trains
+on one CPU core in minutes. Every field can be overridden by name from the command line (`--set key=value`)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, replace
+
+
+@dataclass(frozen=True)
+class EncoderConfig:
+    """The joint token encoder. Image input 3×160×704 (the three 60° views side by side); LiDAR as
+    PointPillars-style pillars scattered on the 256×256 BEV grid (or the 2-channel TransFuser histogram)."""
+
+    lidar_input: str = "pillars"  # "pillars" (PointPillars pillar features) or "bev" (2-channel histogram)
+    pillar_channels: int = 33  # channels of the scattered pillar features (the paper's 33×256×256)
+    c1: int = 72  # channels after the first conv block: image C1×40×176, LiDAR C1×64×64
+    c2: int = 216  # after the second: image C2×20×88, LiDAR C2×32×32
+    fusion_width: int = 512  # cross-modal self-attention: 2 layers of this width and 4 heads after each block
+    fusion_heads: int = 4
+    fusion_layers: int = 2
+    fusion_anchors: tuple = (5, 22, 8, 8)  # image rows, cols and LiDAR rows, cols the maps are pooled to for it
+    token_dim: int = 512  # joint tokens: 2×2 patches of the stride-8 maps (16×16 input pixels) -> 10×44 + 16×16
+    token_pool: int = 1  # average-pools the token grids by this factor (tiny: fewer tokens)
+    encoder_layers: int = 4
+    encoder_heads: int = 8
+    dropout: float = 0.0
+
+
+@dataclass(frozen=True)
+class LMConfig:
+    """The small causal decoder (ignored with --lm PATH, which takes a Hugging Face causal LM)."""
+
+    vocab_size: int = 2000  # BPE vocabulary trained on the corpus text
+    width: int = 512
+    layers: int = 8
+    heads: int = 8
+    max_len: int = 1536  # text tokens + joint tokens
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    batch_size: int = 8
+    lr: float = 3e-4
+    weight_decay: float = 0.01
+    warmup_steps: int = 50
+    steps: int = 1000
+    grad_clip: float = 1.0
+    augment_deg: float = 20.0  # TransFuser's angular viewpoint augmentation, uniform in ±this
+    checkpoint_every: int = 200
+    log_every: int = 10
+    num_workers: int = 1  # DataLoader processes per rank
+    rl_weight: float = 0.0  # λ in L = L_MLE + λ·L_rl (lm only)
+    rl_samples: int = 2  # batch rows that get sampled actions and Monte Carlo rewards per step
+    rl_rollouts: int = 2  # Monte Carlo completions per parameter position
+    rl_clip: float = 0.2  # PPO ratio clip
+    rl_max_new_tokens: int = 80
+    waypoint_weight: float = 1.0
+    control_weight: float = 0.5
+    uncertainty_weight: float = 0.1
+
+
+@dataclass(frozen=True)
+class Preset:
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    lm: LMConfig = field(default_factory=LMConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Preset":
+        enc = dict(d["encoder"])
+        enc["fusion_anchors"] = tuple(enc["fusion_anchors"])
+        return cls(EncoderConfig(**enc), LMConfig(**d["lm"]), TrainConfig(**d["train"]))
+
+    def with_overrides(self, items: list[str]) -> "Preset":
+        """`section.key=value` or `key=value` (searched in every section); types follow the field's default."""
+        out = self
+        for item in items:
+            key, sep, raw = item.partition("=")
+            if not sep:
+                raise ValueError(f"--set {item!r}: expected key=value")
+            section, _, name = key.rpartition(".")
+            sections = [section] if section else ["encoder", "lm", "train"]
+            for sec in sections:
+                if sec not in ("encoder", "lm", "train"):
+                    raise ValueError(f"--set {item!r}: unknown section {sec!r} (encoder, lm, train)")
+                cfg = getattr(out, sec)
+                match = {f.name: f for f in fields(cfg)}.get(name)
+                if match is None:
+                    continue
+                default = getattr(cfg, name)
+                try:
+                    value = (tuple(int(v) for v in raw.split(",")) if isinstance(default, tuple)
+                             else type(default)(raw) if not isinstance(default, bool) else raw.lower() in ("1", "true"))
+                except ValueError:
+                    raise ValueError(f"--set {item!r}: {name} expects a {type(default).__name__}") from None
+                out = replace(out, **{sec: replace(cfg, **{name: value})})
+                break
+            else:
+                raise ValueError(f"--set {item!r}: no field {name!r} in {', '.join(sections)}")
+        return out
+
+
+PRESETS = {
+    "paper": Preset(),
+    "tiny": Preset(
+        encoder=EncoderConfig(pillar_channels=8, c1=16, c2=32, fusion_width=64, fusion_heads=4, fusion_layers=1,
+                              token_dim=64, token_pool=4, encoder_layers=2, encoder_heads=4),
+        lm=LMConfig(vocab_size=600, width=128, layers=2, heads=4, max_len=512),
+        train=TrainConfig(batch_size=4, lr=1e-3, warmup_steps=5, steps=200, checkpoint_every=50, log_every=5),
+    ),
+}
