@@ -60,6 +60,20 @@ class NumberCodec:
         return round(float(value), decimals) + 0.0
 
     # --- parsing -------------------------------------------------------------------------------------------------
+    def parameter_spans(self, text: str) -> list[tuple[int, int]]:
+        """Character spans of the driving parameters in `text` (each waypoint coordinate, steer, throttle,
+        brake), found as `parse` finds them: the tokens a reward-guided loss may touch."""
+        spans = []
+        m = re.search(rf"waypoints?\s*[:=]?\s*((?:{_PAIR}\s*,?\s*)+)", text, re.IGNORECASE)
+        if m:
+            spans += [(m.start(1) + n.start(), m.start(1) + n.end()) for n in re.finditer(_NUM, m.group(1))]
+        for name in ("steer", "throttle", "brake"):
+            c = re.search(rf"\b{name}\b\s*[:=]?\s*({_NUM})", text[m.end() if m else 0:], re.IGNORECASE)
+            if c:
+                off = m.end() if m else 0
+                spans.append((off + c.start(1), off + c.end(1)))
+        return sorted(spans)
+
     def parse(self, text: str) -> "Parsed":
         """Every field the text carries; `missing` names the ones it does not."""
         out = Parsed()

@@ -49,12 +49,17 @@ class Unit:
     stop: int
 
 
+def require_corpus(root: Path):
+    """The corpus's info (its version checked), or a CorpusProblem naming the folder."""
+    if not Path(root).is_dir():
+        raise CorpusProblem(f"--data {root}: no such folder (build a corpus with pd-describe RUN --out {root})")
+    return open_corpus(root)
+
+
 def split_units(root: str | Path, split: str) -> list[Unit]:
     """The units of `split`, in shard and row order (checks the corpus's version on the way)."""
     root = Path(root)
-    if not root.exists():
-        raise CorpusProblem(f"--data {root}: no such folder (build a corpus with pd-describe RUN --out {root})")
-    info = open_corpus(root)
+    info = require_corpus(root)
     shards = [s for s in info.shards if s["split"] == split]
     if not shards:
         have = ", ".join(f"{k} {v}" for k, v in info.counts.items() if v) or "no rows"
@@ -196,8 +201,10 @@ class CorpusStream(torch.utils.data.IterableDataset):
 
     def __iter__(self):
         info = torch.utils.data.get_worker_info()
-        worker = info.id if info is not None else 0
         workers = info.num_workers if info is not None else 1
+        # The DataLoader asks its worker 0 first: on resume that must be the worker whose turn batch
+        # `start_batch` is, so loader worker w plays the part of worker (w + start_batch) % workers.
+        worker = ((info.id if info is not None else 0) + self.start_batch) % workers
         stream, streams = self.rank * workers + worker, self.world * workers
         # Batches this worker yielded before `start_batch` (global batch k comes from worker k % workers).
         skip_rows = max(0, -(-(self.start_batch - worker) // workers)) * self.batch_size

@@ -24,7 +24,7 @@ from tqdm import tqdm
 from promptdrive.datasets.format import open_corpus
 
 from . import checkpoint
-from .data import DRIVER_COLUMNS, LM_COLUMNS, CorpusStream, make_loader
+from .data import DRIVER_COLUMNS, LM_COLUMNS, CorpusStream, make_loader, require_corpus
 from .driver import DrivingModel, driver_loss
 from .lm import HFCausalLM, MultiModalLM, TextTokenizer, TinyCausalLM, load_hf_tokenizer, train_tokenizer
 from .presets import Preset
@@ -102,7 +102,7 @@ def train(spec: RunSpec) -> dict:
     device = torch.device(spec.device or (f"cuda:{local}" if torch.cuda.is_available() else "cpu"))
     spec.out.mkdir(parents=True, exist_ok=True)
     cfg = spec.preset.train
-    info = open_corpus(spec.data)  # fails first on a missing or foreign corpus
+    info = require_corpus(spec.data)  # fails first on a missing or foreign corpus
     expected = {"kind": spec.kind, "preset": spec.preset.to_dict(), "lm_path": spec.lm_path}
     ckpt = checkpoint.latest(spec.out)
     state = None
@@ -252,7 +252,8 @@ def plot_metrics(path: Path, png: Path) -> None:
         ax.set_xlabel("step")
         ax.set_title(key)
         ax.grid(alpha=0.3)
-        ax.legend()
+        if ax.lines:
+            ax.legend()
     fig.tight_layout()
     tmp = png.with_name(f".{png.stem}.tmp-{os.getpid()}.png")
     fig.savefig(tmp, dpi=90)

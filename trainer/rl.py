@@ -16,7 +16,7 @@ import re
 import torch
 import torch.nn.functional as F
 
-from promptdrive.descriptor.codec import NUMBER, NumberCodec
+from promptdrive.descriptor.codec import NumberCodec
 
 from .lm import MultiModalLM
 
@@ -58,13 +58,6 @@ def clipped_pg_loss(logits: torch.Tensor, tokens: torch.Tensor, old_logp: torch.
     return -(surrogate * m).sum() / m.sum().clamp(min=1)
 
 
-def number_spans(text: str, start: int) -> list[tuple[int, int]]:
-    """Character spans of the numbers of the action line that begins at `start` (up to its end of line)."""
-    end = text.find("\n", start)
-    end = len(text) if end < 0 else end
-    return [(m.start(), m.end()) for m in re.finditer(NUMBER, text[:end]) if m.start() >= start]
-
-
 def token_spans(tokenizer, ids: list[int]) -> list[tuple[int, int]]:
     """Character span of each token of `ids` in decode(ids) (by incremental decoding)."""
     spans, prev = [], 0
@@ -96,7 +89,7 @@ def rl_loss(model: MultiModalLM, batch: dict, aux: dict, rows: int, rollouts: in
             continue
         spans = token_spans(tok, prefix + sampled)[len(prefix):]
         text = tok.decode(prefix + sampled)
-        numbers = number_spans(text, len(tok.decode(prefix)))
+        numbers = [(a, b) for a, b in codec.parameter_spans(text) if a >= len(tok.decode(prefix))]
         # The last token of each number, and which tokens belong to it.
         owner = [next((k for k, (a, b) in enumerate(numbers) if s < b and e > a), None) for s, e in spans]
         last = {k: j for j, k in enumerate(owner) if k is not None}

@@ -1,0 +1,328 @@
+"""The trainer on a real corpus: a few short SUMO routes collected with all sensors and described, then streamed,
+encoded at the paper's sizes, trained tiny for a few steps (driver and LM), checkpointed and resumed."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+torch = pytest.importorskip("torch", reason="the trainer needs torch: pip install 'promptdrive[train]'")
+
+from promptdrive.collector.collect import collect  # noqa: E402
+from promptdrive.collector.config import CollectConfig  # noqa: E402
+from promptdrive.datasets.format import INFO_FILE, CorpusInfo, ShardWriter, open_corpus  # noqa: E402
+from promptdrive.descriptor.codec import NumberCodec  # noqa: E402
+from promptdrive.descriptor.describe import describe_run  # noqa: E402
+from promptdrive.trainer import checkpoint  # noqa: E402
+from promptdrive.trainer.data import (  # noqa: E402
+    BEV_SIZE, CAMERA_PX_PER_DEG, DRIVER_COLUMNS, LM_COLUMNS, CorpusProblem, CorpusStream, make_loader, rotation,
+)
+from promptdrive.trainer.driver import DrivingModel  # noqa: E402
+from promptdrive.trainer.lm import MultiModalLM, TinyCausalLM, train_tokenizer  # noqa: E402
+from promptdrive.trainer.loop import TOKENIZER_FILE, read_metrics  # noqa: E402
+from promptdrive.trainer.pd_train import main  # noqa: E402
+from promptdrive.trainer.presets import PRESETS, Preset  # noqa: E402
+from promptdrive.trainer.rl import PARSE_PENALTY, clipped_pg_loss, token_spans  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def corpus(tmp_path_factory):
+    root = tmp_path_factory.mktemp("trainer")
+    collect(CollectConfig(routes=3, towns=["grid-small-v1"], route_length=100.0, seed=5), root / "run", 2, quiet=True)
+    describe_run(root / "run", root / "corpus", quiet=True)
+    return root / "corpus"
+
+
+def subset(corpus: Path, out: Path, n: int) -> Path:
+    """A corpus of the first `n` train rows of `corpus`, written by the corpus's own writer."""
+    src = open_corpus(corpus)
+    shard = next(s for s in src.shards if s["split"] == "train")
+    rows = pq.read_table(corpus / shard["path"]).slice(0, n).to_pylist()
+    writer = ShardWriter(out, "train")
+    for row in rows:
+        writer.add(row)
+    info = CorpusInfo(counts={"train": n}, task_counts={"1": n}, source_run=src.source_run, shards=writer.close())
+    (out / INFO_FILE).write_text(info.to_json())
+    return out
+
+
+def first_batch(corpus: Path, n: int, columns=DRIVER_COLUMNS, lidar_input="pillars") -> dict:
+    return next(iter(CorpusStream(corpus, "train", columns, n, infinite=False, workers=0, lidar_input=lidar_input)))
+
+
+def test_paper_sizes_every_module_one_forward_pass(corpus):
+    cfg = PRESETS["paper"].encoder
+    batch = first_batch(corpus, 1, LM_COLUMNS)
+    model = DrivingModel(cfg).eval()
+    with torch.no_grad():
+        maps = model.encoder.feature_maps(batch)
+        assert tuple(maps["image"].shape) == (1, 3, 160, 704)
+        assert tuple(maps["lidar"].shape) == (1, 33, 256, 256)  # the paper's pillar BEV feature
+        assert tuple(maps["image1"].shape) == (1, 72, 40, 176) and tuple(maps["lidar1"].shape) == (1, 72, 64, 64)
+        assert tuple(maps["image2"].shape) == (1, 216, 20, 88) and tuple(maps["lidar2"].shape) == (1, 216, 32, 32)
+        tokens = model.encoder(batch)
+        assert tuple(tokens.shape) == (1, 10 * 44 + 16 * 16, 512)
+        out = model(batch)
+    assert tuple(out["waypoints"].shape) == (1, 4, 2) and tuple(out["controls"].shape) == (1, 3)
+    assert tuple(out["uncertainty_logit"].shape) == (1,)
+    assert -1 <= float(out["controls"][0, 0]) <= 1 and 0 <= float(out["controls"][0, 1]) <= 1
+    attn = model.encoder.fusion1.attention.layers[0]
+    assert attn.self_attn.embed_dim == 512 and attn.self_attn.num_heads == 4
+    assert len(model.encoder.fusion1.attention.layers) == 2 and len(model.encoder.encoder.layers) == 4
+    tok = train_tokenizer((batch["system"][0] + batch["prompt"][0] + batch["target"][0],), 300)
+    lm = MultiModalLM(cfg, TinyCausalLM(PRESETS["paper"].lm, len(tok)), tok).eval()
+    with torch.no_grad():
+        loss, aux = lm(batch)
+    assert aux["ids"].shape[1] > 696 and math.isfinite(float(loss))
+    assert int((aux["ids"] == tok.mm_id).sum()) == 696  # every joint token stands in the prompt
+
+
+def test_bev_input_shapes(corpus):
+    cfg = PRESETS["tiny"].encoder.__class__(**{**PRESETS["tiny"].encoder.__dict__, "lidar_input": "bev"})
+    batch = first_batch(corpus, 2, lidar_input="bev")
+    assert tuple(batch["bev"].shape) == (2, 2, BEV_SIZE, BEV_SIZE) and int(batch["bev"].max()) > 0
+    out = DrivingModel(cfg)(batch)
+    assert tuple(out["waypoints"].shape) == (2, 4, 2)
+
+
+def test_stream_splits_units_across_ranks_and_workers_without_overlap(corpus):
+    one = [i for b in CorpusStream(corpus, batch_size=7, infinite=False, workers=0) for i in b["sample_id"]]
+    assert len(one) == len(set(one)) == CorpusStream(corpus, workers=0).rows()
+    parts = []
+    for rank in range(2):
+        stream = CorpusStream(corpus, batch_size=7, infinite=False, rank=rank, world=2, workers=2)
+        assert stream.workers == 2
+        parts.append([i for b in make_loader(stream) for i in b["sample_id"]])
+    assert not set(parts[0]) & set(parts[1])
+    assert sorted(parts[0] + parts[1]) == sorted(one)
+
+
+def test_stream_resumes_at_a_batch_without_replaying(corpus):
+    def ids(start, n):
+        loader = make_loader(CorpusStream(corpus, batch_size=4, seed=3, augment_deg=20, start_batch=start, workers=2))
+        out = []
+        for k, b in zip(range(n), loader):
+            out.append((b["sample_id"], b["augment_deg"].tolist()))
+        return out
+
+    whole = ids(0, 9)
+    assert ids(5, 4) == whole[5:]
+    assert len({i for b, _ in whole for i in b}) == 36  # shuffled across units, no row twice in 9 batches
+
+
+def test_angular_augmentation_rotates_lidar_labels_and_camera_together(corpus):
+    plain = first_batch(corpus, 1, lidar_input="bev")
+    stream = CorpusStream(corpus, batch_size=1, augment_deg=20, seed=1, workers=0, lidar_input="bev")
+    for batch in stream:
+        if batch["sample_id"] == plain["sample_id"] and abs(float(batch["augment_deg"][0])) > 5:
+            break
+    else:
+        pytest.skip("the first row came without a large angle")
+    deg = float(batch["augment_deg"][0])
+    rot = torch.from_numpy(rotation(-math.radians(deg)))
+    assert torch.allclose(batch["waypoints"][0], plain["waypoints"][0] @ rot.T, atol=1e-5)
+    assert torch.allclose(batch["far_target"][0], plain["far_target"][0] @ rot.T, atol=1e-4)
+    # A target straight ahead turns to the side the ego did not turn to.
+    if float(plain["far_target"][0, 0]) > 5 and abs(float(plain["far_target"][0, 1])) < 0.5:
+        assert math.copysign(1, float(batch["far_target"][0, 1])) == -math.copysign(1, deg)
+    px = int(round(deg * CAMERA_PX_PER_DEG))
+    a, b = plain["image"][0], batch["image"][0]
+    if px > 0:
+        assert torch.equal(b[..., px:], a[..., :-px]) and int(b[..., :px].max()) == 0
+    else:
+        assert torch.equal(b[..., :px], a[..., -px:]) and int(b[..., px:].max()) == 0
+    assert not torch.equal(a, b) and not torch.equal(plain["bev"], batch["bev"])
+    # The LiDAR rotates with the labels: total returns kept within the grid's clipping.
+    assert abs(int(plain["bev"].sum()) - int(batch["bev"].sum())) < 0.3 * int(plain["bev"].sum())
+
+
+def _eval_waypoint_l1(model, batch) -> float:
+    model.eval()
+    with torch.no_grad():
+        out = model(batch)
+    return float((out["waypoints"] - batch["waypoints"]).abs().mean())
+
+
+def test_tiny_driver_overfits_twenty_frames(corpus, tmp_path):
+    small = subset(corpus, tmp_path / "c20", 20)
+    batch = first_batch(small, 20)
+    torch.manual_seed(0)  # the model pd-train --seed 0 starts from
+    before = _eval_waypoint_l1(DrivingModel(PRESETS["tiny"].encoder), batch)
+    out = tmp_path / "ck"
+    assert main(["driver", "--data", str(small), "--out", str(out), "--steps", "100", "--batch-size", "5",
+                 "--quiet", "--set", "augment_deg=0", "--workers", "0"]) == 0
+    model = DrivingModel(PRESETS["tiny"].encoder)
+    checkpoint.load(checkpoint.latest(out), model, None, None)
+    after = _eval_waypoint_l1(model, batch)
+    assert after < before / 10, (before, after)
+    assert (out / "loss.png").stat().st_size > 5000
+    rows = read_metrics(out / "metrics.jsonl")
+    assert rows[-1]["step"] == 100 and rows[-1]["waypoint_l1"] < rows[0]["waypoint_l1"]
+
+
+def test_tiny_lm_overfits_and_writes_waypoints_the_codec_reads(corpus, tmp_path):
+    small = subset(corpus, tmp_path / "c4", 4)
+    out = tmp_path / "lm"
+    assert main(["lm", "--data", str(small), "--out", str(out), "--steps", "150", "--batch-size", "4",
+                 "--quiet", "--workers", "0", "--set", "warmup_steps=10"]) == 0
+    rows = read_metrics(out / "metrics.jsonl")
+    assert rows[-1]["mle"] < 0.2 * rows[0]["mle"], (rows[0], rows[-1])
+    state = checkpoint.read_state(checkpoint.latest(out))
+    preset = Preset.from_dict(state["preset"])
+    from promptdrive.trainer.lm import TextTokenizer
+
+    tok = TextTokenizer.load(out / TOKENIZER_FILE)
+    model = MultiModalLM(preset.encoder, TinyCausalLM(preset.lm, len(tok)), tok)
+    checkpoint.load(checkpoint.latest(out), model, None, None)
+    model.eval()
+    batch = first_batch(small, 4, LM_COLUMNS)
+    joint = model.encoder(batch)
+    contexts = [model.context_ids(s, p) for s, p in zip(batch["system"], batch["prompt"])]
+    texts = [tok.decode(ids) for ids in model.generate(contexts, joint, 160)]
+    codec = NumberCodec()
+    for text, truth in zip(texts, batch["waypoints"]):
+        parsed = codec.parse(text)
+        assert parsed.waypoints is not None and len(parsed.waypoints) == 4, text
+        assert float((torch.tensor(parsed.waypoints) - truth).abs().mean()) < 0.5, text
+    # Reward-guided tuning from there: sampled actions parse, so the Monte Carlo rewards are errors in metres.
+    assert main(["lm", "--data", str(small), "--out", str(out), "--steps", "152", "--batch-size", "4", "--quiet",
+                 "--workers", "0", "--rl-weight", "0.5", "--set", "rl_samples=2", "--set", "rl_rollouts=1",
+                 "--set", "log_every=1"]) == 0
+    rl = [r for r in read_metrics(out / "metrics.jsonl") if r["step"] > 150 and "rl" in r]
+    assert [r["step"] for r in rl] == [151, 152]
+    assert all(-PARSE_PENALTY < r["rl_reward"] <= 0 and r["loss"] == pytest.approx(r["mle"] + 0.5 * r["rl"])
+               for r in rl), rl
+
+
+def test_rl_loss_has_gradient_only_on_number_tokens(corpus):
+    batch = first_batch(corpus, 2, LM_COLUMNS)
+    tok = train_tokenizer([t for t in batch["target"]] * 3, 300)
+    text = batch["target"][0]
+    start = text.index("waypoints")
+    ids, _ = tok.encode(text)
+    spans = token_spans(tok, ids)
+    assert tok.decode(ids) == text  # byte-level BPE: what the LM writes, the codec reads as written
+    numbers = NumberCodec().parameter_spans(text)
+    assert len(numbers) == 8 + 3  # 4 waypoints × 2 and steer, throttle, brake
+    assert all(a > start for a, _ in numbers)
+    mask = torch.tensor([any(s < b and e > a for a, b in numbers) for s, e in spans])
+    for (s, e), m in zip(spans, mask):
+        assert m == bool(set(text[s:e].strip()) <= set("0123456789.-+") and text[s:e].strip()) or not m
+    logits = torch.randn(len(ids), len(tok), requires_grad=True)
+    tokens = torch.tensor(ids)
+    with torch.no_grad():
+        old = torch.log_softmax(logits, -1).gather(1, tokens[:, None])[:, 0]
+    adv = torch.randn(len(ids))
+    clipped_pg_loss(logits, tokens, old, adv, mask, 0.2).backward()
+    per_token = logits.grad.abs().sum(1)
+    assert float(per_token[~mask].max()) == 0.0
+    assert bool((per_token[mask] > 0).all())
+
+
+def test_resume_continues_at_the_same_step_and_loss(corpus, tmp_path):
+    args = ["driver", "--data", str(corpus), "--batch-size", "2", "--quiet", "--workers", "2",
+            "--set", "log_every=1", "--set", "checkpoint_every=3"]
+    assert main(args + ["--out", str(tmp_path / "a"), "--steps", "6"]) == 0
+    assert main(args + ["--out", str(tmp_path / "b"), "--steps", "3"]) == 0
+    assert checkpoint.read_state(checkpoint.latest(tmp_path / "b"))["step"] == 3
+    assert main(args + ["--out", str(tmp_path / "b"), "--steps", "6"]) == 0
+    a = {r["step"]: r["loss"] for r in read_metrics(tmp_path / "a" / "metrics.jsonl")}
+    b = {r["step"]: r["loss"] for r in read_metrics(tmp_path / "b" / "metrics.jsonl")}
+    assert sorted(b) == [1, 2, 3, 4, 5, 6]
+    for step in (4, 5, 6):
+        assert b[step] == pytest.approx(a[step], rel=1e-5), step
+
+
+def test_checkpoints_are_safetensors_and_pickle_is_refused(corpus, tmp_path):
+    out = tmp_path / "ck"
+    assert main(["driver", "--data", str(corpus), "--out", str(out), "--steps", "1", "--quiet", "--workers",
+                 "0"]) == 0
+    step = checkpoint.latest(out)
+    assert sorted(p.name for p in step.iterdir()) == ["model.safetensors", "optimizer.safetensors", "state.json"]
+    state = json.loads((step / "state.json").read_text())
+    assert state["kind"] == "driver" and state["step"] == 1 and state["preset"]["encoder"]["c1"] == 16
+    torch.save({"x": 1}, step / "model.pt")
+    with pytest.raises(checkpoint.CheckpointProblem, match="safetensors only"):
+        checkpoint.load(step, DrivingModel(PRESETS["tiny"].encoder), None, None)
+
+
+@pytest.mark.parametrize("case, needle", [
+    ("missing", "no such folder"),
+    ("version", "corpus format 0.1"),
+    ("mismatch", "encoder: c1 (16 there, 8 here)"),
+    ("preset", "--preset 'huge'"),
+    ("set", "no field 'nope'"),
+    ("split", "no 'train' rows"),
+])
+def test_bad_input_exits_2_and_names_it(corpus, tmp_path, capsys, case, needle):
+    data, out, extra = corpus, tmp_path / "ck", []
+    if case == "missing":
+        data = tmp_path / "nowhere"
+    elif case == "version":
+        data = tmp_path / "old"
+        data.mkdir()
+        info = json.loads((corpus / INFO_FILE).read_text())
+        (data / INFO_FILE).write_text(json.dumps(dict(info, version="0.1")))
+    elif case == "mismatch":
+        assert main(["driver", "--data", str(corpus), "--out", str(out), "--steps", "1", "--quiet",
+                     "--workers", "0"]) == 0
+        extra = ["--steps", "2", "--set", "encoder.c1=8"]
+    elif case == "preset":
+        extra = ["--preset", "huge"]
+    elif case == "set":
+        extra = ["--set", "nope=1"]
+    elif case == "split":
+        data = tmp_path / "empty"
+        data.mkdir()
+        info = json.loads((corpus / INFO_FILE).read_text())
+        (data / INFO_FILE).write_text(json.dumps(dict(info, shards=[], counts={})))
+    capsys.readouterr()
+    assert main(["driver", "--data", str(data), "--out", str(out), "--quiet", "--workers", "0"] + extra) == 2
+    err = capsys.readouterr().err
+    assert needle in err, err
+    assert "Traceback" not in err
+
+
+def test_hugging_face_causal_lm_trains_through_the_same_path(corpus, tmp_path):
+    transformers = pytest.importorskip("transformers")
+    small = subset(corpus, tmp_path / "c4", 4)
+    texts = [t for b in [first_batch(small, 4, LM_COLUMNS)] for t in b["target"] + b["prompt"] + b["system"]]
+    tok = train_tokenizer(texts, 300)
+    hf_tok = transformers.PreTrainedTokenizerFast(tokenizer_object=tok.tok, eos_token="<eos>", pad_token="<pad>",
+                                                  bos_token="<bos>", additional_special_tokens=["<mm_tokens>"])
+    model = transformers.GPT2LMHeadModel(transformers.GPT2Config(vocab_size=len(hf_tok), n_embd=32, n_layer=1,
+                                                                 n_head=2, n_positions=512))
+    path = tmp_path / "hf-lm"
+    model.save_pretrained(path)
+    hf_tok.save_pretrained(path)
+    out = tmp_path / "ck"
+    assert main(["lm", "--data", str(small), "--out", str(out), "--lm", str(path), "--steps", "3",
+                 "--batch-size", "2", "--quiet", "--workers", "0", "--set", "log_every=1"]) == 0
+    rows = read_metrics(out / "metrics.jsonl")
+    assert len(rows) == 3 and all(math.isfinite(r["mle"]) for r in rows)
+    assert not (out / TOKENIZER_FILE).exists()  # the HF model's own tokenizer was used
+    state = checkpoint.read_state(checkpoint.latest(out))
+    assert state["lm_path"] == str(path)
+
+
+def test_torchrun_two_ranks_train_with_ddp(corpus, tmp_path):
+    out = tmp_path / "ddp"
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
+           "-m", "promptdrive.trainer.pd_train", "driver", "--data", str(corpus), "--out", str(out),
+           "--steps", "2", "--batch-size", "2", "--quiet", "--workers", "0", "--set", "log_every=1"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    state = checkpoint.read_state(checkpoint.latest(out))
+    assert state["world"] == 2 and state["step"] == 2
+    rows = read_metrics(out / "metrics.jsonl")
+    assert [r["step"] for r in rows] == [1, 2]
+    assert np.isfinite([r["loss"] for r in rows]).all()
