@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import json
+import struct
 from collections.abc import Iterator
+from itertools import pairwise
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
+import zstandard
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf.message import DecodeError
@@ -19,6 +23,12 @@ from .logformat import (
     TOPIC_WAYPOINTS, Affordances, EgoFrame, Frame, ObjectFrame, RouteFrame,
 )
 from .routes import Route
+
+_OP_CHUNK, _OP_MESSAGE = 0x06, 0x05  # MCAP record opcodes
+_RECORD = struct.Struct("<BQ")  # opcode, length
+_CHUNK = struct.Struct("<QQQII")  # start time, end time, uncompressed size, crc, length of the compression name
+_MESSAGE = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time; the data follows
+_CUT = (McapError, OSError, ValueError, EOFError, DecodeError, struct.error, zstandard.ZstdError, RuntimeError)
 
 FRAME_TOPICS = (TOPIC_EGO, TOPIC_ROUTE, TOPIC_OBJECTS, TOPIC_AFFORDANCES, TOPIC_EXPERT, TOPIC_WAYPOINTS)
 SENSOR_TOPICS = {TOPIC_CAMERA: CompressedImage, TOPIC_LIDAR: RawImage}  # protobuf, decoded with these classes
@@ -47,13 +57,13 @@ class RouteLog:
                 meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
                 self.summary = None
                 self.infractions: list[dict] = []
-                for _, channel, message in reader.iter_messages(topics=[TOPIC_SUMMARY, TOPIC_INFRACTION]):
-                    record = json.loads(message.data)
-                    if channel.topic == TOPIC_SUMMARY:
+                for _, topic, data in _messages(f, (TOPIC_SUMMARY, TOPIC_INFRACTION), reader):
+                    record = json.loads(data)
+                    if topic == TOPIC_SUMMARY:
                         self.summary = record
                     else:
                         self.infractions.append(record)
-        except (McapError, OSError, ValueError, EOFError) as e:  # mcap raises several kinds on a cut file
+        except _CUT as e:  # mcap raises several kinds on a cut file
             raise LogError(self.path, f"unreadable MCAP ({type(e).__name__}: {e})") from e
         if METADATA_ROUTE not in meta or METADATA_PLAN not in meta:
             raise LogError(self.path, f"missing metadata records {METADATA_ROUTE!r} / {METADATA_PLAN!r}")
@@ -76,23 +86,109 @@ class RouteLog:
         pending_infractions: list[dict] = []
         try:
             with open(self.path, "rb") as f:
-                topics = [*FRAME_TOPICS, *SENSOR_TOPICS, TOPIC_INFRACTION]
-                for _, channel, message in make_reader(f).iter_messages(topics=topics):
-                    if channel.topic == TOPIC_INFRACTION:
-                        pending_infractions.append(json.loads(message.data))
+                topics = (*FRAME_TOPICS, *SENSOR_TOPICS, TOPIC_INFRACTION)
+                for log_time, topic, data in _messages(f, topics):
+                    if topic == TOPIC_INFRACTION:
+                        pending_infractions.append(json.loads(data))
                         continue
-                    if current is not None and message.log_time != current:
+                    if current is not None and log_time != current:
                         yield _frame(ids, parts, pending_infractions)
                         parts, pending_infractions = {}, []
-                    current = message.log_time
-                    if channel.topic in SENSOR_TOPICS:
-                        parts[channel.topic] = SENSOR_TOPICS[channel.topic].FromString(message.data)
+                    current = log_time
+                    if topic in SENSOR_TOPICS:
+                        parts[topic] = SENSOR_TOPICS[topic].FromString(data)
                     else:
-                        parts[channel.topic] = json.loads(message.data)
-        except (McapError, OSError, ValueError, EOFError, DecodeError) as e:
+                        parts[topic] = json.loads(data)
+        except _CUT as e:
             raise LogError(self.path, f"unreadable MCAP ({type(e).__name__}: {e})") from e
         if current is not None:
             yield _frame(ids, parts, pending_infractions)
+
+    def sensor_frames(self) -> Iterator[tuple[bytes | None, np.ndarray | None]]:
+        """(camera JPEG, range image) of every frame that has either, in frame order: what `frames()` gives as
+        `camera_jpeg` and `range_cm` for those frames, reading nothing else (for copying the sensor columns)."""
+        parts: dict[str, object] = {}
+        current = None
+        try:
+            with open(self.path, "rb") as f:
+                for log_time, topic, data in _messages(f, tuple(SENSOR_TOPICS)):
+                    if current is not None and log_time != current:
+                        yield _sensors(parts)
+                        parts = {}
+                    current = log_time
+                    parts[topic] = SENSOR_TOPICS[topic].FromString(data)
+        except _CUT as e:
+            raise LogError(self.path, f"unreadable MCAP ({type(e).__name__}: {e})") from e
+        if current is not None:
+            yield _sensors(parts)
+
+
+def _messages(f: BinaryIO, topics: tuple[str, ...], reader=None) -> Iterator[tuple[int, str, bytes]]:
+    """(log time, topic, data) of the messages on `topics`, in the order of mcap's `iter_messages` (by log time,
+    ties in file order).
+
+    The logs PromptDrive writes have their chunks in time order, so the chunks are read one after the other and
+    their records cut with `struct` (a few times faster than mcap's reader); any other file goes through mcap.
+    `reader`: mcap's reader of `f`, if one is open already."""
+    reader = reader or make_reader(f)
+    summary = reader.get_summary()
+    chunks = summary.chunk_indexes if summary is not None else []
+    in_order = all(a.message_end_time <= b.message_start_time and a.chunk_start_offset < b.chunk_start_offset
+                   for a, b in pairwise(chunks))
+    if not chunks or not in_order or any(not c.message_index_offsets for c in chunks):
+        for _, channel, message in reader.iter_messages(topics=list(topics)):
+            yield message.log_time, channel.topic, message.data
+        return
+    wanted = {cid: ch.topic for cid, ch in summary.channels.items() if ch.topic in topics}
+    for chunk in chunks:
+        if wanted.keys().isdisjoint(chunk.message_index_offsets):
+            continue
+        messages = _chunk_messages(f, chunk, wanted)
+        if any(a[0] > b[0] for a, b in pairwise(messages)):
+            messages.sort(key=lambda m: m[0])  # stable: ties stay in file order, as mcap orders them
+        yield from messages
+
+
+def _chunk_messages(f: BinaryIO, chunk, wanted: dict[int, str]) -> list[tuple[int, str, bytes]]:
+    """The (log time, topic, data) of one chunk's messages on the `wanted` channels, in file order."""
+    f.seek(chunk.chunk_start_offset)
+    raw = f.read(chunk.chunk_length)
+    if len(raw) != chunk.chunk_length or raw[0] != _OP_CHUNK:
+        raise McapError(f"chunk at {chunk.chunk_start_offset}: cut or not a chunk record")
+    pos = _RECORD.size
+    _, _, size, _, name_len = _CHUNK.unpack_from(raw, pos)
+    pos += _CHUNK.size
+    compression = raw[pos:pos + name_len].decode()
+    pos += name_len
+    (length,) = struct.unpack_from("<Q", raw, pos)
+    pos += 8
+    body = raw[pos:pos + length]
+    if compression == "zstd":
+        data = zstandard.ZstdDecompressor().decompress(body, max_output_size=size)
+    elif compression == "lz4":
+        import lz4.frame  # optional, as in mcap; PromptDrive writes zstd
+
+        data = lz4.frame.decompress(body)
+    elif compression == "":
+        data = body
+    else:
+        raise McapError(f"chunk at {chunk.chunk_start_offset}: unknown compression {compression!r}")
+    if len(data) != size:
+        raise McapError(f"chunk at {chunk.chunk_start_offset}: {len(data)} bytes, its header says {size}")
+    out = []
+    pos, end = 0, len(data)
+    record, message, head = _RECORD.unpack_from, _MESSAGE.unpack_from, _RECORD.size + _MESSAGE.size
+    while pos < end:
+        op, length = record(data, pos)
+        if pos + _RECORD.size + length > end:
+            raise McapError(f"chunk at {chunk.chunk_start_offset}: a record runs past its end")
+        if op == _OP_MESSAGE:
+            cid, _, log_time, _ = message(data, pos + _RECORD.size)
+            topic = wanted.get(cid)
+            if topic is not None:
+                out.append((log_time, topic, data[pos + head:pos + _RECORD.size + length]))
+        pos += _RECORD.size + length
+    return out
 
 
 def _frame(ids: dict, parts: dict, infractions: list[dict]) -> Frame:
@@ -102,14 +198,18 @@ def _frame(ids: dict, parts: dict, infractions: list[dict]) -> Frame:
     strip = lambda d: {k: v for k, v in d.items() if k != "frame"}  # noqa: E731
     expert = parts[TOPIC_EXPERT]
     labels = parts[TOPIC_WAYPOINTS]
-    camera = parts.get(TOPIC_CAMERA)
-    lidar = parts.get(TOPIC_LIDAR)
+    camera_jpeg, range_cm = _sensors(parts)
     return Frame(
         **ids, index=index, time=time, ego=EgoFrame(**ego), plan=RouteFrame(**strip(parts[TOPIC_ROUTE])),
         objects=[ObjectFrame(**o) for o in parts[TOPIC_OBJECTS]["objects"]],
         affordances=Affordances(**strip(parts[TOPIC_AFFORDANCES])), reason=expert["reason"],
         waypoints=labels["points"], waypoints_valid=labels["valid"], infractions=infractions,
-        camera_jpeg=camera.data if camera is not None else None,
-        range_cm=np.frombuffer(lidar.data, dtype="<u2").reshape(lidar.height, lidar.width) if lidar is not None
-        else None,
+        camera_jpeg=camera_jpeg, range_cm=range_cm,
     )
+
+
+def _sensors(parts: dict) -> tuple[bytes | None, np.ndarray | None]:
+    camera = parts.get(TOPIC_CAMERA)
+    lidar = parts.get(TOPIC_LIDAR)
+    return (camera.data if camera is not None else None,
+            np.frombuffer(lidar.data, dtype="<u2").reshape(lidar.height, lidar.width) if lidar is not None else None)

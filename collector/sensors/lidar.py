@@ -291,3 +291,64 @@ def bev(
     counts = np.bincount(flat, minlength=2 * n_rows * n_cols)
     np.minimum(counts, clip, out=counts)  # in place: a fresh 1 MB array costs more than the histogram
     return counts.astype(np.uint8).reshape(2, n_rows, n_cols)
+
+
+@functools.lru_cache(maxsize=16)
+def _bev_reach(spec: LidarSpec, pixels_per_m: float, n_rows: int, n_cols: int, side_m: float) -> np.ndarray:
+    """(beams * azimuths,) uint16: per ray, a range [cm] beyond which its point cannot fall in the BEV grid.
+
+    Generous by a cell and 2 cm (float32 rounding is ~1e-5 m at 50 m): it only picks the rays worth binning,
+    the binning itself decides."""
+    dirs = _tables(spec)["dirs"].astype(np.float64)
+    cell = 1.0 / pixels_per_m
+    reach = np.full(dirs.shape[1], np.inf)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for d, origin, lo, hi in ((dirs[0], spec.x, -cell, (n_rows + 1) * cell),
+                                  (dirs[1], spec.y, -side_m - cell, (n_cols + 1) * cell - side_m)):
+            reach = np.where(d > 0.0, np.minimum(reach, (hi - origin) / d), reach)
+            reach = np.where(d < 0.0, np.minimum(reach, (lo - origin) / d), reach)
+    out = np.clip(np.ceil(np.maximum(reach, 0.0) * CM_PER_M) + 2.0, 0, UINT16_MAX).astype(np.uint16)
+    out.setflags(write=False)
+    return out
+
+
+def bev_from_range_cm(
+    spec: LidarSpec,
+    range_cm: np.ndarray,
+    pixels_per_m: float = 8.0,
+    ahead_m: float = 32.0,
+    side_m: float = 16.0,
+    split_height: float = 0.2,
+    clip: int = 5,
+) -> np.ndarray:
+    """The BEV of a stored range image, bit for bit ``bev(points_from_ranges(spec, decode_ranges(range_cm)), ...)``
+    (same arguments) in a quarter of the time: only the rays that can reach the grid are turned into points (with
+    the same float32 arithmetic), and the histogram is clipped where it has counts."""
+    if not 0 <= clip <= 255:
+        raise ValueError(f"bev: clip {clip} does not fit uint8")
+    n_rows = round(ahead_m * pixels_per_m)
+    n_cols = round(2.0 * side_m * pixels_per_m)
+    cm = np.asarray(range_cm)
+    if cm.shape != (spec.beams, spec.azimuths) or cm.dtype != np.uint16 or 2 * n_rows * n_cols >= 2**24:
+        # Not a stored range image, or a grid whose cell numbers float32 cannot hold: the reference path.
+        return bev(points_from_ranges(spec, decode_ranges(cm)), pixels_per_m, ahead_m, side_m, split_height, clip)
+    c = cm.reshape(-1)
+    idx = np.flatnonzero((c != 0) & (c <= _bev_reach(spec, pixels_per_m, n_rows, n_cols, side_m)))
+    r = (c[idx].astype(np.float64) / CM_PER_M).astype(np.float32)  # decode_ranges
+    dirs = _tables(spec)["dirs"]
+    xyz = []
+    for axis, origin in enumerate((spec.x, spec.y, spec.z)):  # points_from_ranges
+        v = dirs[axis][idx] * r
+        v += origin
+        xyz.append(v)
+    x, y, z = xyz
+    # bev(): the same floors, then integer cell numbers (exact: the grid is under 2**24 cells).
+    bx = np.floor(x * pixels_per_m).astype(np.intp)
+    by = np.floor((y + side_m) * pixels_per_m).astype(np.intp)
+    n = n_rows * n_cols
+    inside = (bx >= 0) & (bx < n_rows) & (by >= 0) & (by < n_cols)
+    flat = np.where(inside, (n - 1) - (bx * n_cols + by) + (z > split_height) * n, 2 * n)  # 2 n: outside
+    counts = np.bincount(flat, minlength=2 * n + 1)
+    out = np.zeros(2 * n + 1, np.uint8)
+    out[flat] = np.minimum(counts[flat], clip)
+    return out[: 2 * n].reshape(2, n_rows, n_cols)
