@@ -1,44 +1,89 @@
 """Describe speed: frames/s per core compiling logs into a corpus (text only, and with the sensor columns copied),
-MB/s written, and peak memory as the corpus grows.
+MB/s written, and peak memory at two corpus sizes (it should not grow with the corpus).
 
-    python benchmarks/describe.py                 # collects 8 routes once (cached in /tmp), then describes them
+    python benchmarks/describe.py                        # 8 and 32 routes, one worker (runs cached in /tmp)
+    python benchmarks/describe.py --workers 2 --sizes 32 # two worker processes (and the parent that writes)
+
+Each build runs in a child process of its own, so its peak RSS (ru_maxrss) is that build's: the parent, which
+writes the shards, and the largest worker. frames/s per core = frames / wall / workers; frames per CPU second
+counts every process of the build (the parent too), which is the figure to compare between worker counts.
 """
 
 from __future__ import annotations
 
+import argparse
+import json
 import os
 import platform
 import resource
 import shutil
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
 
-from promptdrive.collector.collect import collect
-from promptdrive.collector.config import CollectConfig
-from promptdrive.descriptor.describe import describe_run
+CACHE = Path(tempfile.gettempdir()) / "pd-bench-describe"
+TOWNS = ["grid-v1", "spider-v1"]
 
-RUN = Path(tempfile.gettempdir()) / "pd-bench-describe" / "run"
+
+def run_folder(routes: int, sensors: str) -> Path:
+    """A run of `routes` routes (seed 0, grid-v1 and spider-v1), collected once and cached."""
+    from promptdrive.collector.collect import collect
+    from promptdrive.collector.config import CollectConfig
+
+    run = CACHE / f"run-{sensors}-{routes}"
+    collect(CollectConfig(routes=routes, towns=TOWNS, seed=0, sensors=sensors), run, 2, quiet=True)
+    return run
+
+
+def child(run: Path, workers: int) -> None:
+    """Describe `run` once and print what it took as JSON (run in a fresh process)."""
+    from promptdrive.descriptor.describe import build_corpus
+
+    out = Path(tempfile.mkdtemp(prefix="pd-bench-corpus-")) / "corpus"
+    start, cpu = time.perf_counter(), os.times()
+    build = build_corpus(run, out, quiet=True, workers=workers)
+    wall, end = time.perf_counter() - start, os.times()
+    shutil.rmtree(out.parent, ignore_errors=True)
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    print(json.dumps({
+        "frames": build.frames, "bytes": sum(s["bytes"] for s in build.info.shards), "wall": wall,
+        "cpu": (end.user - cpu.user) + (end.system - cpu.system) + (end.children_user - cpu.children_user)
+        + (end.children_system - cpu.children_system),
+        "rss_parent_mb": me.ru_maxrss / 1024, "rss_worker_mb": kids.ru_maxrss / 1024,
+    }))
 
 
 def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--sizes", default="8,32", help="comma-separated corpus sizes [routes]")
+    p.add_argument("--workers", type=int, default=1, help="worker processes describing logs")
+    p.add_argument("--sensors", default="none,all", help="comma-separated: none (text only) and/or all")
+    p.add_argument("--child", nargs=2, metavar=("RUN", "WORKERS"), help=argparse.SUPPRESS)
+    args = p.parse_args()
+    if args.child:
+        child(Path(args.child[0]), int(args.child[1]))
+        return
+    load = os.getloadavg()
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python "
-          f"{platform.python_version()}; one process")
-    for sensors in ("none", "all"):
-        run = RUN.with_name(f"run-{sensors}")
-        collect(CollectConfig(routes=8, towns=["grid-v1", "spider-v1"], seed=0, sensors=sensors), run, 2, quiet=True)
-        out = Path(tempfile.mkdtemp(prefix="pd-bench-corpus-")) / "corpus"
-        rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-        start = time.perf_counter()
-        info = describe_run(run, out, quiet=True)
-        wall = time.perf_counter() - start
-        rows = sum(info.counts.values())
-        size = sum(s["bytes"] for s in info.shards) / 2**20
-        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-        label = "text only" if sensors == "none" else "with camera, range image and BEV columns"
-        print(f"{label:<42} {rows / wall:8.0f} frames/s  {size / wall:6.1f} MB/s written  "
-              f"({rows} frames, {size:.1f} MB, {wall:.2f} s); peak RSS {peak:.0f} MB (was {rss_before:.0f})")
-        shutil.rmtree(out.parent, ignore_errors=True)
+          f"{platform.python_version()}; {args.workers} worker(s); load average before: {load[0]:.2f} {load[1]:.2f}")
+    print(f"{'corpus':<44} {'frames':>7} {'wall s':>7} {'fps':>6} {'fps/core':>8} {'f/CPU-s':>7} {'MB/s':>6} "
+          f"{'KB/frame':>8} {'RSS parent':>10} {'RSS worker':>10}")
+    for sensors in args.sensors.split(","):
+        for routes in (int(s) for s in args.sizes.split(",")):
+            run = run_folder(routes, sensors)
+            res = subprocess.run([sys.executable, __file__, "--child", str(run), str(args.workers)],
+                                 capture_output=True, text=True, check=True)
+            r = json.loads(res.stdout.strip().splitlines()[-1])
+            label = ("text only" if sensors == "none" else "with camera, range image and BEV") + f", {routes} routes"
+            mb = r["bytes"] / 2**20
+            worker = f"{r['rss_worker_mb']:7.0f} MB" if args.workers > 1 else "         -"
+            print(f"{label:<44} {r['frames']:7d} {r['wall']:7.2f} {r['frames'] / r['wall']:6.0f} "
+                  f"{r['frames'] / r['wall'] / args.workers:8.0f} {r['frames'] / r['cpu']:7.0f} {mb / r['wall']:6.1f} "
+                  f"{r['bytes'] / r['frames'] / 1024:8.2f} {r['rss_parent_mb']:7.0f} MB {worker}")
+    load = os.getloadavg()
+    print(f"load average after: {load[0]:.2f} {load[1]:.2f}")
 
 
 if __name__ == "__main__":

@@ -143,48 +143,94 @@ def write_atomic(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+# Parquet options of the shards. Dictionary encoding and min/max statistics only where they help (ids, names,
+# text; not camera, range image or BEV bytes, where hashing and comparing them cost a third of the writing).
+_BULK_COLUMNS = ("camera", "lidar_range_cm", "lidar_bev")
+
+
+def _leaf_columns(schema: pa.Schema) -> list[str]:
+    """Parquet's dotted paths of the schema's leaf columns (what per-column writer options name)."""
+    sink = pa.BufferOutputStream()
+    pq.write_table(schema.empty_table(), sink)
+    parquet = pq.ParquetFile(pa.BufferReader(sink.getvalue())).schema
+    return [parquet.column(i).path for i in range(len(parquet))]
+
+
+_SMALL_LEAVES = [c for c in _leaf_columns(SCHEMA) if c.split(".")[0] not in _BULK_COLUMNS]
+_WRITER_OPTIONS = {"compression": "zstd", "use_dictionary": _SMALL_LEAVES, "write_statistics": _SMALL_LEAVES}
+
+
 class ShardWriter:
     """Streams rows of one split into shards of at most `max_bytes`, each written under a temporary name and
-    renamed when closed; memory holds one row group at most."""
+    renamed when closed, a row group per `row_group_rows` rows whatever the batches they come in; memory holds
+    one row group and a batch at most."""
 
     def __init__(self, root: Path, split: str, max_bytes: int = MAX_SHARD_BYTES, row_group_rows: int = ROW_GROUP_ROWS):
         self.root, self.split, self.max_bytes, self.row_group_rows = Path(root), split, max_bytes, row_group_rows
         self.shards: list[dict] = []
-        self._rows: list[dict] = []
+        self._rows: list[dict] = []  # rows given one by one (add), not yet a table
+        self._pending: list[pa.Table] = []  # tables not yet written, in order
+        self._pending_rows = 0
         self._writer = None
         self._tmp = None
         self._shard_rows = 0
         self._schema = schema_with_features()
 
     def add(self, row: dict) -> None:
+        """One row (a dict by column name, as pa.Table.from_pylist takes it)."""
         self._rows.append(row)
         if len(self._rows) >= self.row_group_rows:
-            self._flush()
+            self._take_rows()
+            self._write_full_groups()
 
-    def _flush(self) -> None:
-        if not self._rows:
-            return
+    def add_batch(self, batch: pa.RecordBatch | pa.Table) -> None:
+        """Rows of SCHEMA, in order after those given before."""
+        self._take_rows()
+        table = pa.Table.from_batches([batch]) if isinstance(batch, pa.RecordBatch) else batch
+        self._pending.append(table)
+        self._pending_rows += table.num_rows
+        self._write_full_groups()
+
+    def _take_rows(self) -> None:
+        if self._rows:
+            self._pending.append(pa.Table.from_pylist(self._rows, schema=self._schema))
+            self._pending_rows += len(self._rows)
+            self._rows = []
+
+    def _write_full_groups(self) -> None:
+        while self._pending_rows >= self.row_group_rows:
+            self._write_group(self.row_group_rows)
+
+    def _write_group(self, n: int) -> None:
+        """Write the first n pending rows as one row group."""
+        table = pa.concat_tables(self._pending) if len(self._pending) > 1 else self._pending[0]
+        group, rest = table.slice(0, n), table.slice(n)
+        self._pending, self._pending_rows = ([rest] if rest.num_rows else []), rest.num_rows
         if self._writer is None:
             rel = SHARD_PATH.format(split=self.split, index=len(self.shards))
             final = self.root / rel
             final.parent.mkdir(parents=True, exist_ok=True)
             self._tmp = final.with_name(f"{final.name}.tmp-{os.getpid()}")
             self._rel = rel
-            self._writer = pq.ParquetWriter(self._tmp, self._schema, compression="zstd")
+            self._writer = pq.ParquetWriter(self._tmp, self._schema, **_WRITER_OPTIONS)
             self._shard_rows = 0
-        self._writer.write_table(pa.Table.from_pylist(self._rows, schema=self._schema),
-                                 row_group_size=self.row_group_rows)
-        self._shard_rows += len(self._rows)
-        self._rows = []
+        self._writer.write_table(group.replace_schema_metadata(self._schema.metadata), row_group_size=n)
+        self._shard_rows += n
         if self._tmp.stat().st_size >= self.max_bytes:
             self._close_shard()
+
+    def _flush(self) -> None:
+        self._take_rows()
+        self._write_full_groups()
+        if self._pending_rows:
+            self._write_group(self._pending_rows)
 
     def _close_shard(self) -> None:
         self._writer.close()
         final = self.root / self._rel
         os.replace(self._tmp, final)
         self.shards.append({"path": self._rel, "split": self.split, "rows": self._shard_rows,
-                            "bytes": final.stat().st_size, "sha256": _sha256(final)})
+                            "bytes": final.stat().st_size, "sha256": sha256_of(final)})
         self._writer = None
 
     def close(self) -> list[dict]:
@@ -194,13 +240,14 @@ class ShardWriter:
         return self.shards
 
     def abort(self) -> None:
+        self._rows, self._pending, self._pending_rows = [], [], 0
         if self._writer is not None:
             self._writer.close()
             self._tmp.unlink(missing_ok=True)
             self._writer = None
 
 
-def _sha256(path: Path) -> str:
+def sha256_of(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):

@@ -1,68 +1,155 @@
-"""Compiles a run's route logs into a task-1 corpus: every frame -> facts -> prompt and target -> a Parquet row."""
+"""Compiles a run's route logs into a task-1 corpus: every frame -> facts -> prompt and target -> a Parquet row.
+
+A build works in `<out>.partial/` beside the corpus:
+
+    parts/route-00003.arrow   the log's rows but the sensor columns (Arrow IPC, lz4), written by the process that
+                              described the log
+    parts/route-00003.json    what they were made from (log sha256, templates, format, code), written last
+    corpus/                   the corpus being assembled, renamed to `<out>` when complete
+    lock                      held while a build runs
+
+Logs are described in worker processes, each writing its own part (temporary name, then renamed). The parent
+streams the parts in log order into the shard writers, copying the camera and range image bytes from the log beside
+them and making the BEV (a part with them would be ten times larger, and writing and reading it back would cost
+more than that), so the shards do not depend on the number of workers and memory does not grow with the corpus. An interrupted build (Ctrl-C, SIGKILL) leaves its finished parts; the same
+command then reuses those that still match (same log bytes, templates, format and code) and describes the rest, and
+the shards come out byte-identical to an uninterrupted build. A complete build removes the work folder.
+"""
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
+import importlib
 import json
 import multiprocessing as mp
+import os
 import shutil
 import sys
-import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+import pyarrow as pa
 from tqdm import tqdm
 
 from promptdrive.collector.logformat import Frame
 from promptdrive.collector.reader import LogError, RouteLog
-from promptdrive.collector.sensors.lidar import LidarSpec, bev, decode_ranges, points_from_ranges
+from promptdrive.collector.sensors.lidar import LidarSpec, bev_from_range_cm
 from promptdrive.datasets.format import (
-    CARD_FILE, INFO_FILE, SPLITS, CorpusInfo, ShardWriter, card_text, split_of, write_atomic,
+    CARD_FILE, CORPUS_VERSION, INFO_FILE, SCHEMA, SPLITS, CorpusInfo, ShardWriter, card_text, sha256_of, split_of,
+    write_atomic,
 )
 
 from .facts import Facts, facts_of
 from .render import Rendered, Renderer
 
 TASK_DRIVE = 1
+PART_VERSION = 1  # bump when the rows made from the same log, templates and code change meaning
+PART_BATCH_ROWS = 64  # rows per record batch of a part: what a worker holds before writing
+WORK_SUFFIX = ".partial"  # the work folder: <out>.partial/
+_PART_COMPRESSION = "lz4"  # parts are scratch: fast to write and read back; the shards are zstd
+# Modules whose source decides a row's content: a part made by other code is not reused.
+_ROW_MODULES = ("descriptor.facts", "descriptor.render", "descriptor.codec", "descriptor.describe", "datasets.format",
+                "collector.reader", "collector.logformat", "collector.sensors.lidar")
+
+
+@dataclass
+class Build:
+    """What a build did: the corpus's info, and how many logs were described, reused from an interrupted build
+    or skipped as unreadable."""
+
+    info: CorpusInfo
+    described: int = 0
+    reused: int = 0
+    skipped: int = 0
+    frames: int = 0
+
+
+class BuildBusy(ValueError):
+    """Another pd-describe is building the same corpus."""
 
 
 def describe_run(run: Path, out: Path, templates: Path | None = None, test_towns: tuple[str, ...] = (),
                  quiet: bool = False, workers: int = 1) -> CorpusInfo:
-    """Build the corpus of `run` into `out` (written beside it, then renamed into place).
+    """Build the corpus of `run` into `out` (see build_corpus); returns its info."""
+    return build_corpus(run, out, templates, test_towns, quiet, workers).info
 
-    Logs are described in `workers` processes; their rows are written in log order, so the shards do not depend
-    on the number of workers. A log that cannot be read is skipped whole and listed in info.json."""
+
+def build_corpus(run: Path, out: Path, templates: Path | None = None, test_towns: tuple[str, ...] = (),
+                 quiet: bool = False, workers: int = 1) -> Build:
+    """Build the corpus of `run` into `out`, resuming an interrupted build of the same `out` (module docstring).
+
+    A log that cannot be read is skipped whole and listed in info.json."""
     run, out = Path(run), Path(out)
     logs = sorted((run / "routes").glob("*.mcap"))
-    renderer = Renderer(templates)  # fails early, here, on a bad template folder
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}-", dir=out.parent))
+    renderer = _RENDERERS[templates] = Renderer(templates)  # fails early, here, on a bad template folder
+    key = part_key(renderer, test_towns)
+    work = work_dir(out)
+    parts = work / "parts"
+    parts.mkdir(parents=True, exist_ok=True)
+    with open(work / "lock", "w") as lock:  # the lock goes with the file's closing, or the process's end
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise BuildBusy(f"{out}: another pd-describe is building it ({work} is locked)") from None
+        build = _build(run, out, logs, renderer, templates, test_towns, key, work, quiet, workers)
+        shutil.rmtree(work, ignore_errors=True)  # complete: nothing to resume (removed while still locked)
+    return build
+
+
+def work_dir(out: Path) -> Path:
+    """The folder where a build of `out` keeps its parts until the corpus is complete."""
+    out = Path(out)
+    return out.with_name(out.name + WORK_SUFFIX)
+
+
+def _build(run, out, logs, renderer, templates, test_towns, key, work, quiet, workers) -> Build:
+    parts = work / "parts"
+    for stale in parts.glob("*.tmp-*"):  # left by a killed worker
+        stale.unlink()
+    tmp = work / "corpus"
+    shutil.rmtree(tmp, ignore_errors=True)  # a killed build's half-assembled corpus
+    tmp.mkdir()
     writers = {s: ShardWriter(tmp, s) for s in SPLITS}
     info = CorpusInfo(test_towns=list(test_towns), source_run=str(run),
                       templates={n: {"id": t.id, "version": t.version, "sha256": t.sha256}
                                  for n, t in renderer.templates.items()})
-    jobs = [(path, templates, test_towns) for path in logs]
+    build = Build(info)
+    jobs = [(path, parts / f"{path.stem}.arrow", key, templates, test_towns) for path in logs]
     pool = mp.get_context("spawn").Pool(workers) if workers > 1 and len(logs) > 1 else None
+    bar = tqdm(total=len(jobs), unit="log", desc="describe", disable=quiet, file=sys.stderr)
     try:
-        results = pool.imap(log_rows, jobs) if pool is not None else map(log_rows, jobs)
-        for path, rows, problem, config_hash in tqdm(results, total=len(jobs), unit="log", desc="describe",
-                                                     disable=quiet, file=sys.stderr):
-            if rows is None:
-                info.skipped_logs.append({"path": str(path), "problem": problem})
-                continue
-            info.source_config_hash = config_hash
-            for row in rows:
-                writers[row["split"]].add(row)
+        for part in (pool.imap(describe_log, jobs) if pool is not None else map(describe_log, jobs)):
+            if part["reused"]:
+                build.reused += 1
+            else:
+                build.described += 1
+            if part["problem"]:
+                build.skipped += 1
+                info.skipped_logs.append({"path": str(part["path"]), "problem": part["problem"]})
+            else:
+                info.source_config_hash = part["config_hash"]
+                for batch in full_batches(part):
+                    writers[part["split"]].add_batch(batch)
+                build.frames += part["rows"]
+            bar.set_postfix_str(f"{build.frames} frames, {build.reused} logs reused", refresh=False)
+            bar.update()
+        bar.close()
         for s, w in writers.items():
             info.shards += w.close()
             info.counts[s] = sum(sh["rows"] for sh in w.shards)
         info.task_counts = {str(TASK_DRIVE): sum(info.counts.values())}
         write_atomic(tmp / INFO_FILE, info.to_json())
         write_atomic(tmp / CARD_FILE, card_text(info, out.name))
-        tmp.chmod(0o755)  # mkdtemp makes it private
+        out.parent.mkdir(parents=True, exist_ok=True)
+        old = work / "old"
         if out.exists():
-            shutil.rmtree(out)
+            out.rename(old)  # out is never half old, half new
         tmp.rename(out)
+        shutil.rmtree(old, ignore_errors=True)
     except BaseException:
+        bar.close()
         for w in writers.values():
             w.abort()
         shutil.rmtree(tmp, ignore_errors=True)
@@ -70,53 +157,158 @@ def describe_run(run: Path, out: Path, templates: Path | None = None, test_towns
     finally:
         if pool is not None:
             pool.terminate()
-    return info
+    return build
+
+
+# --- parts: one log's rows ---------------------------------------------------------------------------------------
+_CODE_HASH: list[str] = []
+
+
+def part_key(renderer: Renderer, test_towns: tuple[str, ...]) -> dict:
+    """What a part's rows depend on besides its log: a part made under another key is described again."""
+    if not _CODE_HASH:
+        h = hashlib.sha256()
+        for name in _ROW_MODULES:
+            h.update(name.encode() + b"\0" + Path(importlib.import_module(f"promptdrive.{name}").__file__).read_bytes())
+        _CODE_HASH.append(h.hexdigest())
+    return {"part_version": PART_VERSION, "corpus_version": CORPUS_VERSION,
+            "schema": hashlib.sha256(PART_SCHEMA.serialize().to_pybytes()).hexdigest(),
+            "template_hash": _combined_hash({n: t.sha256 for n, t in renderer.templates.items()}),
+            "test_towns": sorted(test_towns), "code": _CODE_HASH[0]}
 
 
 _RENDERERS: dict = {}  # per process: template folder -> Renderer
 
 
-def log_rows(job: tuple) -> tuple[Path, list[dict] | None, str, str]:
-    """All corpus rows of one log, or None and the problem when the log cannot be read (worker entry)."""
-    path, templates, test_towns = job
+def describe_log(job: tuple) -> dict:
+    """Write the part of one log, or find it already written under the same key (worker entry).
+
+    Returns the part's record: path, part, reused, split, rows, config_hash and problem ("" when the log was
+    read; otherwise it was skipped and the part holds no rows)."""
+    path, part, key, templates, test_towns = job
+    record_path = part.with_suffix(".json")
+    log_sha = sha256_of(path)
+    try:
+        record = json.loads(record_path.read_text())
+        if record["key"] == key and record["log_sha256"] == log_sha and (
+                record["problem"] or part.stat().st_size == record["bytes"]):
+            return {**record, "path": path, "part": part, "reused": True}
+    except (OSError, ValueError, KeyError):
+        pass  # no part yet, or an unfinished one
+    record_path.unlink(missing_ok=True)
     renderer = _RENDERERS.get(templates)
     if renderer is None:
         renderer = _RENDERERS[templates] = Renderer(templates)
-    spec = LidarSpec()
+    record = {"key": key, "log": path.name, "log_sha256": log_sha, "split": "", "rows": 0, "sensor_frames": 0,
+              "bytes": 0, "config_hash": "", "problem": ""}
+    tmp = part.with_name(f"{part.name}.tmp-{os.getpid()}")
     try:
         log = RouteLog(path)
-        rows = []
-        for frame in log.frames():
-            facts = facts_of(frame)
-            rows.append(corpus_row(frame, facts, renderer.render(facts), spec, test_towns))
-        return path, rows, "", log.metadata["config_hash"]
+        m = log.metadata
+        split = split_of(m["town"], int(m["route"]), test_towns)
+        with pa.OSFile(str(tmp), "wb") as sink, pa.ipc.new_file(
+                sink, PART_SCHEMA, options=pa.ipc.IpcWriteOptions(compression=_PART_COMPRESSION)) as writer:
+            rows = []
+            for frame in log.frames():
+                facts = facts_of(frame)
+                rows.append(corpus_row(frame, facts, renderer.render(facts), split))
+                record["sensor_frames"] += frame.camera_jpeg is not None or frame.range_cm is not None
+                if len(rows) == PART_BATCH_ROWS:
+                    writer.write_batch(rows_to_batch(rows))
+                    record["rows"] += len(rows)
+                    rows = []
+            if rows:
+                writer.write_batch(rows_to_batch(rows))
+                record["rows"] += len(rows)
+        os.replace(tmp, part)
+        record.update(split=split, bytes=part.stat().st_size, config_hash=m["config_hash"])
     except LogError as e:
-        return path, None, e.problem, ""
+        tmp.unlink(missing_ok=True)
+        part.unlink(missing_ok=True)
+        record.update(rows=0, problem=e.problem)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    write_atomic(record_path, json.dumps(record, indent=1, sort_keys=True) + "\n")  # the part counts from here
+    return {**record, "path": path, "part": part, "reused": False}
 
 
-def corpus_row(frame: Frame, facts: Facts, text: Rendered, spec: LidarSpec, test_towns: tuple[str, ...]) -> dict:
+def read_part(part: Path):
+    """The record batches of a part, one at a time."""
+    with pa.memory_map(str(part)) as source:
+        reader = pa.ipc.open_file(source)
+        for i in range(reader.num_record_batches):
+            yield reader.get_batch(i)
+
+
+def full_batches(record: dict):
+    """The batches of a part (describe_log's record) with the sensor columns put in: the camera and the range
+    image copied from the log, the BEV made from the range image. Batches of SCHEMA, in row order."""
+    sensors = RouteLog(record["path"]).sensor_frames() if record["sensor_frames"] else iter(())
+    spec = LidarSpec()  # the range images' geometry, as TransFuser's BEV expects it
+    for batch in read_part(record["part"]):
+        cameras, ranges, bevs = [], [], []
+        for has in batch.column("has_sensors").to_pylist():
+            jpeg, range_cm = next(sensors) if has else (None, None)
+            cameras.append(jpeg)
+            ranges.append(None if range_cm is None else range_cm.astype("<u2").tobytes())
+            bevs.append(None if range_cm is None else bev_from_range_cm(spec, range_cm).tobytes())
+        sensor = {"camera": _image_struct(cameras, SCHEMA.field("camera").type), "lidar_range_cm": _binary(ranges),
+                  "lidar_bev": _binary(bevs)}
+        yield pa.RecordBatch.from_arrays([sensor[f.name] if f.name in sensor else batch.column(f.name)
+                                          for f in SCHEMA], schema=SCHEMA)
+    if next(sensors, None) is not None:
+        raise LogError(record["path"], "more sensor frames than when it was described (changed since?)")
+
+
+# --- rows --------------------------------------------------------------------------------------------------------
+SENSOR_COLUMNS = ("camera", "lidar_range_cm", "lidar_bev")
+# A part's schema: SCHEMA without the sensor columns, and whether the frame has sensor data in the log.
+PART_SCHEMA = pa.schema([f for f in SCHEMA if f.name not in SENSOR_COLUMNS] + [("has_sensors", pa.bool_())])
+
+
+def corpus_row(frame: Frame, facts: Facts, text: Rendered, split: str) -> dict:
+    """One frame's row, by column name (PART_SCHEMA: the sensor columns come from the log, see full_batches)."""
     e = frame.ego
-    facts_col = {k: v for k, v in facts.to_dict().items() if k not in (
-        "sample_id", "latitude", "longitude", "waypoints", "steer", "throttle", "brake", "target_speed")}
-    lidar = bev_bytes = None
-    if frame.range_cm is not None:
-        lidar = frame.range_cm.astype("<u2").tobytes()
-        bev_bytes = bev(points_from_ranges(spec, decode_ranges(frame.range_cm))).tobytes()
+    facts_col = dict(facts.__dict__)  # the struct takes the FACTS fields and leaves the rest
+    facts_col["objects"] = [o.__dict__ for o in facts.objects]
     return {
         "sample_id": facts.sample_id, "run": frame.run, "route": frame.route, "town": frame.town,
-        "frame": frame.index, "split": split_of(frame.town, frame.route, test_towns), "task": TASK_DRIVE,
-        "weather": frame.weather,
-        "camera": {"bytes": frame.camera_jpeg, "path": None} if frame.camera_jpeg is not None else None,
-        "lidar_range_cm": lidar, "lidar_bev": bev_bytes,
+        "frame": frame.index, "split": split, "task": TASK_DRIVE, "weather": frame.weather,
+        "has_sensors": frame.camera_jpeg is not None or frame.range_cm is not None,
         "speed": e.speed, "accel": e.accel, "yaw_rate": e.yaw_rate, "x": e.x, "y": e.y, "yaw": e.yaw,
         "latitude": e.latitude, "longitude": e.longitude, "speed_limit": e.speed_limit, "target_speed": e.target_speed,
         "command": frame.plan.command_name, "far_target": frame.plan.far_target,
-        "waypoints": [list(p) for p in frame.waypoints], "waypoints_valid": frame.waypoints_valid,
+        "waypoints": frame.waypoints, "waypoints_valid": frame.waypoints_valid,
         "steer": e.steer, "throttle": e.throttle, "brake": e.brake, "facts": facts_col,
         "system": text.system, "prompt": text.prompt, "target": text.target,
         "template_ids": ",".join(text.template_ids[n] for n in ("system", "prompt", "target")),
         "template_hash": _combined_hash(text.template_hashes), "uncertainty": None,
     }
+
+
+def rows_to_batch(rows: list[dict]) -> pa.RecordBatch:
+    """Rows (corpus_row) as a record batch of PART_SCHEMA, built column by column."""
+    return pa.RecordBatch.from_arrays([pa.array([r[f.name] for r in rows], f.type) for f in PART_SCHEMA],
+                                      schema=PART_SCHEMA)
+
+
+def _binary(values: list) -> pa.Array:
+    """A binary array with one copy of the bytes (pa.array grows its buffer as it goes)."""
+    if all(v is None for v in values):
+        return pa.nulls(len(values), pa.binary())
+    if any(v is None for v in values) or sum(len(v) for v in values) >= 2**31:
+        return pa.array(values, pa.binary())
+    offsets = np.zeros(len(values) + 1, np.int32)
+    np.cumsum([len(v) for v in values], out=offsets[1:])
+    return pa.Array.from_buffers(pa.binary(), len(values), [None, pa.py_buffer(offsets), pa.py_buffer(b"".join(values))])
+
+
+def _image_struct(jpegs: list, type_: pa.DataType) -> pa.Array:
+    """Hugging Face's Image struct: {bytes: the JPEG, path: null}; null where a frame has no camera."""
+    if any(j is None for j in jpegs):
+        return pa.array([None if j is None else {"bytes": j, "path": None} for j in jpegs], type_)
+    return pa.StructArray.from_arrays([_binary(jpegs), pa.nulls(len(jpegs), pa.string())], fields=list(type_))
 
 
 def _combined_hash(hashes: dict[str, str]) -> str:
@@ -130,4 +322,3 @@ def describe_frame(log_path: Path, index: int, templates: Path | None = None) ->
             facts = facts_of(frame)
             return facts, Renderer(templates).render(facts)
     raise IndexError(f"{log_path}: no frame {index}")
-

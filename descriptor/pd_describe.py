@@ -1,6 +1,6 @@
 """pd-describe: compiles route logs into a Parquet corpus of prompts and targets (task 1), or shows one frame.
 
-    pd-describe runs/demo --out corpora/demo --workers 2           # the corpus of a run
+    pd-describe runs/demo --out corpora/demo --workers 2           # the corpus of a run (run it again to resume)
     pd-describe runs/demo/routes/route-00003.mcap --frame 42       # the prompt and target of one frame
     pd-describe runs/demo/routes/route-00003.mcap --frame 42 --json  # ... and its facts
     pd-describe --lint [--templates DIR] [RUN]                     # check templates against real frames
@@ -61,20 +61,22 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if not (args.source / "routes").is_dir():
             raise ValueError(f"{args.source}: not a run folder (expected {args.source / 'routes'}/ of pd-collect)")
-        from .describe import describe_run
+        from .describe import build_corpus
 
         out = args.out or Path("corpora") / args.source.name
         tests = tuple(t for t in args.test_towns.split(",") if t)
         if args.workers < 1:
             raise ValueError(f"--workers must be at least 1, got {args.workers}")
-        info = describe_run(args.source, out, args.templates, tests, quiet=args.quiet, workers=args.workers)
+        build = build_corpus(args.source, out, args.templates, tests, quiet=args.quiet, workers=args.workers)
     except (ValueError, TemplateProblem, LogError, IndexError) as e:
         print(f"pd-describe: error: {e}", file=sys.stderr)
         return 2
+    info = build.info
     for skipped in info.skipped_logs:
         print(f"pd-describe: skipped {skipped['path']}: {skipped['problem']}", file=sys.stderr)
     counts = ", ".join(f"{s} {n}" for s, n in info.counts.items() if n)
-    print(f"corpus:  {out}  ({counts} rows; {len(info.skipped_logs)} logs skipped)")
+    resumed = f"; reused {build.reused} logs of an interrupted build" if build.reused else ""
+    print(f"corpus:  {out}  ({counts} rows; {len(info.skipped_logs)} logs skipped{resumed})")
     print(f"shards:  {out / 'data'}")
     print(f"card:    {out / 'README.md'}")
     return 0

@@ -9,14 +9,15 @@ from __future__ import annotations
 
 import hashlib
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
+from typing import ClassVar
 
-from jinja2 import StrictUndefined, TemplateError
+from jinja2 import StrictUndefined, TemplateError, meta
 from jinja2.sandbox import SandboxedEnvironment
 
 from .codec import NumberCodec
-from .facts import Facts
+from .facts import Facts, ObjectFact
 
 TEMPLATE_NAMES = ("system", "prompt", "target")
 MM_TOKENS = "<mm_tokens>"  # where the trainer puts the joint camera + LiDAR tokens
@@ -33,6 +34,24 @@ RELATION_TEXT = {
     "opposite": "in the oncoming lane", "crossing": "crossing my path", "sidewalk": "on the sidewalk",
     "other": "nearby",
 }
+
+
+# Names a template may use whose values are the same for every sample (the environment's globals) besides `variant`:
+# a template that uses nothing else renders once per variant.
+_CONSTANT_NAMES = frozenset({"variant", "codec", "relation_text", "mm_tokens"})
+
+
+class _Sandbox(SandboxedEnvironment):
+    """The sandbox, with the fields of the facts records read directly: they are plain data, which the sandbox's
+    checks (the bulk of the rendering time) would let through anyway. Everything else goes through the checks."""
+
+    _FIELDS: ClassVar[dict] = {cls: frozenset(f.name for f in fields(cls)) for cls in (Facts, ObjectFact)}
+
+    def getattr(self, obj, attribute):
+        names = self._FIELDS.get(type(obj))
+        if names is not None and attribute in names:
+            return obj.__dict__[attribute]
+        return super().getattr(obj, attribute)
 
 
 class TemplateProblem(ValueError):
@@ -85,26 +104,35 @@ class Renderer:
     def __init__(self, folder: str | Path | None = None, codec: NumberCodec | None = None):
         self.codec = codec or NumberCodec()
         self.templates = load_templates(folder)
-        env = SandboxedEnvironment(undefined=StrictUndefined, autoescape=False, trim_blocks=True, lstrip_blocks=True)
+        env = _Sandbox(undefined=StrictUndefined, autoescape=False, trim_blocks=True, lstrip_blocks=True)
         c = self.codec
         env.filters.update(speed=c.speed, dist=c.distance, control=lambda v: c.number(v, c.control_decimals))
         env.globals.update(codec=c, relation_text=RELATION_TEXT, mm_tokens=MM_TOKENS)
         self._compiled = {}
+        self._per_variant: dict[str, dict[int, str]] = {}  # templates that depend on the variant only: their texts
         for name, t in self.templates.items():
             try:
                 self._compiled[name] = env.from_string(t.source)
+                if meta.find_undeclared_variables(env.parse(t.source)) <= _CONSTANT_NAMES:
+                    self._per_variant[name] = {}
             except TemplateError as e:
                 raise TemplateProblem(f"{t.path}: {e}") from e
+        self._ids = {n: f"{t.id}@{t.version}" for n, t in self.templates.items()}
+        self._hashes = {n: t.sha256 for n, t in self.templates.items()}
 
     def render(self, facts: Facts) -> Rendered:
         out, variants = {}, {}
         for name, t in self.templates.items():
-            variants[name] = t.variant_of(facts.sample_id)
+            variant = variants[name] = t.variant_of(facts.sample_id)
+            cache = self._per_variant.get(name)
+            if cache is not None and variant in cache:
+                out[name] = cache[variant]
+                continue
             try:
-                out[name] = self._compiled[name].render(f=facts, variant=variants[name],
+                out[name] = self._compiled[name].render(f=facts, variant=variant,
                                                         command_text=COMMAND_TEXT[facts.command]).strip()
             except TemplateError as e:
                 raise TemplateProblem(f"{t.path}: {e} (sample {facts.sample_id})") from e
-        return Rendered(out["system"], out["prompt"], out["target"],
-                        {n: f"{t.id}@{t.version}" for n, t in self.templates.items()},
-                        {n: t.sha256 for n, t in self.templates.items()}, variants)
+            if cache is not None:
+                cache[variant] = out[name]
+        return Rendered(out["system"], out["prompt"], out["target"], dict(self._ids), dict(self._hashes), variants)

@@ -146,3 +146,188 @@ def test_one_frame_is_shown_for_a_template_writer(run, capsys):
 def test_bad_input_exits_2(argv, needle, capsys, tmp_path):
     assert main([str(tmp_path / argv[0]), *argv[1:]]) == 2
     assert needle in capsys.readouterr().err
+
+
+# --- the sensor columns, the fast paths, the shard writer -----------------------------------------------------------
+def test_the_bev_column_is_the_reference_bev_of_the_range_image(corpus, run):
+    from promptdrive.collector.reader import RouteLog
+    from promptdrive.collector.sensors.lidar import LidarSpec, bev, decode_ranges, points_from_ranges
+
+    spec = LidarSpec()
+    frames = list(RouteLog(run / "routes" / "route-00000.mcap").frames())
+    table = pq.read_table(shards(corpus)[0], columns=["sample_id", "lidar_bev"]).slice(0, len(frames))
+    for frame, sample, got in zip(frames, table.column("sample_id").to_pylist(), table.column("lidar_bev").to_pylist()):
+        assert sample.endswith(f"00000/{frame.index:05d}")
+        assert got == bev(points_from_ranges(spec, decode_ranges(frame.range_cm))).tobytes()
+
+
+def test_fast_bev_matches_the_reference_bit_for_bit():
+    """bev_from_range_cm == bev(points_from_ranges(decode_ranges(.))) on cast scenes (with rain), random images
+    (any uint16, returns beyond max_range included), other grids and another LiDAR."""
+    from promptdrive.collector.sensors.lidar import (
+        LidarSpec, bev, bev_from_range_cm, cast, decode_ranges, encode_ranges, points_from_ranges,
+    )
+
+    rng = np.random.default_rng(4)
+    spec = LidarSpec()
+    images = []
+    for _ in range(20):
+        n = 40
+        boxes = np.c_[rng.uniform(-20, 40, n), rng.uniform(-20, 20, n), rng.uniform(-3, 3, n),
+                      rng.uniform(0.5, 6, n), rng.uniform(0.5, 3, n), rng.uniform(0.3, 4, n)]
+        images.append(encode_ranges(cast(spec, boxes, dropout=0.1, noise_std=0.05, rng=rng)))
+        images.append(rng.integers(0, 65536, (32, 720)).astype(np.uint16))
+        images.append((rng.integers(1, 6000, (32, 720)) * (rng.random((32, 720)) < 0.7)).astype(np.uint16))
+
+    def reference(s, c, **kw):
+        return bev(points_from_ranges(s, decode_ranges(c)), **kw)
+
+    for c in images:
+        assert np.array_equal(bev_from_range_cm(spec, c), reference(spec, c))
+    for kw in ({"pixels_per_m": 5.0, "ahead_m": 40.0, "side_m": 20.0, "split_height": 0.5, "clip": 3},
+               {"pixels_per_m": 3.3, "ahead_m": 33.3, "side_m": 7.7, "clip": 255}):
+        for c in images[::4]:
+            assert np.array_equal(bev_from_range_cm(spec, c, **kw), reference(spec, c, **kw))
+    other = LidarSpec(beams=16, azimuths=360, x=-2.0, y=0.5, z=1.8)
+    for _ in range(10):
+        c = rng.integers(0, 5000, (16, 360)).astype(np.uint16)
+        assert np.array_equal(bev_from_range_cm(other, c), reference(other, c))
+
+
+def test_the_reader_gives_the_messages_mcap_gives(run):
+    from mcap.reader import make_reader
+
+    from promptdrive.collector import reader
+
+    topics = (*reader.FRAME_TOPICS, *reader.SENSOR_TOPICS, reader.TOPIC_INFRACTION, reader.TOPIC_SUMMARY)
+    for path in sorted((run / "routes").glob("*.mcap")):
+        with open(path, "rb") as f:
+            expected = [(m.log_time, c.topic, m.data) for _, c, m in make_reader(f).iter_messages(topics=list(topics))]
+        with open(path, "rb") as f:
+            assert list(reader._messages(f, topics)) == expected
+        log = reader.RouteLog(path)
+        frames = [(f.camera_jpeg, f.range_cm) for f in log.frames() if f.camera_jpeg is not None]
+        sensors = list(log.sensor_frames())
+        assert len(sensors) == len(frames) > 0
+        assert all(a[0] == b[0] and np.array_equal(a[1], b[1]) for a, b in zip(sensors, frames))
+
+
+def test_the_shard_writer_makes_row_groups_of_fixed_size_whatever_the_batches(tmp_path):
+    import pyarrow as pa
+
+    from promptdrive.datasets.format import SCHEMA, ShardWriter
+
+    def rows(lo, hi):
+        return [{"sample_id": f"r/{i}", "task": 1, "route": i} for i in range(lo, hi)]
+
+    w = ShardWriter(tmp_path, "train", row_group_rows=100)
+    w.add_batch(pa.Table.from_pylist(rows(0, 7), schema=SCHEMA))
+    for row in rows(7, 9):  # rows one by one, between batches, keep their place
+        w.add(row)
+    w.add_batch(pa.Table.from_pylist(rows(9, 250), schema=SCHEMA).to_batches()[0])
+    [shard] = w.close()
+    f = pq.ParquetFile(tmp_path / shard["path"])
+    assert [f.metadata.row_group(i).num_rows for i in range(f.num_row_groups)] == [100, 100, 50] == \
+        [100, 100, shard["rows"] - 200]
+    assert f.read(columns=["route"]).column("route").to_pylist() == list(range(250))
+
+
+# --- resuming ------------------------------------------------------------------------------------------------------
+def sha256s(corpus):
+    import hashlib
+
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in shards(corpus)}
+
+
+@pytest.fixture(scope="module")
+def many_logs(run, tmp_path_factory):
+    """A run of 24 logs (the two real ones, then copies under other names): long enough to be killed mid-way."""
+    out = tmp_path_factory.mktemp("many") / "run"
+    shutil.copytree(run, out)
+    for i in range(2, 24):
+        shutil.copy(run / "routes" / f"route-{i % 2:05d}.mcap", out / "routes" / f"route-{i:05d}.mcap")
+    return out
+
+
+@pytest.fixture(scope="module")
+def many_logs_corpus(many_logs):
+    clean = many_logs.parent / "clean"
+    assert main([str(many_logs), "--out", str(clean), "--quiet", "--workers", "1"]) == 0
+    return clean
+
+
+def test_a_killed_build_resumes_and_gives_the_same_shards(many_logs, many_logs_corpus, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "corpus"
+    parts = tmp_path / "corpus.partial" / "parts"
+    argv = [sys.executable, "-P", "-m", "promptdrive.descriptor.pd_describe", str(many_logs), "--out", str(out),
+            "--workers", "2"]
+    child = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while len(list(parts.glob("*.json"))) < 3 and child.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.005)
+    os.kill(child.pid, signal.SIGKILL)  # the parent only: its workers see their pipe close and stop
+    child.wait()
+    done = len(list(parts.glob("*.json")))
+    assert not out.exists() and 3 <= done < 24, f"killed too late or too early ({done} parts)"
+    again = subprocess.run(argv, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stderr
+    reused = int(again.stdout.split("reused ")[1].split(" ")[0])
+    assert done <= reused < 24  # parts finished after the count and before the kill are reused too
+    assert sha256s(out) == sha256s(many_logs_corpus)
+    assert not (tmp_path / "corpus.partial").exists()
+
+
+def test_resume_rebuilds_parts_that_no_longer_match(many_logs, many_logs_corpus, tmp_path, capsys):
+    """Parts of other templates, of a log whose bytes changed, a stale temporary and a half-assembled corpus:
+    rebuilt or removed; the rest reused."""
+    from promptdrive.descriptor.describe import describe_log, part_key, work_dir
+    from promptdrive.descriptor.render import Renderer
+
+    run = tmp_path / "run"
+    shutil.copytree(many_logs, run)
+    broken = run / "routes" / "route-00005.mcap"
+    broken.write_bytes(broken.read_bytes()[:5000])
+    out = tmp_path / "corpus"
+    parts = work_dir(out) / "parts"
+    parts.mkdir(parents=True)
+    key = part_key(Renderer(), ())
+    logs = sorted((run / "routes").glob("*.mcap"))
+    for log in logs[:8]:  # an interrupted build got this far
+        describe_log((log, parts / f"{log.stem}.arrow", key, None, ()))
+    stale = {**key, "template_hash": "0" * 64}  # made with other templates
+    describe_log((logs[6], parts / f"{logs[6].stem}.arrow", stale, None, ()))
+    shutil.copy(logs[0], logs[3])  # route-00003 now holds other bytes than its part was made from
+    (parts / "route-00009.arrow.tmp-12345").write_bytes(b"cut")
+    (work_dir(out) / "corpus" / "data").mkdir(parents=True)
+    (work_dir(out) / "corpus" / "data" / "train-00000.parquet.tmp-12345").write_bytes(b"cut")
+
+    assert main([str(run), "--out", str(out), "--quiet", "--workers", "1"]) == 0
+    captured = capsys.readouterr()
+    assert "reused 6 logs of an interrupted build" in captured.out  # 0-2, 4, 5 (skipped again), 7
+    assert "skipped" in captured.err and "route-00005.mcap" in captured.err
+    assert not work_dir(out).exists()
+    clean = tmp_path / "clean"
+    assert main([str(run), "--out", str(clean), "--quiet", "--workers", "2"]) == 0
+    assert sha256s(out) == sha256s(clean)
+    assert (out / "info.json").read_text().replace(str(out), "") == (clean / "info.json").read_text().replace(
+        str(clean), "")
+
+
+def test_a_second_build_of_the_same_corpus_is_refused(run, tmp_path, capsys):
+    import fcntl
+
+    from promptdrive.descriptor.describe import work_dir
+
+    out = tmp_path / "corpus"
+    work_dir(out).mkdir()
+    with open(work_dir(out) / "lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        assert main([str(run), "--out", str(out), "--quiet"]) == 2
+    assert "another pd-describe is building it" in capsys.readouterr().err
+    assert not out.exists()
