@@ -26,6 +26,7 @@ PLACEHOLDERS = ("{{", "}}", "{%", "%}", "{#", "#}")
 MAX_PROMPT_TOKENS = 160  # [tokens] without the multi-modal tokens
 MAX_TARGET_TOKENS = 256
 VOCAB_SIZE = 2000
+SPECIAL_TOKENS = ("<pad>", "<bos>", "<eos>", MM_TOKENS)
 
 
 @dataclass
@@ -54,13 +55,17 @@ class LintReport:
 
 
 def train_bpe(texts: Iterable[str], vocab_size: int = VOCAB_SIZE):
-    """A byte-pair-encoding tokenizer (Hugging Face `tokenizers`) trained on `texts`, digits one per token."""
-    from tokenizers import Tokenizer, models, pre_tokenizers, trainers
+    """A byte-level BPE (Hugging Face `tokenizers`) trained on `texts`: reversible (decode(encode(t)) == t, so a
+    model's output decodes to text the codec parses as written), digits one per token. The same tokenizer the
+    trainer's small LM uses, so the lint's token counts are what it sees."""
+    from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
 
-    tok = Tokenizer(models.BPE(unk_token="[UNK]"))
-    tok.pre_tokenizer = pre_tokenizers.Sequence([pre_tokenizers.Whitespace(),
-                                                 pre_tokenizers.Digits(individual_digits=True)])
-    trainer = trainers.BpeTrainer(vocab_size=vocab_size, special_tokens=["[UNK]", MM_TOKENS], show_progress=False)
+    tok = Tokenizer(models.BPE())
+    tok.pre_tokenizer = pre_tokenizers.Sequence([pre_tokenizers.Digits(individual_digits=True),
+                                                 pre_tokenizers.ByteLevel(add_prefix_space=False)])
+    tok.decoder = decoders.ByteLevel()
+    trainer = trainers.BpeTrainer(vocab_size=vocab_size, special_tokens=list(SPECIAL_TOKENS),
+                                  initial_alphabet=pre_tokenizers.ByteLevel.alphabet(), show_progress=False)
     tok.train_from_iterator(texts, trainer)
     return tok
 

@@ -16,12 +16,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from promptdrive.descriptor.lint import SPECIAL_TOKENS, train_bpe
 from promptdrive.descriptor.render import MM_TOKENS
 
 from .encoder import JointTokenEncoder
 from .presets import EncoderConfig, LMConfig
 
-PAD, BOS, EOS = "<pad>", "<bos>", "<eos>"
+PAD, BOS, EOS = SPECIAL_TOKENS[:3]
 IGNORE = -100
 
 
@@ -69,18 +70,8 @@ class TextTokenizer:
 
 
 def train_tokenizer(texts: Iterable[str], vocab_size: int) -> TextTokenizer:
-    """A byte-level BPE trained on the corpus text: reversible (decode(encode(t)) == t, so the codec can parse what
-    the LM writes), digits one per token so numbers are spelled digit by digit."""
-    from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
-
-    tok = Tokenizer(models.BPE())
-    tok.pre_tokenizer = pre_tokenizers.Sequence([pre_tokenizers.Digits(individual_digits=True),
-                                                 pre_tokenizers.ByteLevel(add_prefix_space=False)])
-    tok.decoder = decoders.ByteLevel()
-    trainer = trainers.BpeTrainer(vocab_size=vocab_size, special_tokens=[PAD, BOS, EOS, MM_TOKENS],
-                                  initial_alphabet=pre_tokenizers.ByteLevel.alphabet(), show_progress=False)
-    tok.train_from_iterator(texts, trainer)
-    return TextTokenizer(tok)
+    """The descriptor lint's byte-level BPE (digits one per token, reversible), trained on the corpus text."""
+    return TextTokenizer(train_bpe(texts, vocab_size))
 
 
 class TinyCausalLM(nn.Module):

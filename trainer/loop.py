@@ -132,7 +132,7 @@ def train(spec: RunSpec) -> dict:
     run_state = {"kind": spec.kind, "preset": spec.preset.to_dict(), "preset_name": spec.preset_name,
                  "lm_path": spec.lm_path, "data": str(spec.data), "seed": spec.seed, "world": world,
                  "corpus_version": info.version, "corpus_source": info.source_run}
-    last: dict = {}
+    last: dict = {"step": step}
     bar = tqdm(total=cfg.steps, initial=step, unit="step", desc=f"pd-train {spec.kind}", file=sys.stderr,
                disable=spec.quiet or rank != 0, dynamic_ncols=True)
     window_start, window_samples = time.perf_counter(), 0
