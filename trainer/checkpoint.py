@@ -1,11 +1,11 @@
 """Checkpoints: safetensors for every tensor (weights, optimizer moments, RNG state) and JSON for the rest; no pickle,
 and loading refuses anything else.
 
-    <out>/checkpoints/step-000200/model.safetensors       the model (shared tensors handled by safetensors)
-                                  optimizer.safetensors   AdamW moments, as "<param index>.<name>"
-                                  state.json              kind, step, preset, data, optimizer groups, format
-    <out>/checkpoints/latest                              the newest step folder's name
-    <out>/tokenizer.json                                  (lm) the BPE tokenizer
+    <out>/step-000200/model.safetensors       the model (shared tensors handled by safetensors)
+                      optimizer.safetensors   AdamW moments, as "<param index>.<name>", and the RNG states
+                      state.json              kind, step, preset, data, optimizer groups, format
+    <out>/latest                              the newest step folder's name
+    <out>/tokenizer.json                      (lm) the BPE tokenizer
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ class CheckpointProblem(ValueError):
 
 
 def checkpoint_dir(out: Path) -> Path:
-    return Path(out) / "checkpoints"
+    return Path(out)
 
 
 def latest(out: Path) -> Path | None:

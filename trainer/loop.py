@@ -3,7 +3,7 @@ torchrun, checkpoints and resume, metrics as JSON lines and a plot of the loss c
 
     <out>/metrics.jsonl   {"step", "loss", ...} every log_every steps; {"step", "val_loss", ...} at checkpoints
     <out>/loss.png        the curves
-    <out>/checkpoints/    see checkpoint.py
+    <out>/step-NNNNNN/    checkpoints, <out>/latest names the newest (see checkpoint.py)
 """
 
 from __future__ import annotations
@@ -33,6 +33,8 @@ from .rl import rl_loss
 METRICS_FILE = "metrics.jsonl"
 PLOT_FILE = "loss.png"
 TOKENIZER_FILE = "tokenizer.json"
+TITLES = {"loss": "loss", "waypoint_l1": "waypoint L1 [m]", "control_l1": "control L1", "mle": "LM cross-entropy",
+          "rl": "L_rl (clipped PG)", "rl_reward": "MC reward [−m]"}
 
 
 @dataclass
@@ -135,7 +137,7 @@ def train(spec: RunSpec) -> dict:
     last: dict = {"step": step}
     bar = tqdm(total=cfg.steps, initial=step, unit="step", desc=f"pd-train {spec.kind}", file=sys.stderr,
                disable=spec.quiet or rank != 0, dynamic_ncols=True)
-    window_start, window_samples = time.perf_counter(), 0
+    window_start, window_samples, window_steps, window = time.perf_counter(), 0, 0, {}
     model.train()
     loader = iter(make_loader(stream))
     while step < cfg.steps:
@@ -161,13 +163,18 @@ def train(spec: RunSpec) -> dict:
         optimizer.step()
         step += 1
         window_samples += len(batch["sample_id"]) * world
+        window_steps += 1
+        for key, value in {"loss": float(loss.detach()), **parts}.items():
+            window[key] = window.get(key, 0.0) + value
         bar.update(1)
         bar.set_postfix(loss=f"{float(loss.detach()):.3f}")
         if step % cfg.log_every == 0 or step == cfg.steps:
             now = time.perf_counter()
-            last = {"step": step, "loss": float(loss.detach()), **parts, "lr": optimizer.param_groups[0]["lr"],
+            # Means over the steps since the last line (this rank's batches).
+            last = {"step": step, **{k: v / window_steps for k, v in window.items()},
+                    "lr": optimizer.param_groups[0]["lr"],
                     "samples_per_s": window_samples / max(now - window_start, 1e-9)}
-            window_start, window_samples = now, 0
+            window_start, window_samples, window_steps, window = now, 0, 0, {}
             if rank == 0:
                 _append_metrics(metrics_path, last)
         if step % cfg.checkpoint_every == 0 or step == cfg.steps:
@@ -250,7 +257,7 @@ def plot_metrics(path: Path, png: Path) -> None:
             if pts:
                 ax.plot(*zip(*pts), marker="." if label == "validation" else None, label=label)
         ax.set_xlabel("step")
-        ax.set_title(key)
+        ax.set_title(TITLES.get(key, key))
         ax.grid(alpha=0.3)
         if ax.lines:
             ax.legend()

@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"pd-train: error: {e}", file=sys.stderr)
         return 2
     shown = ", ".join(f"{k} {v:.4g}" for k, v in last.items() if k not in ("step", "lr") and isinstance(v, float))
-    print(f"checkpoints: {args.out / 'checkpoints'}  metrics: {args.out / 'metrics.jsonl'}  "
+    print(f"checkpoint: {args.out / Path(args.out, 'latest').read_text().strip()}  metrics: {args.out / 'metrics.jsonl'}  "
           f"plot: {args.out / 'loss.png'}")
     print(f"{args.model}: step {last['step']}; {shown or 'already trained to --steps'}")
     return 0
