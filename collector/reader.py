@@ -55,9 +55,10 @@ class RouteLog:
                     raise LogError(self.path, f"profile {header.profile!r}, expected {PROFILE!r}")
                 self.library = header.library
                 meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+                self._index = reader.get_summary()  # mcap's summary section: chunk indexes, channels
                 self.summary = None
                 self.infractions: list[dict] = []
-                for _, topic, data in _messages(f, (TOPIC_SUMMARY, TOPIC_INFRACTION), reader):
+                for _, topic, data in _messages(f, (TOPIC_SUMMARY, TOPIC_INFRACTION), self._index):
                     record = json.loads(data)
                     if topic == TOPIC_SUMMARY:
                         self.summary = record
@@ -87,7 +88,7 @@ class RouteLog:
         try:
             with open(self.path, "rb") as f:
                 topics = (*FRAME_TOPICS, *SENSOR_TOPICS, TOPIC_INFRACTION)
-                for log_time, topic, data in _messages(f, topics):
+                for log_time, topic, data in _messages(f, topics, self._index):
                     if topic == TOPIC_INFRACTION:
                         pending_infractions.append(json.loads(data))
                         continue
@@ -111,7 +112,7 @@ class RouteLog:
         current = None
         try:
             with open(self.path, "rb") as f:
-                for log_time, topic, data in _messages(f, tuple(SENSOR_TOPICS)):
+                for log_time, topic, data in _messages(f, tuple(SENSOR_TOPICS), self._index):
                     if current is not None and log_time != current:
                         yield _sensors(parts)
                         parts = {}
@@ -123,20 +124,18 @@ class RouteLog:
             yield _sensors(parts)
 
 
-def _messages(f: BinaryIO, topics: tuple[str, ...], reader=None) -> Iterator[tuple[int, str, bytes]]:
+def _messages(f: BinaryIO, topics: tuple[str, ...], summary) -> Iterator[tuple[int, str, bytes]]:
     """(log time, topic, data) of the messages on `topics`, in the order of mcap's `iter_messages` (by log time,
-    ties in file order).
+    ties in file order). `summary`: the file's mcap summary (None if it has none).
 
     The logs PromptDrive writes have their chunks in time order, so the chunks are read one after the other and
-    their records cut with `struct` (a few times faster than mcap's reader); any other file goes through mcap.
-    `reader`: mcap's reader of `f`, if one is open already."""
-    reader = reader or make_reader(f)
-    summary = reader.get_summary()
+    their records cut with `struct` (a few times faster than mcap's reader); any other file goes through mcap."""
     chunks = summary.chunk_indexes if summary is not None else []
     in_order = all(a.message_end_time <= b.message_start_time and a.chunk_start_offset < b.chunk_start_offset
                    for a, b in pairwise(chunks))
     if not chunks or not in_order or any(not c.message_index_offsets for c in chunks):
-        for _, channel, message in reader.iter_messages(topics=list(topics)):
+        f.seek(0)
+        for _, channel, message in make_reader(f).iter_messages(topics=list(topics)):
             yield message.log_time, channel.topic, message.data
         return
     wanted = {cid: ch.topic for cid, ch in summary.channels.items() if ch.topic in topics}

@@ -108,8 +108,9 @@ def _build(run, out, logs, renderer, templates, test_towns, key, work, quiet, wo
     parts = work / "parts"
     for stale in parts.glob("*.tmp-*"):  # left by a killed worker
         stale.unlink()
-    tmp = work / "corpus"
-    shutil.rmtree(tmp, ignore_errors=True)  # a killed build's half-assembled corpus
+    tmp, old = work / "corpus", work / "old"
+    for leftover in (tmp, old):  # a killed build's half-assembled corpus, or the corpus it was replacing
+        shutil.rmtree(leftover, ignore_errors=True)
     tmp.mkdir()
     writers = {s: ShardWriter(tmp, s) for s in SPLITS}
     info = CorpusInfo(test_towns=list(test_towns), source_run=str(run),
@@ -142,8 +143,6 @@ def _build(run, out, logs, renderer, templates, test_towns, key, work, quiet, wo
         info.task_counts = {str(TASK_DRIVE): sum(info.counts.values())}
         write_atomic(tmp / INFO_FILE, info.to_json())
         write_atomic(tmp / CARD_FILE, card_text(info, out.name))
-        out.parent.mkdir(parents=True, exist_ok=True)
-        old = work / "old"
         if out.exists():
             out.rename(old)  # out is never half old, half new
         tmp.rename(out)
@@ -247,14 +246,18 @@ def full_batches(record: dict):
     sensors = RouteLog(record["path"]).sensor_frames() if record["sensor_frames"] else iter(())
     spec = LidarSpec()  # the range images' geometry, as TransFuser's BEV expects it
     for batch in read_part(record["part"]):
-        cameras, ranges, bevs = [], [], []
-        for has in batch.column("has_sensors").to_pylist():
-            jpeg, range_cm = next(sensors) if has else (None, None)
-            cameras.append(jpeg)
-            ranges.append(None if range_cm is None else range_cm.astype("<u2").tobytes())
-            bevs.append(None if range_cm is None else bev_from_range_cm(spec, range_cm).tobytes())
-        sensor = {"camera": _image_struct(cameras, SCHEMA.field("camera").type), "lidar_range_cm": _binary(ranges),
-                  "lidar_bev": _binary(bevs)}
+        frames = [next(sensors) if has else (None, None) for has in batch.column("has_sensors").to_pylist()]
+        cameras = [jpeg for jpeg, _ in frames]
+        ranges = [range_cm for _, range_cm in frames]
+        if all(r is not None and r.shape == (spec.beams, spec.azimuths) for r in ranges):
+            # Range images and BEVs written straight into the batch's buffers (no bytes objects to join).
+            lidar = _fixed_binary(np.stack(ranges).astype("<u2", copy=False))
+            grids = _fixed_binary(np.stack([bev_from_range_cm(spec, r) for r in ranges]))
+        else:
+            lidar = _binary([None if r is None else r.astype("<u2").tobytes() for r in ranges])
+            grids = _binary([None if r is None else bev_from_range_cm(spec, r).tobytes() for r in ranges])
+        sensor = {"camera": _image_struct(cameras, SCHEMA.field("camera").type), "lidar_range_cm": lidar,
+                  "lidar_bev": grids}
         yield pa.RecordBatch.from_arrays([sensor[f.name] if f.name in sensor else batch.column(f.name)
                                           for f in SCHEMA], schema=SCHEMA)
     if next(sensors, None) is not None:
@@ -302,6 +305,14 @@ def _binary(values: list) -> pa.Array:
     offsets = np.zeros(len(values) + 1, np.int32)
     np.cumsum([len(v) for v in values], out=offsets[1:])
     return pa.Array.from_buffers(pa.binary(), len(values), [None, pa.py_buffer(offsets), pa.py_buffer(b"".join(values))])
+
+
+def _fixed_binary(rows: np.ndarray) -> pa.Array:
+    """A binary array of the rows of a C-contiguous 2-D (or more) array, each row one value, without a copy."""
+    n = len(rows)
+    size = rows[0].nbytes if n else 0
+    offsets = np.arange(0, (n + 1) * size, size, dtype=np.int32) if n else np.zeros(1, np.int32)
+    return pa.Array.from_buffers(pa.binary(), n, [None, pa.py_buffer(offsets), pa.py_buffer(np.ascontiguousarray(rows))])
 
 
 def _image_struct(jpegs: list, type_: pa.DataType) -> pa.Array:

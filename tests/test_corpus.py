@@ -203,9 +203,10 @@ def test_the_reader_gives_the_messages_mcap_gives(run):
     for path in sorted((run / "routes").glob("*.mcap")):
         with open(path, "rb") as f:
             expected = [(m.log_time, c.topic, m.data) for _, c, m in make_reader(f).iter_messages(topics=list(topics))]
-        with open(path, "rb") as f:
-            assert list(reader._messages(f, topics)) == expected
         log = reader.RouteLog(path)
+        with open(path, "rb") as f:
+            assert list(reader._messages(f, topics, log._index)) == expected
+            assert list(reader._messages(f, topics, None)) == expected  # mcap's reader, as without an index
         frames = [(f.camera_jpeg, f.range_cm) for f in log.frames() if f.camera_jpeg is not None]
         sensors = list(log.sensor_frames())
         assert len(sensors) == len(frames) > 0
@@ -275,7 +276,7 @@ def test_a_killed_build_resumes_and_gives_the_same_shards(many_logs, many_logs_c
     child.wait()
     done = len(list(parts.glob("*.json")))
     assert not out.exists() and 3 <= done < 24, f"killed too late or too early ({done} parts)"
-    again = subprocess.run(argv, capture_output=True, text=True, timeout=300)
+    again = subprocess.run(argv, capture_output=True, text=True, timeout=300, check=False)
     assert again.returncode == 0, again.stderr
     reused = int(again.stdout.split("reused ")[1].split(" ")[0])
     assert done <= reused < 24  # parts finished after the count and before the kill are reused too

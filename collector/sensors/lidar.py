@@ -312,6 +312,13 @@ def _bev_reach(spec: LidarSpec, pixels_per_m: float, n_rows: int, n_cols: int, s
     return out
 
 
+@functools.lru_cache(maxsize=4)
+def _ones_u16(n: int) -> np.ndarray:
+    out = np.ones(n, np.uint16)
+    out.setflags(write=False)
+    return out
+
+
 def bev_from_range_cm(
     spec: LidarSpec,
     range_cm: np.ndarray,
@@ -322,7 +329,7 @@ def bev_from_range_cm(
     clip: int = 5,
 ) -> np.ndarray:
     """The BEV of a stored range image, bit for bit ``bev(points_from_ranges(spec, decode_ranges(range_cm)), ...)``
-    (same arguments) in a quarter of the time: only the rays that can reach the grid are turned into points (with
+    (same arguments) in a third of the time: only the rays that can reach the grid are turned into points (with
     the same float32 arithmetic), and the histogram is clipped where it has counts."""
     if not 0 <= clip <= 255:
         raise ValueError(f"bev: clip {clip} does not fit uint8")
@@ -348,7 +355,11 @@ def bev_from_range_cm(
     n = n_rows * n_cols
     inside = (bx >= 0) & (bx < n_rows) & (by >= 0) & (by < n_cols)
     flat = np.where(inside, (n - 1) - (bx * n_cols + by) + (z > split_height) * n, 2 * n)  # 2 n: outside
-    counts = np.bincount(flat, minlength=2 * n + 1)
-    out = np.zeros(2 * n + 1, np.uint8)
-    out[flat] = np.minimum(counts[flat], clip)
-    return out[: 2 * n].reshape(2, n_rows, n_cols)
+    if len(c) < 2**16:  # the histogram in uint16 (a quarter of bincount's int64): it stays in cache
+        counts = np.zeros(2 * n + 1, np.uint16)
+        np.add.at(counts, flat, _ones_u16(len(c))[: len(flat)])
+    else:
+        counts = np.bincount(flat, minlength=2 * n + 1)
+    grid = np.zeros(2 * n + 1, np.uint8)  # + the outside points' cell
+    grid[flat] = np.minimum(counts[flat], clip)  # only the cells with points
+    return grid[: 2 * n].reshape(2, n_rows, n_cols)
