@@ -25,6 +25,7 @@ import json
 import multiprocessing as mp
 import os
 import shutil
+import signal
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -118,7 +119,8 @@ def _build(run, out, logs, renderer, templates, test_towns, key, work, quiet, wo
                                  for n, t in renderer.templates.items()})
     build = Build(info)
     jobs = [(path, parts / f"{path.stem}.arrow", key, templates, test_towns) for path in logs]
-    pool = mp.get_context("spawn").Pool(workers) if workers > 1 and len(logs) > 1 else None
+    pool = (mp.get_context("spawn").Pool(workers, initializer=_worker_start) if workers > 1 and len(logs) > 1
+            else None)
     bar = tqdm(total=len(jobs), unit="log", desc="describe", disable=quiet, file=sys.stderr)
     try:
         for part in (pool.imap(describe_log, jobs) if pool is not None else map(describe_log, jobs)):
@@ -157,6 +159,12 @@ def _build(run, out, logs, renderer, templates, test_towns, key, work, quiet, wo
         if pool is not None:
             pool.terminate()
     return build
+
+
+def _worker_start() -> None:
+    """Ctrl-C is the parent's to handle: it stops the workers (their unfinished parts are temporaries, cleaned up
+    by the next build)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 # --- parts: one log's rows ---------------------------------------------------------------------------------------

@@ -23,7 +23,8 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("source", type=Path, nargs="?", default=None,
                    help="a run folder (pd-collect --out) or, with --frame, one route log")
-    p.add_argument("--out", type=Path, default=None, help="corpus folder (default: corpora/<run name>)")
+    p.add_argument("--out", type=Path, default=None, help="corpus folder (default: corpora/<run name>); an "
+                   "interrupted build keeps its finished logs in <out>.partial/ and the same command resumes it")
     p.add_argument("--templates", type=Path, default=None, help="template folder (default: the shipped prompts/)")
     p.add_argument("--test-towns", default="", help="comma-separated towns held out as the test split")
     p.add_argument("--workers", type=int, default=2, help="processes describing logs (the output does not depend on it)")
@@ -37,6 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    out = None  # the corpus, once a build has started
     try:
         if args.lint:
             from .lint import SAMPLE_LOGS, frames_of, lint
@@ -61,16 +63,21 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if not (args.source / "routes").is_dir():
             raise ValueError(f"{args.source}: not a run folder (expected {args.source / 'routes'}/ of pd-collect)")
-        from .describe import build_corpus
+        from .describe import build_corpus, work_dir
 
-        out = args.out or Path("corpora") / args.source.name
         tests = tuple(t for t in args.test_towns.split(",") if t)
         if args.workers < 1:
             raise ValueError(f"--workers must be at least 1, got {args.workers}")
+        out = args.out or Path("corpora") / args.source.name
         build = build_corpus(args.source, out, args.templates, tests, quiet=args.quiet, workers=args.workers)
     except (ValueError, TemplateProblem, LogError, IndexError) as e:
         print(f"pd-describe: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        kept = "" if out is None else (f"; the logs described so far are kept in {work_dir(out)}, and the same "
+                                       "command resumes from them")
+        print(f"\npd-describe: interrupted{kept}", file=sys.stderr)
+        return 130
     info = build.info
     for skipped in info.skipped_logs:
         print(f"pd-describe: skipped {skipped['path']}: {skipped['problem']}", file=sys.stderr)

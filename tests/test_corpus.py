@@ -284,6 +284,29 @@ def test_a_killed_build_resumes_and_gives_the_same_shards(many_logs, many_logs_c
     assert not (tmp_path / "corpus.partial").exists()
 
 
+def test_ctrl_c_keeps_the_finished_logs_and_says_how_to_resume(many_logs, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "corpus"
+    parts = tmp_path / "corpus.partial" / "parts"
+    child = subprocess.Popen([sys.executable, "-P", "-m", "promptdrive.descriptor.pd_describe", str(many_logs),
+                              "--out", str(out), "--workers", "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             text=True, start_new_session=True)
+    deadline = time.monotonic() + 120
+    while len(list(parts.glob("*.json"))) < 3 and child.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.005)
+    os.killpg(child.pid, signal.SIGINT)  # as Ctrl-C: the whole process group
+    _, err = child.communicate(timeout=60)
+    assert child.returncode == 130, err
+    assert "interrupted; the logs described so far are kept in" in err and "Traceback" not in err
+    assert not out.exists() and len(list(parts.glob("*.json"))) >= 3
+    assert not (tmp_path / "corpus.partial" / "corpus").exists()
+
+
 def test_resume_rebuilds_parts_that_no_longer_match(many_logs, many_logs_corpus, tmp_path, capsys):
     """Parts of other templates, of a log whose bytes changed, a stale temporary and a half-assembled corpus:
     rebuilt or removed; the rest reused."""
