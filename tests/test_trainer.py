@@ -22,8 +22,10 @@ from promptdrive.datasets.format import INFO_FILE, CorpusInfo, ShardWriter, open
 from promptdrive.descriptor.codec import NumberCodec  # noqa: E402
 from promptdrive.descriptor.describe import describe_run  # noqa: E402
 from promptdrive.trainer import checkpoint  # noqa: E402
+from promptdrive.collector.sensors.lidar import LidarSpec, bev, decode_ranges, points_from_ranges  # noqa: E402
+from promptdrive.trainer import rl  # noqa: E402
 from promptdrive.trainer.data import (  # noqa: E402
-    BEV_SIZE, CAMERA_PX_PER_DEG, DRIVER_COLUMNS, LM_COLUMNS, CorpusProblem, CorpusStream, make_loader, rotation,
+    BEV_SIZE, DRIVER_COLUMNS, LM_COLUMNS, CorpusStream, camera_shift_px, make_loader, rotation,
 )
 from promptdrive.trainer.driver import DrivingModel  # noqa: E402
 from promptdrive.trainer.lm import MultiModalLM, TinyCausalLM, train_tokenizer  # noqa: E402
@@ -41,14 +43,15 @@ def corpus(tmp_path_factory):
     return root / "corpus"
 
 
-def subset(corpus: Path, out: Path, n: int) -> Path:
-    """A corpus of the first `n` train rows of `corpus`, written by the corpus's own writer."""
+def subset(corpus: Path, out: Path, n: int, edit=None) -> Path:
+    """A corpus of the first `n` train rows of `corpus` (each passed through `edit`), written by the corpus's own
+    writer."""
     src = open_corpus(corpus)
     shard = next(s for s in src.shards if s["split"] == "train")
     rows = pq.read_table(corpus / shard["path"]).slice(0, n).to_pylist()
     writer = ShardWriter(out, "train")
     for row in rows:
-        writer.add(row)
+        writer.add(edit(row) if edit else row)
     info = CorpusInfo(counts={"train": n}, task_counts={"1": n}, source_run=src.source_run, shards=writer.close())
     (out / INFO_FILE).write_text(info.to_json())
     return out
@@ -119,29 +122,44 @@ def test_stream_resumes_at_a_batch_without_replaying(corpus):
 
 
 def test_angular_augmentation_rotates_lidar_labels_and_camera_together(corpus):
-    plain = first_batch(corpus, 1, lidar_input="bev")
-    stream = CorpusStream(corpus, batch_size=1, augment_deg=20, seed=1, workers=0, lidar_input="bev")
-    for batch in stream:
-        if batch["sample_id"] == plain["sample_id"] and abs(float(batch["augment_deg"][0])) > 5:
+    plain = {b["sample_id"][0]: b for b in CorpusStream(corpus, batch_size=1, infinite=False, workers=0,
+                                                         lidar_input="bev")}
+    ranges = {}
+    for shard in sorted((corpus / "data").glob("train-*.parquet")):
+        t = pq.read_table(shard, columns=["sample_id", "lidar_range_cm"])
+        ranges.update(zip(t.column(0).to_pylist(), t.column(1).to_pylist()))
+    checked = 0
+    for batch in CorpusStream(corpus, batch_size=1, augment_deg=20, seed=1, workers=0, lidar_input="bev"):
+        sid, deg = batch["sample_id"][0], float(batch["augment_deg"][0])
+        before = plain[sid]
+        wp = before["waypoints"][0]
+        if abs(deg) < 5 or wp[-1, 0] < 3 or abs(float(wp[-1, 1])) > 0.2:
+            continue  # wanted: a clear angle, the ego driving straight on
+        rot = torch.from_numpy(rotation(-math.radians(deg)))
+        assert torch.allclose(batch["waypoints"][0], wp @ rot.T, atol=1e-5)
+        assert torch.allclose(batch["far_target"][0], before["far_target"][0] @ rot.T, atol=1e-4)
+        # An ego yawed left sees the road ahead turn to its right (y < 0), and the reverse.
+        assert math.copysign(1, float(batch["waypoints"][0, -1, 1])) == -math.copysign(1, deg)
+        # The LiDAR turned with the labels: the BEV is the one of the rotated points, built here independently.
+        spec = LidarSpec()
+        pts = points_from_ranges(spec, decode_ranges(
+            np.frombuffer(ranges[sid], "<u2").reshape(spec.beams, spec.azimuths)))
+        c, s_ = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+        turned = np.stack([c * pts[:, 0] + s_ * pts[:, 1], -s_ * pts[:, 0] + c * pts[:, 1], pts[:, 2]], 1)
+        assert np.array_equal(batch["bev"][0].numpy(), bev(turned.astype(np.float32)))
+        assert not np.array_equal(batch["bev"][0].numpy(), before["bev"][0].numpy())
+        # The camera: the content moves right when the ego yaws left.
+        px = camera_shift_px(deg)
+        assert abs(px) >= 10
+        a, b = before["image"][0], batch["image"][0]
+        if px > 0:
+            assert torch.equal(b[..., px:], a[..., :-px]) and int(b[..., :px].max()) == 0
+        else:
+            assert torch.equal(b[..., :px], a[..., -px:]) and int(b[..., px:].max()) == 0
+        checked += 1
+        if checked == 3:
             break
-    else:
-        pytest.skip("the first row came without a large angle")
-    deg = float(batch["augment_deg"][0])
-    rot = torch.from_numpy(rotation(-math.radians(deg)))
-    assert torch.allclose(batch["waypoints"][0], plain["waypoints"][0] @ rot.T, atol=1e-5)
-    assert torch.allclose(batch["far_target"][0], plain["far_target"][0] @ rot.T, atol=1e-4)
-    # A target straight ahead turns to the side the ego did not turn to.
-    if float(plain["far_target"][0, 0]) > 5 and abs(float(plain["far_target"][0, 1])) < 0.5:
-        assert math.copysign(1, float(batch["far_target"][0, 1])) == -math.copysign(1, deg)
-    px = int(round(deg * CAMERA_PX_PER_DEG))
-    a, b = plain["image"][0], batch["image"][0]
-    if px > 0:
-        assert torch.equal(b[..., px:], a[..., :-px]) and int(b[..., :px].max()) == 0
-    else:
-        assert torch.equal(b[..., :px], a[..., -px:]) and int(b[..., px:].max()) == 0
-    assert not torch.equal(a, b) and not torch.equal(plain["bev"], batch["bev"])
-    # The LiDAR rotates with the labels: total returns kept within the grid's clipping.
-    assert abs(int(plain["bev"].sum()) - int(batch["bev"].sum())) < 0.3 * int(plain["bev"].sum())
+    assert checked == 3
 
 
 def _eval_waypoint_l1(model, batch) -> float:
@@ -168,7 +186,7 @@ def test_tiny_driver_overfits_twenty_frames(corpus, tmp_path):
     assert rows[-1]["step"] == 100 and rows[-1]["waypoint_l1"] < rows[0]["waypoint_l1"]
 
 
-def test_tiny_lm_overfits_and_writes_waypoints_the_codec_reads(corpus, tmp_path):
+def test_tiny_lm_overfits_and_writes_waypoints_the_codec_reads(corpus, tmp_path, monkeypatch):
     small = subset(corpus, tmp_path / "c4", 4)
     out = tmp_path / "lm"
     assert main(["lm", "--data", str(small), "--out", str(out), "--steps", "150", "--batch-size", "4",
@@ -192,14 +210,34 @@ def test_tiny_lm_overfits_and_writes_waypoints_the_codec_reads(corpus, tmp_path)
         parsed = codec.parse(text)
         assert parsed.waypoints is not None and len(parsed.waypoints) == 4, text
         assert float((torch.tensor(parsed.waypoints) - truth).abs().mean()) < 0.5, text
+    # The RL loss, on the trained model: the tokens it acts on spell exactly the action's parameters.
+    seen = []
+
+    def spy(logits, tokens, old, adv, mask, clip):
+        seen.append((tokens.tolist(), mask.tolist(), adv.tolist()))
+        return clipped_pg_loss(logits, tokens, old, adv, mask, clip)
+
+    monkeypatch.setattr(rl, "clipped_pg_loss", spy)
+    model.train()
+    _, aux = model(batch)
+    loss, parts = rl.rl_loss(model, batch, aux, 2, 1, 0.2, 160, torch.Generator().manual_seed(0))
+    assert len(seen) == 2 and -PARSE_PENALTY < parts["rl_reward"] <= 0, parts
+    for tokens, mask, adv in seen:
+        text = tok.decode(tokens)
+        numbers = [text[a - 11:b - 11] for a, b in codec.parameter_spans("waypoints: " + text)]
+        masked = [tok.decode([t]) for t, m in zip(tokens, mask) if m]
+        assert all(set(piece) & set("0123456789.-+") for piece in masked)
+        assert "".join(ch for ch in "".join(masked) if ch in "0123456789.-+") == "".join(numbers)
+        assert len(numbers) >= 6 and all(a == 0 for a, m in zip(adv, mask) if not m), text
+    monkeypatch.undo()
     # Reward-guided tuning from there: sampled actions parse, so the Monte Carlo rewards are errors in metres.
     assert main(["lm", "--data", str(small), "--out", str(out), "--steps", "152", "--batch-size", "4", "--quiet",
-                 "--workers", "0", "--rl-weight", "0.5", "--set", "rl_samples=2", "--set", "rl_rollouts=1",
+                 "--workers", "0", "--rl-weight", "0.5", "--set", "rl_samples=1", "--set", "rl_rollouts=1",
                  "--set", "log_every=1"]) == 0
-    rl = [r for r in read_metrics(out / "metrics.jsonl") if r["step"] > 150 and "rl" in r]
-    assert [r["step"] for r in rl] == [151, 152]
+    tuned = [r for r in read_metrics(out / "metrics.jsonl") if r["step"] > 150 and "rl" in r]
+    assert [r["step"] for r in tuned] == [151, 152]
     assert all(-PARSE_PENALTY < r["rl_reward"] <= 0 and r["loss"] == pytest.approx(r["mle"] + 0.5 * r["rl"])
-               for r in rl), rl
+               for r in tuned), tuned
 
 
 def test_rl_loss_has_gradient_only_on_number_tokens(corpus):
@@ -261,6 +299,8 @@ def test_checkpoints_are_safetensors_and_pickle_is_refused(corpus, tmp_path):
     ("preset", "--preset 'huge'"),
     ("set", "no field 'nope'"),
     ("split", "no 'train' rows"),
+    ("stream", "batch_size 4 there, 3 here"),
+    ("camera", "no camera image (collect with --sensors all)"),
 ])
 def test_bad_input_exits_2_and_names_it(corpus, tmp_path, capsys, case, needle):
     data, out, extra = corpus, tmp_path / "ck", []
@@ -275,6 +315,13 @@ def test_bad_input_exits_2_and_names_it(corpus, tmp_path, capsys, case, needle):
         assert main(["driver", "--data", str(corpus), "--out", str(out), "--steps", "1", "--quiet",
                      "--workers", "0"]) == 0
         extra = ["--steps", "2", "--set", "encoder.c1=8"]
+    elif case == "stream":
+        assert main(["driver", "--data", str(corpus), "--out", str(out), "--steps", "1", "--quiet",
+                     "--workers", "0"]) == 0
+        extra = ["--steps", "2", "--batch-size", "3"]
+    elif case == "camera":  # raised in a DataLoader worker process
+        data = subset(corpus, tmp_path / "nocam", 8, lambda row: dict(row, camera=None))
+        extra = ["--workers", "1"]
     elif case == "preset":
         extra = ["--preset", "huge"]
     elif case == "set":
@@ -285,7 +332,8 @@ def test_bad_input_exits_2_and_names_it(corpus, tmp_path, capsys, case, needle):
         info = json.loads((corpus / INFO_FILE).read_text())
         (data / INFO_FILE).write_text(json.dumps(dict(info, shards=[], counts={})))
     capsys.readouterr()
-    assert main(["driver", "--data", str(data), "--out", str(out), "--quiet", "--workers", "0"] + extra) == 2
+    assert main(["driver", "--data", str(data), "--out", str(out), "--quiet"]
+                + (extra if "--workers" in extra else ["--workers", "0"] + extra)) == 2
     err = capsys.readouterr().err
     assert needle in err, err
     assert "Traceback" not in err

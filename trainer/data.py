@@ -19,7 +19,7 @@ import pyarrow.parquet as pq
 import torch
 
 from promptdrive.collector.routes import COMMANDS
-from promptdrive.collector.sensors.camera import IMAGE_HEIGHT, IMAGE_WIDTH
+from promptdrive.collector.sensors.camera import IMAGE_HEIGHT, IMAGE_WIDTH, make_cameras
 from promptdrive.collector.sensors.lidar import LidarSpec, bev, decode_ranges, points_from_ranges
 from promptdrive.datasets.format import SCHEMA, open_corpus
 
@@ -28,8 +28,9 @@ UNIT_ROWS = 64
 BEV_AHEAD_M, BEV_SIDE_M, BEV_PER_M = 32.0, 16.0, 8.0
 BEV_SIZE = int(BEV_AHEAD_M * BEV_PER_M)
 PILLAR_FEATURES = 9  # x, y, z, offsets from the pillar's mean (3) and from its centre (2), range
-# Horizontal pixels per degree of the three 60° views side by side (the camera covers 180° in IMAGE_WIDTH).
-CAMERA_PX_PER_DEG = IMAGE_WIDTH / 180.0
+# The camera of a yawed ego, approximated as a horizontal shift of f·tan θ (the centre view's focal length): exact at
+# the centre of each view, a few pixels off at its edges and seams.
+CAMERA_FOCAL_PX = make_cameras()[1].fx
 COMMAND_INDEX = {name: i for i, name in enumerate(COMMANDS)}  # the route command as an embedding index
 
 DRIVER_COLUMNS = ["sample_id", "camera", "lidar_range_cm", "speed", "command", "far_target", "waypoints",
@@ -43,6 +44,7 @@ class CorpusProblem(ValueError):
 
 @dataclass(frozen=True)
 class Unit:
+    index: int  # position in the split (seeds its shuffle and angles)
     shard: str
     row_group: int
     start: int  # rows [start, stop) of the row group
@@ -76,7 +78,8 @@ def split_units(root: str | Path, split: str) -> list[Unit]:
             raise CorpusProblem(f"{path}: columns {missing} missing; expected the corpus schema")
         for g in range(meta.num_row_groups):
             n = meta.row_group(g).num_rows
-            units += [Unit(str(path), g, a, min(a + UNIT_ROWS, n)) for a in range(0, n, UNIT_ROWS)]
+            units += [Unit(len(units) + k, str(path), g, a, min(a + UNIT_ROWS, n))
+                      for k, a in enumerate(range(0, n, UNIT_ROWS))]
     return units
 
 
@@ -85,9 +88,13 @@ def rotation(theta: float) -> np.ndarray:
     return np.array([[c, -s], [s, c]], dtype=np.float32)
 
 
+def camera_shift_px(degrees: float) -> int:
+    return int(round(CAMERA_FOCAL_PX * math.tan(math.radians(degrees))))
+
+
 def shift_camera(image: np.ndarray, degrees: float) -> np.ndarray:
     """The camera of an ego yawed `degrees` to the left: the content moves right (zeros fill the edge)."""
-    px = int(round(degrees * CAMERA_PX_PER_DEG))
+    px = camera_shift_px(degrees)
     if px == 0:
         return image
     out = np.zeros_like(image)
@@ -221,13 +228,13 @@ class CorpusStream(torch.utils.data.IterableDataset):
                 if cached[0] != key:
                     cached = (key, pq.ParquetFile(unit.shard).read_row_group(unit.row_group, columns=self.columns))
                 rows = cached[1].slice(unit.start, n).to_pylist()
-                order = (np.random.default_rng([self.seed, epoch, unit.row_group, unit.start]).permutation(n)
+                order = (np.random.default_rng([self.seed, epoch, unit.index]).permutation(n)
                          if self.infinite else np.arange(n))
                 for j in order[skip_rows:]:
                     row = rows[j]
                     degrees = 0.0
                     if self.augment_deg and self.infinite:
-                        rng = np.random.default_rng([self.seed, epoch, unit.row_group, unit.start + int(j), 1])
+                        rng = np.random.default_rng([self.seed, epoch, unit.index, int(j), 1])
                         degrees = float(rng.uniform(-self.augment_deg, self.augment_deg))
                     pending.append(decode_row(row, self.lidar_input, self.spec, degrees))
                     if len(pending) == self.batch_size:

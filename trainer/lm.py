@@ -221,8 +221,9 @@ class MultiModalLM(nn.Module):
             width = int(lengths.max())
             logits = self.logits(buf[:, :width], joint)[rows, lengths - 1].float()
             logits[:, self.banned] = -math.inf  # a generated placeholder or padding would shift the prefix
-            nxt = (torch.multinomial(F.softmax(logits, -1), 1, generator=generator)[:, 0] if sample
-                   else logits.argmax(-1)).cpu()
+            # Sampled on the CPU, where the (CPU) generator lives, whatever the model's device.
+            nxt = (torch.multinomial(F.softmax(logits, -1).cpu(), 1, generator=generator)[:, 0] if sample
+                   else logits.argmax(-1).cpu())
             for i in range(b):
                 if done[i]:
                     continue

@@ -102,6 +102,8 @@ def train(spec: RunSpec) -> dict:
     metrics."""
     rank, world, local = _dist()
     device = torch.device(spec.device or (f"cuda:{local}" if torch.cuda.is_available() else "cpu"))
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
     spec.out.mkdir(parents=True, exist_ok=True)
     cfg = spec.preset.train
     info = require_corpus(spec.data)  # fails first on a missing or foreign corpus
@@ -131,9 +133,18 @@ def train(spec: RunSpec) -> dict:
                           spec.preset.encoder.lidar_input, start_batch=step, rank=rank, world=world,
                           workers=cfg.num_workers)
     has_val = info.counts.get("validation", 0) > 0
+    # What the stream's position depends on: a resume must keep them, or it would read other rows.
+    position = {"batch_size": cfg.batch_size, "world": world, "loader_workers": stream.workers, "seed": spec.seed,
+                "data": str(spec.data)}
+    if state is not None:
+        changed = [f"{k} {state.get(k)!r} there, {v!r} here" for k, v in position.items() if state.get(k) != v]
+        if changed:
+            raise checkpoint.CheckpointProblem(
+                f"{ckpt}: resuming needs the same data stream as the run that wrote it ({'; '.join(changed)}); "
+                "keep --data, --batch-size, --workers, --seed and the number of ranks, or start a new --out")
     run_state = {"kind": spec.kind, "preset": spec.preset.to_dict(), "preset_name": spec.preset_name,
-                 "lm_path": spec.lm_path, "data": str(spec.data), "seed": spec.seed, "world": world,
-                 "corpus_version": info.version, "corpus_source": info.source_run}
+                 "lm_path": spec.lm_path, **position, "corpus_version": info.version,
+                 "corpus_source": info.source_run}
     last: dict = {"step": step}
     bar = tqdm(total=cfg.steps, initial=step, unit="step", desc=f"pd-train {spec.kind}", file=sys.stderr,
                disable=spec.quiet or rank != 0, dynamic_ncols=True)
@@ -208,7 +219,8 @@ def evaluate(spec: RunSpec, model: torch.nn.Module, device: torch.device, lidar_
             break
         batch = _to(batch, device)
         if spec.kind == "driver":
-            loss, parts = driver_loss(model(batch), batch)
+            t = spec.preset.train
+            loss, parts = driver_loss(model(batch), batch, t.waypoint_weight, t.control_weight, t.uncertainty_weight)
         else:
             loss, _ = model(batch)
             parts = {}
@@ -226,6 +238,7 @@ def read_metrics(path: Path) -> list[dict]:
 
 
 def _append_metrics(path: Path, row: dict) -> None:
+    row = {k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in row.items()}  # strict JSON
     with open(path, "a") as f:
         f.write(json.dumps(row, sort_keys=True) + "\n")
 
@@ -252,8 +265,7 @@ def plot_metrics(path: Path, png: Path) -> None:
     fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3.2), squeeze=False)
     for ax, key in zip(axes[0], keys):
         for name, label in ((key, "train"), (f"val_{key}", "validation")):
-            pts = [(r["step"], r[name]) for r in rows if name in r and r[name] is not None
-                   and not math.isnan(r[name])]
+            pts = [(r["step"], r[name]) for r in rows if r.get(name) is not None]
             if pts:
                 ax.plot(*zip(*pts), marker="." if label == "validation" else None, label=label)
         ax.set_xlabel("step")

@@ -2,7 +2,7 @@
 
     pd-train driver --data corpora/demo --out ckpt/driver --preset tiny --steps 200
     pd-train lm --data corpora/demo --out ckpt/lm --preset tiny --rl-weight 0.1
-    pd-train lm --data corpora/demo --out ckpt/vicuna --lm /models/vicuna-7b --preset paper   # a local HF causal LM
+    pd-train lm --data corpora/demo --out ckpt/hf --lm /models/some-causal-lm --preset paper  # a local HF causal LM
     torchrun --nproc_per_node 4 -m promptdrive.trainer.pd_train driver --data ... --out ...   # DDP
 
 Running the same command again resumes from the newest checkpoint in --out (a larger --steps trains on).
@@ -78,14 +78,24 @@ def main(argv: list[str] | None = None) -> int:
         spec = RunSpec(args.model, args.data, args.out, preset, args.preset, args.seed, args.lm_path, args.device,
                        args.quiet)
         last = train(spec)
-    except (ValueError, FileNotFoundError, CorpusVersionError, CorpusProblem, CheckpointProblem, ImportError) as e:
-        print(f"pd-train: error: {e}", file=sys.stderr)
+    except (ValueError, OSError, CorpusVersionError, CorpusProblem, CheckpointProblem, ImportError,
+            FloatingPointError) as e:
+        print(f"pd-train: error: {_message(e)}", file=sys.stderr)
         return 2
     shown = ", ".join(f"{k} {v:.4g}" for k, v in last.items() if k not in ("step", "lr") and isinstance(v, float))
     print(f"checkpoint: {args.out / Path(args.out, 'latest').read_text().strip()}  metrics: {args.out / 'metrics.jsonl'}  "
           f"plot: {args.out / 'loss.png'}")
     print(f"{args.model}: step {last['step']}; {shown or 'already trained to --steps'}")
     return 0
+
+
+def _message(e: BaseException) -> str:
+    """The error's own words; a DataLoader worker's error arrives wrapped with its traceback: keep its last line."""
+    text = str(e)
+    if "Original Traceback" in text:
+        last = [line for line in text.splitlines() if line.strip()][-1]
+        text = last.split(": ", 1)[1] if ": " in last and last.split(": ", 1)[0].split(".")[-1].isidentifier() else last
+    return text
 
 
 if __name__ == "__main__":

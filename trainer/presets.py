@@ -53,7 +53,7 @@ class TrainConfig:
     rl_samples: int = 2  # batch rows that get sampled actions and Monte Carlo rewards per step
     rl_rollouts: int = 2  # Monte Carlo completions per parameter position
     rl_clip: float = 0.2  # PPO ratio clip
-    rl_max_new_tokens: int = 80
+    rl_max_new_tokens: int = 120  # enough for the 4 waypoints and 3 controls, digit by digit
     waypoint_weight: float = 1.0
     control_weight: float = 0.5
     uncertainty_weight: float = 0.1

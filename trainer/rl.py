@@ -3,9 +3,10 @@
 For a few rows of a batch the LM, given the prompt and the target up to its waypoints, samples the action line.
 Every parameter (number) in it gets a reward by Monte Carlo search: N completions from the tokens up to the end
 of that number are sampled and parsed with the descriptor's codec; the reward is the negative L1 error of their
-waypoints against the expert's, plus a safety term (waypoints into an object, or past a red light). The loss is
-PPO's clipped policy gradient, masked to the parameter tokens (the reward of any other token is 0), with the
-greedy completion's reward as the baseline (self-critical).
+waypoints and controls against the expert's, plus a safety term (waypoints into an object, or past a red light).
+The loss is PPO's clipped surrogate masked to the parameter tokens (the reward of any other token is 0), with the
+greedy completion's reward as the baseline (self-critical). With one update per sample, as here, the ratio is 1
+and the clip never binds: the loss is the masked policy gradient with that baseline.
 """
 
 from __future__ import annotations
@@ -26,13 +27,16 @@ SAFETY_RADIUS = 1.5  # [m] a waypoint this close to an object's centre
 _WAYPOINTS = re.compile(r"waypoints?\s*[:=]?\s*", re.IGNORECASE)
 
 
-def reward(text: str, truth: torch.Tensor, facts: dict | None, codec: NumberCodec) -> float:
-    """−L1 of the parsed waypoints against `truth` (4×2), minus the safety penalty."""
+def reward(text: str, truth: torch.Tensor, controls: torch.Tensor, facts: dict | None, codec: NumberCodec) -> float:
+    """−(L1 of the parsed waypoints against `truth` (4×2) + L1 of steer, throttle, brake against the expert's), minus
+    the safety penalty. A control the text does not give counts as an error of 1."""
     parsed = codec.parse(text)
     if not parsed.waypoints or len(parsed.waypoints) != len(truth):
         return -PARSE_PENALTY
     pred = torch.tensor(parsed.waypoints, dtype=torch.float32)
-    r = -float((pred - truth).abs().mean())
+    said = [parsed.steer, parsed.throttle, parsed.brake]
+    control_error = sum(1.0 if v is None else abs(v - float(c)) for v, c in zip(said, controls)) / 3
+    r = -float((pred - truth).abs().mean()) - control_error
     if facts is not None and not is_safe(pred, facts):
         r -= SAFETY_PENALTY
     return r
@@ -78,7 +82,10 @@ def rl_loss(model: MultiModalLM, batch: dict, aux: dict, rows: int, rollouts: in
         m = _WAYPOINTS.search(target)
         if m is None:
             continue
+        if float(batch["waypoints_valid"][i]) == 0:
+            continue  # the log ended before these waypoints: nothing to score against
         truth = batch["waypoints"][i].detach().cpu().float()
+        controls = batch["controls"][i].detach().cpu().float()
         facts = batch["facts"][i] if "facts" in batch else None
         ctx = model.context_ids(batch["system"][i], batch["prompt"][i])
         tgt, offsets = tok.encode(target)
@@ -101,10 +108,11 @@ def rl_loss(model: MultiModalLM, batch: dict, aux: dict, rows: int, rollouts: in
         number_reward = {}
         for n, (k, j) in enumerate(sorted(last.items())):
             outs = completions[n * rollouts:(n + 1) * rollouts]
-            number_reward[k] = sum(reward(tok.decode(prefix + sampled[:j + 1] + c), truth, facts, codec)
+            number_reward[k] = sum(reward(tok.decode(prefix + sampled[:j + 1] + c), truth, controls, facts,
+                                          codec)
                                    for c in outs) / rollouts
         greedy = model.generate([ctx + prefix], joint, max_new_tokens)[0]
-        base = reward(tok.decode(prefix + greedy), truth, facts, codec)
+        base = reward(tok.decode(prefix + greedy), truth, controls, facts, codec)
         seq = torch.tensor([ctx + prefix + sampled], device=joint.device)
         logits = model.logits(seq, aux["joint"][i:i + 1])[0, len(ctx) + len(prefix) - 1:-1]
         tokens = seq[0, len(ctx) + len(prefix):]
