@@ -11,9 +11,10 @@ A build works in `<out>.partial/` beside the corpus:
 Logs are described in worker processes, each writing its own part (temporary name, then renamed). The parent
 streams the parts in log order into the shard writers, copying the camera and range image bytes from the log beside
 them and making the BEV (a part with them would be ten times larger, and writing and reading it back would cost
-more than that), so the shards do not depend on the number of workers and memory does not grow with the corpus. An interrupted build (Ctrl-C, SIGKILL) leaves its finished parts; the same
-command then reuses those that still match (same log bytes, templates, format and code) and describes the rest, and
-the shards come out byte-identical to an uninterrupted build. A complete build removes the work folder.
+more than that), so the shards do not depend on the number of workers and memory does not grow with the corpus.
+An interrupted build (Ctrl-C, SIGKILL) leaves its finished parts; the same command then reuses those that still
+match (same log bytes, templates, format and code) and describes the rest, and the shards come out byte-identical
+to an uninterrupted build. A complete build removes the work folder.
 """
 
 from __future__ import annotations
@@ -254,11 +255,13 @@ def full_batches(record: dict):
     sensors = RouteLog(record["path"]).sensor_frames() if record["sensor_frames"] else iter(())
     spec = LidarSpec()  # the range images' geometry, as TransFuser's BEV expects it
     for batch in read_part(record["part"]):
-        frames = [next(sensors) if has else (None, None) for has in batch.column("has_sensors").to_pylist()]
+        frames = [next(sensors, _MISSING) if has else (None, None) for has in batch.column("has_sensors").to_pylist()]
+        if _MISSING in frames:
+            raise LogError(record["path"], "fewer sensor frames than when it was described (changed since?)")
         cameras = [jpeg for jpeg, _ in frames]
         ranges = [range_cm for _, range_cm in frames]
         if all(r is not None and r.shape == (spec.beams, spec.azimuths) for r in ranges):
-            # Range images and BEVs written straight into the batch's buffers (no bytes objects to join).
+            # The range images and the BEVs stacked into one buffer each, which the column takes as it is.
             lidar = _fixed_binary(np.stack(ranges).astype("<u2", copy=False))
             grids = _fixed_binary(np.stack([bev_from_range_cm(spec, r) for r in ranges]))
         else:
@@ -270,6 +273,9 @@ def full_batches(record: dict):
                                           for f in SCHEMA], schema=SCHEMA)
     if next(sensors, None) is not None:
         raise LogError(record["path"], "more sensor frames than when it was described (changed since?)")
+
+
+_MISSING = (b"", None)  # a sensor frame that the log no longer has
 
 
 # --- rows --------------------------------------------------------------------------------------------------------
@@ -312,7 +318,8 @@ def _binary(values: list) -> pa.Array:
         return pa.array(values, pa.binary())
     offsets = np.zeros(len(values) + 1, np.int32)
     np.cumsum([len(v) for v in values], out=offsets[1:])
-    return pa.Array.from_buffers(pa.binary(), len(values), [None, pa.py_buffer(offsets), pa.py_buffer(b"".join(values))])
+    data = pa.py_buffer(b"".join(values))
+    return pa.Array.from_buffers(pa.binary(), len(values), [None, pa.py_buffer(offsets), data])
 
 
 def _fixed_binary(rows: np.ndarray) -> pa.Array:
@@ -320,7 +327,8 @@ def _fixed_binary(rows: np.ndarray) -> pa.Array:
     n = len(rows)
     size = rows[0].nbytes if n else 0
     offsets = np.arange(0, (n + 1) * size, size, dtype=np.int32) if n else np.zeros(1, np.int32)
-    return pa.Array.from_buffers(pa.binary(), n, [None, pa.py_buffer(offsets), pa.py_buffer(np.ascontiguousarray(rows))])
+    data = pa.py_buffer(np.ascontiguousarray(rows))
+    return pa.Array.from_buffers(pa.binary(), n, [None, pa.py_buffer(offsets), data])
 
 
 def _image_struct(jpegs: list, type_: pa.DataType) -> pa.Array:
