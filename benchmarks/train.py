@@ -15,7 +15,6 @@ import time
 from pathlib import Path
 
 import torch
-
 from promptdrive.collector.collect import collect
 from promptdrive.collector.config import CollectConfig
 from promptdrive.descriptor.describe import describe_run
@@ -91,11 +90,11 @@ def main() -> None:
     batches = list(zip(range(4), CorpusStream(data, "train", LM_COLUMNS, b, augment_deg=0, workers=0)))
     batches = [x for _, x in batches]
     driver = DrivingModel(p.encoder)
-    driver_step = lambda m, x: driver_loss(m(x), x)[0]  # noqa: E731
+    driver_step = lambda m, x: driver_loss(m(x), x)[0]
     d_rate = train_rate(driver, driver_step, batches, args.steps)
     tok = train_tokenizer(corpus_texts(data), p.lm.vocab_size)
     lm = MultiModalLM(p.encoder, TinyCausalLM(p.lm, len(tok)), tok)
-    lm_step = lambda m, x: m(x)[0]  # noqa: E731
+    lm_step = lambda m, x: m(x)[0]
     l_rate = train_rate(lm, lm_step, batches, args.steps)
     print(f"training alone (batches in memory), tiny driver: {d_rate:7.1f} samples/s; tiny lm: {l_rate:7.1f} samples/s")
     loader1 = loader_rate(data, DRIVER_COLUMNS, b, 1, 30 * b)

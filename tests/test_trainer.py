@@ -16,23 +16,31 @@ import pytest
 
 torch = pytest.importorskip("torch", reason="the trainer needs torch: pip install 'promptdrive[train]'")
 
-from promptdrive.collector.collect import collect  # noqa: E402
-from promptdrive.collector.config import CollectConfig  # noqa: E402
-from promptdrive.datasets.format import INFO_FILE, CorpusInfo, ShardWriter, open_corpus  # noqa: E402
-from promptdrive.descriptor.codec import NumberCodec  # noqa: E402
-from promptdrive.descriptor.describe import describe_run  # noqa: E402
-from promptdrive.trainer import checkpoint  # noqa: E402
-from promptdrive.collector.sensors.lidar import LidarSpec, bev, decode_ranges, points_from_ranges  # noqa: E402
-from promptdrive.trainer import rl  # noqa: E402
-from promptdrive.trainer.data import (  # noqa: E402
-    BEV_SIZE, DRIVER_COLUMNS, LM_COLUMNS, CorpusStream, camera_shift_px, make_loader, rotation,
+from promptdrive.collector.collect import collect
+from promptdrive.collector.config import CollectConfig
+from promptdrive.collector.sensors.lidar import LidarSpec, bev, decode_ranges, points_from_ranges
+from promptdrive.datasets.format import INFO_FILE, CorpusInfo, ShardWriter, open_corpus
+from promptdrive.descriptor.codec import NumberCodec
+from promptdrive.descriptor.describe import describe_run
+from promptdrive.trainer import (
+    checkpoint,
+    rl,
 )
-from promptdrive.trainer.driver import DrivingModel  # noqa: E402
-from promptdrive.trainer.lm import MultiModalLM, TinyCausalLM, train_tokenizer  # noqa: E402
-from promptdrive.trainer.loop import TOKENIZER_FILE, read_metrics  # noqa: E402
-from promptdrive.trainer.pd_train import main  # noqa: E402
-from promptdrive.trainer.presets import PRESETS, Preset  # noqa: E402
-from promptdrive.trainer.rl import PARSE_PENALTY, clipped_pg_loss, token_spans  # noqa: E402
+from promptdrive.trainer.data import (
+    BEV_SIZE,
+    DRIVER_COLUMNS,
+    LM_COLUMNS,
+    CorpusStream,
+    camera_shift_px,
+    make_loader,
+    rotation,
+)
+from promptdrive.trainer.driver import DrivingModel
+from promptdrive.trainer.lm import MultiModalLM, TinyCausalLM, train_tokenizer
+from promptdrive.trainer.loop import TOKENIZER_FILE, read_metrics
+from promptdrive.trainer.pd_train import main
+from promptdrive.trainer.presets import PRESETS, Preset
+from promptdrive.trainer.rl import PARSE_PENALTY, clipped_pg_loss, token_spans
 
 
 @pytest.fixture(scope="module")
@@ -220,7 +228,7 @@ def test_tiny_lm_overfits_and_writes_waypoints_the_codec_reads(corpus, tmp_path,
     monkeypatch.setattr(rl, "clipped_pg_loss", spy)
     model.train()
     _, aux = model(batch)
-    loss, parts = rl.rl_loss(model, batch, aux, 2, 1, 0.2, 160, torch.Generator().manual_seed(0))
+    _, parts = rl.rl_loss(model, batch, aux, 2, 1, 0.2, 160, torch.Generator().manual_seed(0))
     assert len(seen) == 2 and -PARSE_PENALTY < parts["rl_reward"] <= 0, parts
     for tokens, mask, adv in seen:
         text = tok.decode(tokens)
@@ -367,7 +375,7 @@ def test_torchrun_two_ranks_train_with_ddp(corpus, tmp_path):
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
            "-m", "promptdrive.trainer.pd_train", "driver", "--data", str(corpus), "--out", str(out),
            "--steps", "2", "--batch-size", "2", "--quiet", "--workers", "0", "--set", "log_every=1"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300, check=False)
     assert proc.returncode == 0, proc.stderr[-2000:]
     state = checkpoint.read_state(checkpoint.latest(out))
     assert state["world"] == 2 and state["step"] == 2

@@ -17,7 +17,6 @@ import cv2
 import numpy as np
 import pyarrow.parquet as pq
 import torch
-
 from promptdrive.collector.routes import COMMANDS
 from promptdrive.collector.sensors.camera import IMAGE_HEIGHT, IMAGE_WIDTH, make_cameras
 from promptdrive.collector.sensors.lidar import LidarSpec, bev, decode_ranges, points_from_ranges
@@ -89,7 +88,7 @@ def rotation(theta: float) -> np.ndarray:
 
 
 def camera_shift_px(degrees: float) -> int:
-    return int(round(CAMERA_FOCAL_PX * math.tan(math.radians(degrees))))
+    return round(CAMERA_FOCAL_PX * math.tan(math.radians(degrees)))
 
 
 def shift_camera(image: np.ndarray, degrees: float) -> np.ndarray:

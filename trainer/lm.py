@@ -14,10 +14,9 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
-from torch import nn
-
 from promptdrive.descriptor.lint import SPECIAL_TOKENS, train_bpe
 from promptdrive.descriptor.render import MM_TOKENS
+from torch import nn
 
 from .encoder import JointTokenEncoder
 from .presets import EncoderConfig, LMConfig
@@ -63,7 +62,7 @@ class TextTokenizer:
         self.tok.save(str(path))
 
     @classmethod
-    def load(cls, path: Path) -> "TextTokenizer":
+    def load(cls, path: Path) -> TextTokenizer:
         from tokenizers import Tokenizer
 
         return cls(Tokenizer.from_file(str(path)))
@@ -165,23 +164,21 @@ class MultiModalLM(nn.Module):
         k = ids.index(self.tokenizer.mm_id)
         return ids[:k] + [self.tokenizer.mm_id] * self.num_prefix_tokens + ids[k + 1:]
 
-    def sequences(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor, list[int], list[list[tuple[int, int]]]]:
-        """Token ids (B, L) right-padded, labels (IGNORE outside the target), where each target starts, and the
-        target tokens' character offsets."""
-        rows, labels, starts, offsets = [], [], [], []
+    def sequences(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
+        """Token ids (B, L) right-padded, labels (IGNORE outside the target), and where each target starts."""
+        rows, labels, starts = [], [], []
         for system, prompt, target in zip(batch["system"], batch["prompt"], batch["target"]):
             ctx = self.context_ids(system, prompt)
-            tgt, off = self.tokenizer.encode(target)
+            tgt, _ = self.tokenizer.encode(target)
             rows.append(ctx + tgt + [self.tokenizer.eos_id])
             labels.append([IGNORE] * len(ctx) + tgt + [self.tokenizer.eos_id])
             starts.append(len(ctx))
-            offsets.append(off)
         n = max(map(len, rows))
         ids = torch.full((len(rows), n), self.tokenizer.pad_id, dtype=torch.long)
         lab = torch.full((len(rows), n), IGNORE, dtype=torch.long)
         for i, (r, la) in enumerate(zip(rows, labels)):
             ids[i, :len(r)], lab[i, :len(la)] = torch.tensor(r), torch.tensor(la)
-        return ids, lab, starts, offsets
+        return ids, lab, starts
 
     def logits(self, ids: torch.Tensor, joint: torch.Tensor) -> torch.Tensor:
         """Logits of every position of `ids`, the placeholder slots filled, in order, with the joint tokens."""
@@ -193,7 +190,7 @@ class MultiModalLM(nn.Module):
 
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
         """MLE loss on the targets; returns it and what the RL loss needs."""
-        ids, labels, starts, offsets = self.sequences(batch)
+        ids, labels, starts = self.sequences(batch)
         ids, labels = ids.to(self._device()), labels.to(self._device())
         joint = self.encoder(batch)
         logits = self.logits(ids, joint)

@@ -19,9 +19,8 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import torch
 import torch.distributed as dist
-from tqdm import tqdm
-
 from promptdrive.datasets.format import open_corpus
+from tqdm import tqdm
 
 from . import checkpoint
 from .data import DRIVER_COLUMNS, LM_COLUMNS, CorpusStream, make_loader, require_corpus

@@ -40,8 +40,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        import torch  # noqa: F401
         import safetensors  # noqa: F401
+        import torch  # noqa: F401
     except ImportError as e:
         print(f"pd-train: error: {e.name} is not installed; install the trainer with "
               "pip install 'promptdrive[train]' (torch==2.13.0)", file=sys.stderr)

@@ -69,12 +69,12 @@ class Preset:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Preset":
+    def from_dict(cls, d: dict) -> Preset:
         enc = dict(d["encoder"])
         enc["fusion_anchors"] = tuple(enc["fusion_anchors"])
         return cls(EncoderConfig(**enc), LMConfig(**d["lm"]), TrainConfig(**d["train"]))
 
-    def with_overrides(self, items: list[str]) -> "Preset":
+    def with_overrides(self, items: list[str]) -> Preset:
         """`section.key=value` or `key=value` (searched in every section); types follow the field's default."""
         out = self
         for item in items:

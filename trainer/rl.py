@@ -16,13 +16,13 @@ import re
 
 import torch
 import torch.nn.functional as F
-
 from promptdrive.descriptor.codec import NumberCodec
 
 from .lm import MultiModalLM
 
 PARSE_PENALTY = 10.0  # reward of a completion whose waypoints cannot be read back [m of L1]
 SAFETY_PENALTY = 5.0
+CODEC = NumberCodec()
 SAFETY_RADIUS = 1.5  # [m] a waypoint this close to an object's centre
 _WAYPOINTS = re.compile(r"waypoints?\s*[:=]?\s*", re.IGNORECASE)
 
@@ -47,9 +47,8 @@ def is_safe(waypoints: torch.Tensor, facts: dict) -> bool:
         if float(torch.hypot(waypoints[:, 0] - o["x"], waypoints[:, 1] - o["y"]).min()) < SAFETY_RADIUS:
             return False
     light, dist = facts.get("traffic_light"), facts.get("traffic_light_distance")
-    if light == "red" and dist is not None and not math.isnan(dist) and float(waypoints[-1, 0]) > dist:
-        return False
-    return True
+    runs_the_red = light == "red" and dist is not None and not math.isnan(dist) and float(waypoints[-1, 0]) > dist
+    return not runs_the_red
 
 
 def clipped_pg_loss(logits: torch.Tensor, tokens: torch.Tensor, old_logp: torch.Tensor, advantages: torch.Tensor,
@@ -73,7 +72,7 @@ def token_spans(tokenizer, ids: list[int]) -> list[tuple[int, int]]:
 
 
 def rl_loss(model: MultiModalLM, batch: dict, aux: dict, rows: int, rollouts: int, clip: float,
-            max_new_tokens: int, generator: torch.Generator, codec: NumberCodec = NumberCodec()) -> tuple[
+            max_new_tokens: int, generator: torch.Generator, codec: NumberCodec = CODEC) -> tuple[
                 torch.Tensor, dict]:
     tok = model.tokenizer
     losses, rewards, baselines = [], [], []
