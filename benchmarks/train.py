@@ -23,6 +23,7 @@ from promptdrive.trainer.driver import DrivingModel, driver_loss
 from promptdrive.trainer.lm import MultiModalLM, TinyCausalLM, train_tokenizer
 from promptdrive.trainer.loop import corpus_texts
 from promptdrive.trainer.presets import PRESETS
+from promptdrive.trainer.rl import rl_loss
 
 ROOT = Path(tempfile.gettempdir()) / "pd-bench-train"
 
@@ -97,6 +98,15 @@ def main() -> None:
     lm_step = lambda m, x: m(x)[0]
     l_rate = train_rate(lm, lm_step, batches, args.steps)
     print(f"training alone (batches in memory), tiny driver: {d_rate:7.1f} samples/s; tiny lm: {l_rate:7.1f} samples/s")
+    # The reward-guided loss on the untrained LM: the worst case, every completion runs to the token limit.
+    t = p.train
+    start = time.perf_counter()
+    for batch in batches[:2]:
+        _, aux = lm(batch)
+        rl_loss(lm, batch, aux, t.rl_samples, t.rl_rollouts, t.rl_clip, t.rl_max_new_tokens,
+                torch.Generator().manual_seed(0))[0].backward()
+    print(f"reward-guided loss, {t.rl_samples} rows x {t.rl_rollouts} rollouts per number, up to "
+          f"{t.rl_max_new_tokens} new tokens (untrained LM): {(time.perf_counter() - start) / 2:.2f} s per step")
     loader1 = loader_rate(data, DRIVER_COLUMNS, b, 1, 30 * b)
     print(f"loader (1 worker) / training: driver {loader1 / d_rate:.1f}x, lm {loader1 / l_rate:.1f}x (want >= 3x)")
     both = together_rate(DrivingModel(p.encoder), driver_step, data, DRIVER_COLUMNS, b, 1, args.steps)

@@ -382,3 +382,22 @@ def test_torchrun_two_ranks_train_with_ddp(corpus, tmp_path):
     rows = read_metrics(out / "metrics.jsonl")
     assert [r["step"] for r in rows] == [1, 2]
     assert np.isfinite([r["loss"] for r in rows]).all()
+
+
+def test_cached_generation_is_the_greedy_continuation(corpus):
+    batch = first_batch(corpus, 2, LM_COLUMNS)
+    tok = train_tokenizer([s + p + t for s, p, t in zip(batch["system"], batch["prompt"], batch["target"])], 300)
+    torch.manual_seed(0)
+    model = MultiModalLM(PRESETS["tiny"].encoder, TinyCausalLM(PRESETS["tiny"].lm, len(tok)), tok).eval()
+    with torch.no_grad():
+        joint = model.encoder(batch)
+    contexts = [model.context_ids(batch["system"][0], batch["prompt"][0]),
+                model.context_ids(batch["system"][1], batch["prompt"][1])[:-7]]  # rows of different lengths
+    new = model.generate(contexts, joint, 12)
+    for i, (ctx, cont) in enumerate(zip(contexts, new)):
+        assert len(cont) == 12 and tok.mm_id not in cont
+        # Recomputed without the cache, on this row alone, each new token is the argmax after its prefix.
+        with torch.no_grad():
+            logits = model.logits(torch.tensor([ctx + cont]), joint[i:i + 1])[0]
+        logits[:, model.banned] = -math.inf
+        assert logits[len(ctx) - 1:-1].argmax(-1).tolist() == cont

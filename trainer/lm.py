@@ -7,7 +7,6 @@ transformer with a BPE vocabulary trained on the corpus, and any local Hugging F
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Iterable
 from pathlib import Path
@@ -73,16 +72,42 @@ def train_tokenizer(texts: Iterable[str], vocab_size: int) -> TextTokenizer:
     return TextTokenizer(train_bpe(texts, vocab_size))
 
 
+class _Block(nn.Module):
+    """Pre-norm transformer block whose attention can continue from cached keys and values."""
+
+    def __init__(self, width: int, heads: int):
+        super().__init__()
+        self.heads = heads
+        self.norm1, self.norm2 = nn.LayerNorm(width), nn.LayerNorm(width)
+        self.qkv, self.proj = nn.Linear(width, 3 * width), nn.Linear(width, width)
+        self.mlp = nn.Sequential(nn.Linear(width, 4 * width), nn.GELU(), nn.Linear(4 * width, width))
+
+    def forward(self, x: torch.Tensor, key_mask: torch.Tensor, past: tuple | None) -> tuple[torch.Tensor, tuple]:
+        b, t, w = x.shape
+        q, k, v = self.qkv(self.norm1(x)).view(b, t, 3, self.heads, w // self.heads).permute(2, 0, 3, 1, 4)
+        if past is not None:
+            k, v = torch.cat([past[0], k], 2), torch.cat([past[1], v], 2)
+        n = k.shape[2]
+        causal = torch.ones(t, n, dtype=torch.bool, device=x.device).tril(n - t)
+        rows = torch.arange(t, device=x.device) + (n - t)
+        itself = torch.arange(n, device=x.device)[None] == rows[:, None]
+        # Keys: the earlier real tokens, and always the token itself (a padding query then stays finite).
+        mask = causal[None, None] & (key_mask[:, None, None, :] | itself[None, None])
+        a = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        x = x + self.proj(a.transpose(1, 2).reshape(b, t, w))
+        return x + self.mlp(self.norm2(x)), (k, v)
+
+
 class TinyCausalLM(nn.Module):
-    """A small GPT: token and learned position embeddings, pre-norm causal transformer, tied output layer."""
+    """A small GPT: token and learned position embeddings, pre-norm causal blocks with a key/value cache for
+    generation, tied output layer."""
 
     def __init__(self, cfg: LMConfig, vocab_size: int):
         super().__init__()
         self.cfg = cfg
         self.tokens = nn.Embedding(vocab_size, cfg.width)
         self.position = nn.Embedding(cfg.max_len, cfg.width)
-        layer = nn.TransformerEncoderLayer(cfg.width, cfg.heads, 4 * cfg.width, 0.0, batch_first=True, norm_first=True)
-        self.blocks = nn.TransformerEncoder(layer, cfg.layers, enable_nested_tensor=False)
+        self.blocks = nn.ModuleList(_Block(cfg.width, cfg.heads) for _ in range(cfg.layers))
         self.norm = nn.LayerNorm(cfg.width)
         nn.init.normal_(self.tokens.weight, std=0.02)
         nn.init.normal_(self.position.weight, std=0.02)
@@ -94,15 +119,23 @@ class TinyCausalLM(nn.Module):
     def embed(self, ids: torch.Tensor) -> torch.Tensor:
         return self.tokens(ids)
 
-    def forward(self, embeds: torch.Tensor, attention_mask: torch.Tensor) -> torch.Tensor:
-        n = embeds.shape[1]
-        if n > self.cfg.max_len:
-            raise ValueError(f"sequence of {n} tokens is longer than lm.max_len {self.cfg.max_len}")
-        h = embeds + self.position(torch.arange(n, device=embeds.device))
-        causal = nn.Transformer.generate_square_subsequent_mask(n, device=embeds.device)
-        # Padding is only ever on the right, after every real token: the causal mask alone keeps it out.
-        h = self.blocks(h, mask=causal, is_causal=True)
-        return self.norm(h) @ self.tokens.weight.T
+    def forward(self, embeds: torch.Tensor, attention_mask: torch.Tensor, past: list | None = None,
+                positions: torch.Tensor | None = None) -> tuple[torch.Tensor, list]:
+        """Logits of `embeds` (B, T, W) and the cache to continue from. `attention_mask` (B, P + T) marks the real
+        tokens of the cached P and the new T; `positions` (B, T) default to P, P + 1, ..."""
+        p = 0 if past is None else past[0][0].shape[2]
+        if positions is None:
+            positions = torch.arange(p, p + embeds.shape[1], device=embeds.device)[None]
+        if int(positions.max()) >= self.cfg.max_len:
+            raise ValueError(f"sequence of {int(positions.max()) + 1} tokens is longer than lm.max_len "
+                             f"{self.cfg.max_len}")
+        h = embeds + self.position(positions)
+        key_mask = attention_mask.bool()
+        cache = []
+        for k, block in enumerate(self.blocks):
+            h, kv = block(h, key_mask, None if past is None else past[k])
+            cache.append(kv)
+        return self.norm(h) @ self.tokens.weight.T, cache
 
 
 class HFCausalLM(nn.Module):
@@ -125,8 +158,11 @@ class HFCausalLM(nn.Module):
     def embed(self, ids: torch.Tensor) -> torch.Tensor:
         return self.model.get_input_embeddings()(ids)
 
-    def forward(self, embeds: torch.Tensor, attention_mask: torch.Tensor) -> torch.Tensor:
-        return self.model(inputs_embeds=embeds, attention_mask=attention_mask).logits
+    def forward(self, embeds: torch.Tensor, attention_mask: torch.Tensor, past=None,
+                positions: torch.Tensor | None = None) -> tuple[torch.Tensor, object]:
+        out = self.model(inputs_embeds=embeds, attention_mask=attention_mask, past_key_values=past,
+                         position_ids=positions, use_cache=past is not None or positions is not None)
+        return out.logits, out.past_key_values
 
 
 def load_hf_tokenizer(path: str | Path) -> TextTokenizer:
@@ -180,13 +216,16 @@ class MultiModalLM(nn.Module):
             ids[i, :len(r)], lab[i, :len(la)] = torch.tensor(r), torch.tensor(la)
         return ids, lab, starts
 
-    def logits(self, ids: torch.Tensor, joint: torch.Tensor) -> torch.Tensor:
-        """Logits of every position of `ids`, the placeholder slots filled, in order, with the joint tokens."""
-        embeds = self.lm.embed(ids.clamp(min=0))
+    def embed(self, ids: torch.Tensor, joint: torch.Tensor) -> torch.Tensor:
+        """Token embeddings of `ids`, the placeholder slots filled, in order, with the projected joint tokens."""
+        embeds = self.lm.embed(ids)
         slots = ids == self.tokenizer.mm_id
-        embeds = embeds.masked_scatter(slots[..., None], self.project(joint).to(embeds.dtype))
-        mask = (ids != self.tokenizer.pad_id) | slots
-        return self.lm(embeds, mask.long())
+        return embeds.masked_scatter(slots[..., None], self.project(joint).to(embeds.dtype))
+
+    def logits(self, ids: torch.Tensor, joint: torch.Tensor) -> torch.Tensor:
+        """Logits of every position of right-padded `ids`."""
+        mask = (ids != self.tokenizer.pad_id) | (ids == self.tokenizer.mm_id)
+        return self.lm(self.embed(ids, joint), mask.long())[0]
 
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
         """MLE loss on the targets; returns it and what the RL loss needs."""
@@ -204,43 +243,30 @@ class MultiModalLM(nn.Module):
     def generate(self, ids: list[list[int]], joint: torch.Tensor, max_new_tokens: int, sample: bool = False,
                  generator: torch.Generator | None = None) -> list[list[int]]:
         """Continues each row of `ids` (context, maybe a partial target) until EOS or `max_new_tokens`; returns the
-        new tokens of each row. Greedy unless `sample`. Rows may differ in length (right padding, causal)."""
-        b = len(ids)
-        lengths = torch.tensor([len(r) for r in ids])
-        buf = torch.full((b, int(lengths.max()) + max_new_tokens), self.tokenizer.pad_id, dtype=torch.long)
+        new tokens of each row. Greedy unless `sample`. Rows are left-padded so that they grow together, and each
+        step feeds only the new token through the key/value cache."""
+        b, width, device = len(ids), max(map(len, ids)), self._device()
+        buf = torch.full((b, width), self.tokenizer.pad_id, dtype=torch.long)
+        mask = torch.zeros((b, width), dtype=torch.long)
         for i, r in enumerate(ids):
-            buf[i, :len(r)] = torch.tensor(r)
-        buf = buf.to(self._device())
+            buf[i, width - len(r):], mask[i, width - len(r):] = torch.tensor(r), 1
+        buf, mask = buf.to(device), mask.to(device)
+        positions = (mask.cumsum(1) - 1).clamp(min=0)
+        logits, past = self.lm(self.embed(buf, joint), mask, None, positions)
         done = torch.zeros(b, dtype=torch.bool)
         new: list[list[int]] = [[] for _ in range(b)]
-        rows = torch.arange(b)
         for _ in range(max_new_tokens):
-            width = int(lengths.max())
-            logits = self.logits(buf[:, :width], joint)[rows, lengths - 1].float()
-            logits[:, self.banned] = -math.inf  # a generated placeholder or padding would shift the prefix
+            last = logits[:, -1].float()
+            last[:, self.banned] = -math.inf  # a generated placeholder or padding would shift the prefix
             # Sampled on the CPU, where the (CPU) generator lives, whatever the model's device.
-            nxt = (torch.multinomial(F.softmax(logits, -1).cpu(), 1, generator=generator)[:, 0] if sample
-                   else logits.argmax(-1).cpu())
-            for i in range(b):
-                if done[i]:
-                    continue
-                tok = int(nxt[i])
-                if tok == self.tokenizer.eos_id:
-                    done[i] = True
-                    continue
-                new[i].append(tok)
-                buf[i, lengths[i]] = tok
-                lengths[i] += 1
+            nxt = (torch.multinomial(F.softmax(last, -1).cpu(), 1, generator=generator)[:, 0] if sample
+                   else last.argmax(-1).cpu())
+            done |= nxt == self.tokenizer.eos_id
+            for i in torch.nonzero(~done)[:, 0].tolist():
+                new[i].append(int(nxt[i]))
             if done.all():
                 break
+            mask = torch.cat([mask, torch.ones((b, 1), dtype=mask.dtype, device=device)], 1)
+            positions = positions[:, -1:] + 1
+            logits, past = self.lm(self.lm.embed(nxt[:, None].to(device)), mask, past, positions)
         return new
-
-
-def tokenizer_texts(batches: Iterable[dict]) -> Iterable[str]:
-    for b in batches:
-        yield from (f"{s}\n{p}\n{t}" for s, p, t in zip(b["system"], b["prompt"], b["target"]))
-
-
-def lm_summary(model: MultiModalLM) -> str:
-    n = sum(p.numel() for p in model.parameters())
-    return json.dumps({"parameters": n, "prefix_tokens": model.num_prefix_tokens})
