@@ -367,6 +367,21 @@ def test_hugging_face_causal_lm_trains_through_the_same_path(corpus, tmp_path):
     assert not (out / TOKENIZER_FILE).exists()  # the HF model's own tokenizer was used
     state = checkpoint.read_state(checkpoint.latest(out))
     assert state["lm_path"] == str(path)
+    # Cached generation through the HF model (left padding, position ids, past_key_values) is its greedy path.
+    from promptdrive.trainer.lm import HFCausalLM, load_hf_tokenizer
+
+    hf = load_hf_tokenizer(path)
+    model = MultiModalLM(PRESETS["tiny"].encoder, HFCausalLM(path, hf), hf).eval()
+    batch = first_batch(small, 2, LM_COLUMNS)
+    with torch.no_grad():
+        joint = model.encoder(batch)
+    contexts = [model.context_ids(batch["system"][0], batch["prompt"][0]),
+                model.context_ids(batch["system"][1], batch["prompt"][1])[:-5]]
+    for i, (ctx, cont) in enumerate(zip(contexts, model.generate(contexts, joint, 6))):
+        with torch.no_grad():
+            logits = model.logits(torch.tensor([ctx + cont]), joint[i:i + 1])[0]
+        logits[:, model.banned] = -math.inf
+        assert cont and logits[len(ctx) - 1:len(ctx) - 1 + len(cont)].argmax(-1).tolist() == cont
 
 
 def test_torchrun_two_ranks_train_with_ddp(corpus, tmp_path):
