@@ -8,6 +8,7 @@ deliver at least 3× what training consumes.
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import platform
 import tempfile
@@ -47,29 +48,19 @@ def loader_rate(data: Path, columns: list[str], batch: int, workers: int, sample
     return n / (time.perf_counter() - start)
 
 
-def train_rate(model, loss_of, batches: list[dict], steps: int) -> float:
+def train_rate(model, loss_of, batches, steps: int) -> float:
+    """Samples/s of `steps` optimizer steps on the batches `batches` yields (after 3 warm-up steps)."""
     opt = torch.optim.AdamW(model.parameters(), 1e-3)
-    for k in range(steps + 3):
+    samples = 0
+    for k, batch in enumerate(itertools.islice(batches, steps + 3)):
         if k == 3:
             start = time.perf_counter()
-        loss = loss_of(model, batches[k % len(batches)])
+        loss = loss_of(model, batch)
         opt.zero_grad()
         loss.backward()
         opt.step()
-    return steps * len(batches[0]["sample_id"]) / (time.perf_counter() - start)
-
-
-def together_rate(model, loss_of, data: Path, columns, batch: int, workers: int, steps: int) -> float:
-    opt = torch.optim.AdamW(model.parameters(), 1e-3)
-    it = iter(make_loader(CorpusStream(data, "train", columns, batch, seed=1, augment_deg=20, workers=workers)))
-    for k in range(steps + 3):
-        if k == 3:
-            start = time.perf_counter()
-        loss = loss_of(model, next(it))
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    return steps * batch / (time.perf_counter() - start)
+        samples += len(batch["sample_id"]) if k >= 3 else 0
+    return samples / (time.perf_counter() - start)
 
 
 def main() -> None:
@@ -83,20 +74,20 @@ def main() -> None:
           f"({torch.get_num_threads()} threads); corpus {data} ")
     p = PRESETS["tiny"]
     b = args.batch_size
+    loader = {}
     for workers in (0, 1, 2):
-        rate = loader_rate(data, DRIVER_COLUMNS, b, workers, 30 * b)
+        loader[workers] = loader_rate(data, DRIVER_COLUMNS, b, workers, 30 * b)
         print(f"loader alone, {workers} worker processes{' (in the trainer)' if not workers else ''}: "
-              f"{rate:7.1f} samples/s")
+              f"{loader[workers]:7.1f} samples/s")
     torch.manual_seed(0)
-    batches = list(zip(range(4), CorpusStream(data, "train", LM_COLUMNS, b, augment_deg=0, workers=0)))
-    batches = [x for _, x in batches]
+    batches = list(itertools.islice(CorpusStream(data, "train", LM_COLUMNS, b, augment_deg=0, workers=0), 4))
     driver = DrivingModel(p.encoder)
     driver_step = lambda m, x: driver_loss(m(x), x)[0]
-    d_rate = train_rate(driver, driver_step, batches, args.steps)
+    d_rate = train_rate(driver, driver_step, itertools.cycle(batches), args.steps)
     tok = train_tokenizer(corpus_texts(data), p.lm.vocab_size)
     lm = MultiModalLM(p.encoder, TinyCausalLM(p.lm, len(tok)), tok)
     lm_step = lambda m, x: m(x)[0]
-    l_rate = train_rate(lm, lm_step, batches, args.steps)
+    l_rate = train_rate(lm, lm_step, itertools.cycle(batches), args.steps)
     print(f"training alone (batches in memory), tiny driver: {d_rate:7.1f} samples/s; tiny lm: {l_rate:7.1f} samples/s")
     # The reward-guided loss on the untrained LM: the worst case, every completion runs to the token limit.
     t = p.train
@@ -107,9 +98,10 @@ def main() -> None:
                 torch.Generator().manual_seed(0))[0].backward()
     print(f"reward-guided loss, {t.rl_samples} rows x {t.rl_rollouts} rollouts per number, up to "
           f"{t.rl_max_new_tokens} new tokens (untrained LM): {(time.perf_counter() - start) / 2:.2f} s per step")
-    loader1 = loader_rate(data, DRIVER_COLUMNS, b, 1, 30 * b)
-    print(f"loader (1 worker) / training: driver {loader1 / d_rate:.1f}x, lm {loader1 / l_rate:.1f}x (want >= 3x)")
-    both = together_rate(DrivingModel(p.encoder), driver_step, data, DRIVER_COLUMNS, b, 1, args.steps)
+    print(f"loader (1 worker) / training: driver {loader[1] / d_rate:.1f}x, lm {loader[1] / l_rate:.1f}x "
+          "(want >= 3x)")
+    stream = CorpusStream(data, "train", DRIVER_COLUMNS, b, seed=1, augment_deg=20, workers=1)
+    both = train_rate(DrivingModel(p.encoder), driver_step, iter(make_loader(stream)), args.steps)
     print(f"together as pd-train runs them (1 loader worker), tiny driver: {both:7.1f} samples/s "
           f"({both / d_rate:.0%} of training alone)")
 

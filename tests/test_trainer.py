@@ -350,7 +350,8 @@ def test_bad_input_exits_2_and_names_it(corpus, tmp_path, capsys, case, needle):
 def test_hugging_face_causal_lm_trains_through_the_same_path(corpus, tmp_path):
     transformers = pytest.importorskip("transformers")
     small = subset(corpus, tmp_path / "c4", 4)
-    texts = [t for b in [first_batch(small, 4, LM_COLUMNS)] for t in b["target"] + b["prompt"] + b["system"]]
+    rows = first_batch(small, 4, LM_COLUMNS)
+    texts = rows["target"] + rows["prompt"] + rows["system"]
     tok = train_tokenizer(texts, 300)
     hf_tok = transformers.PreTrainedTokenizerFast(tokenizer_object=tok.tok, eos_token="<eos>", pad_token="<pad>",
                                                   bos_token="<bos>", additional_special_tokens=["<mm_tokens>"])

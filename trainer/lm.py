@@ -200,21 +200,20 @@ class MultiModalLM(nn.Module):
         k = ids.index(self.tokenizer.mm_id)
         return ids[:k] + [self.tokenizer.mm_id] * self.num_prefix_tokens + ids[k + 1:]
 
-    def sequences(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
-        """Token ids (B, L) right-padded, labels (IGNORE outside the target), and where each target starts."""
-        rows, labels, starts = [], [], []
+    def sequences(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """Token ids (B, L) right-padded, and labels (IGNORE outside the target)."""
+        rows, labels = [], []
         for system, prompt, target in zip(batch["system"], batch["prompt"], batch["target"]):
             ctx = self.context_ids(system, prompt)
             tgt, _ = self.tokenizer.encode(target)
             rows.append(ctx + tgt + [self.tokenizer.eos_id])
             labels.append([IGNORE] * len(ctx) + tgt + [self.tokenizer.eos_id])
-            starts.append(len(ctx))
         n = max(map(len, rows))
         ids = torch.full((len(rows), n), self.tokenizer.pad_id, dtype=torch.long)
         lab = torch.full((len(rows), n), IGNORE, dtype=torch.long)
         for i, (r, la) in enumerate(zip(rows, labels)):
             ids[i, :len(r)], lab[i, :len(la)] = torch.tensor(r), torch.tensor(la)
-        return ids, lab, starts
+        return ids, lab
 
     def embed(self, ids: torch.Tensor, joint: torch.Tensor) -> torch.Tensor:
         """Token embeddings of `ids`, the placeholder slots filled, in order, with the projected joint tokens."""
@@ -229,12 +228,12 @@ class MultiModalLM(nn.Module):
 
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
         """MLE loss on the targets; returns it and what the RL loss needs."""
-        ids, labels, starts = self.sequences(batch)
+        ids, labels = self.sequences(batch)
         ids, labels = ids.to(self._device()), labels.to(self._device())
         joint = self.encoder(batch)
         logits = self.logits(ids, joint)
         loss = F.cross_entropy(logits[:, :-1].flatten(0, 1).float(), labels[:, 1:].flatten(), ignore_index=IGNORE)
-        return loss, {"joint": joint, "ids": ids, "starts": starts}
+        return loss, {"joint": joint, "ids": ids}
 
     def _device(self) -> torch.device:
         return next(self.parameters()).device

@@ -257,6 +257,13 @@ def points_from_ranges(spec: LidarSpec, ranges: np.ndarray) -> np.ndarray:
     return pts
 
 
+def _bev_shape(pixels_per_m: float, ahead_m: float, side_m: float, clip: int) -> tuple[int, int]:
+    """(rows, columns) of the BEV grid; checks that `clip` fits its uint8 counts."""
+    if not 0 <= clip <= 255:
+        raise ValueError(f"bev: clip {clip} does not fit uint8")
+    return round(ahead_m * pixels_per_m), round(2.0 * side_m * pixels_per_m)
+
+
 def bev(
     points: np.ndarray,
     pixels_per_m: float = 8.0,
@@ -274,10 +281,7 @@ def bev(
     y = side_m and x < 0 included). Channel 0 counts points with z <= split_height [m] (ground level), channel 1
     points with z > split_height (obstacles); each count is clipped at `clip`.
     """
-    if not 0 <= clip <= 255:
-        raise ValueError(f"bev: clip {clip} does not fit uint8")
-    n_rows = int(round(ahead_m * pixels_per_m))
-    n_cols = int(round(2.0 * side_m * pixels_per_m))
+    n_rows, n_cols = _bev_shape(pixels_per_m, ahead_m, side_m, clip)
     p = np.asarray(points).reshape(-1, 3)
     if not np.issubdtype(p.dtype, np.floating):
         p = p.astype(np.float64)
@@ -331,10 +335,7 @@ def bev_from_range_cm(
     """The BEV of a stored range image, bit for bit ``bev(points_from_ranges(spec, decode_ranges(range_cm)), ...)``
     (same arguments) in a third of the time: only the rays that can reach the grid are turned into points (with
     the same float32 arithmetic), and the histogram is clipped where it has counts."""
-    if not 0 <= clip <= 255:
-        raise ValueError(f"bev: clip {clip} does not fit uint8")
-    n_rows = round(ahead_m * pixels_per_m)
-    n_cols = round(2.0 * side_m * pixels_per_m)
+    n_rows, n_cols = _bev_shape(pixels_per_m, ahead_m, side_m, clip)
     cm = np.asarray(range_cm)
     if cm.shape != (spec.beams, spec.azimuths) or cm.dtype != np.uint16 or 2 * n_rows * n_cols >= 2**24:
         # Not a stored range image, or a grid whose cell numbers float32 cannot hold: the reference path.
