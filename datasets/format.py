@@ -25,7 +25,10 @@ from promptdrive.collector.errors import PromptDriveError
 # MAJOR.MINOR (docs/corpus.md): a major changes the rows, a minor only adds info.json fields.
 # 2.0: driving language v2 (no label in the prompt, reasons from the action), BEV optional.
 # 2.1: info.json records the sensors' calibration, the BEV grid and the command vocabulary; the rows are 2.0's.
-CORPUS_VERSION = "2.1"
+# 3.0: tasks 2 and 3 from the base model's error data: a frame may have several rows (one per task; sample_id is
+#      the frame's, (sample_id, task) the row's); `uncertainty` became `error`, with `error_rule`, `proposal` and
+#      `deviations` beside it.
+CORPUS_VERSION = "3.0"
 CORPUS_FORMAT = "promptdrive-corpus"  # info.json's "format": what marks a folder as a corpus
 INFO_FILE = "info.json"
 CARD_FILE = "README.md"
@@ -52,6 +55,18 @@ FACTS = pa.struct([
     ("action", pa.string()), ("cause", pa.string()), ("cause_id", pa.string()), ("goal_distance", _F32),
     ("reason", pa.string()),
 ])
+PROPOSAL = pa.struct([
+    ("waypoints", pa.list_(_XY, 4)),  # ego frame [m], 0.5 s apart
+    ("steer", _F32), ("throttle", _F32), ("brake", _F32),  # its own control head
+    ("pid_steer", _F32), ("pid_throttle", _F32), ("pid_brake", _F32),  # TransFuser's PID of its waypoints
+    ("uncertainty", _F32),  # its uncertainty head, sigmoid
+])
+DEVIATIONS = pa.struct([
+    ("waypoint_l1", _F32),  # [m] mean |delta| of the waypoints against the expert's
+    ("waypoint_l2", pa.list_(_F32, 4)),  # [m] L2 error per waypoint (0.5, 1.0, 1.5, 2.0 s)
+    ("d_steer", _F32), ("d_throttle", _F32), ("d_brake", _F32),  # |delta| of its own controls against the expert's
+    ("pid_disagreement", _F32),  # sum |own controls - PID controls| (the re-query signal)
+])
 SCHEMA = pa.schema([
     ("sample_id", pa.string()), ("run", pa.string()), ("route", pa.int32()), ("town", pa.string()),
     ("frame", pa.int32()), ("log_time_ns", pa.int64()), ("split", pa.string()), ("task", pa.int8()),
@@ -72,7 +87,11 @@ SCHEMA = pa.schema([
     ("system", pa.string()), ("prompt", pa.string()), ("target", pa.string()),
     ("template_ids", pa.string()),  # "system@2,prompt@2,target@2"
     ("template_hash", pa.string()),  # sha256 over the three templates' sources
-    ("uncertainty", pa.int8()),  # null for task 1; 1 = an error sample of the base driving model (tasks 2, 3)
+    # The base driving model's error data (pd-mine), null where the frame was not mined; a frame's rows share it.
+    ("error", pa.int8()),  # the uncertainty label: 1 = the base model erred at this frame (the error rule), 0 = not
+    ("error_rule", pa.string()),  # the parts of the rule that fired ("pedal,steer"), "" for none
+    ("proposal", PROPOSAL),  # what the base model proposed at this frame
+    ("deviations", DEVIATIONS),  # how far the proposal is from the expert
 ])
 
 

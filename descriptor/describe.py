@@ -414,7 +414,8 @@ def corpus_row(frame: Frame, facts: Facts, text: Rendered, split: str, has_senso
         "prev_throttle": e.prev_throttle, "prev_brake": e.prev_brake, "facts": facts_col,
         "system": text.system, "prompt": text.prompt, "target": text.target,
         "template_ids": ",".join(text.template_ids[n] for n in ("system", "prompt", "target")),
-        "template_hash": _combined_hash(text.template_hashes), "uncertainty": None,
+        "template_hash": _combined_hash(text.template_hashes),
+        "error": None, "error_rule": None, "proposal": None, "deviations": None,
     }
 
 

@@ -42,7 +42,7 @@ def test_info_card_and_shards(corpus, run):
     card = (corpus / "README.md").read_text()
     assert card.startswith("---\n") and "configs:" in card and "data/train-*.parquet" in card
     table = pq.read_table(shards(corpus)[0])
-    assert table.column("task").to_pylist()[0] == 1 and table.column("uncertainty").null_count == table.num_rows
+    assert table.column("task").to_pylist()[0] == 1 and table.column("error").null_count == table.num_rows
     assert table.schema.metadata[b"huggingface"]
 
 
@@ -214,7 +214,7 @@ def test_info_json_carries_the_logs_calibration_and_the_command_vocabulary(corpu
     from promptdrive.collector.sensors.codecs import BevGrid, CameraLayout, LidarSpec, decode_jpeg, range_image
 
     info = open_corpus(corpus)
-    assert info.version == "2.1"
+    assert info.version == "3.0"
     for log in sorted((run / "routes").glob("*.mcap")):
         assert info.sensors == RouteLog(log).sensors  # the promptdrive.sensors record, as the log holds it
     assert set(info.sensors) == {"camera", "lidar"} and info.sensors["lidar"]["beams"] == 32

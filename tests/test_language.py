@@ -195,7 +195,7 @@ def test_cruise_down_sampling_is_seeded_recorded_and_drops_only_cruising(dense, 
     assert main([str(dense), "--out", str(tmp_path / "bad"), "--cruise-keep", "0"]) == 2
 
 
-def test_a_corpus_of_format_1_is_refused_naming_both_versions(corpus, tmp_path):
+def test_a_corpus_of_an_older_format_is_refused_naming_both_versions(corpus, tmp_path):
     import json
     import shutil
 
@@ -204,9 +204,11 @@ def test_a_corpus_of_format_1_is_refused_naming_both_versions(corpus, tmp_path):
     old = tmp_path / "old"
     shutil.copytree(corpus, old)
     info = json.loads((old / "info.json").read_text())
-    (old / "info.json").write_text(json.dumps(dict(info, version="1.0")))
-    with pytest.raises(CorpusVersionError, match=r"corpus format 1\.0, this PromptDrive reads 2\.1.*pd-describe"):
-        open_corpus(old)
+    for older in ("1.0", "2.1"):  # 2.1: task 1 only, the label column named uncertainty
+        (old / "info.json").write_text(json.dumps(dict(info, version=older)))
+        with pytest.raises(CorpusVersionError,
+                           match=rf"corpus format {older}, this PromptDrive reads 3\.0.*pd-describe"):
+            open_corpus(old)
     (old / "info.json").write_text(json.dumps(dict(info, version="10.0")))
     with pytest.raises(CorpusVersionError, match="upgrade promptdrive"):  # versions compared as numbers
         open_corpus(old)

@@ -226,7 +226,7 @@ def test_rows_decode_with_the_lidar_and_commands_info_json_records(corpus, tmp_p
         first_batch(wrong, 8)
 
 
-def test_a_corpus_of_format_2_0_opens_but_is_not_trained_without_its_geometry(corpus, tmp_path):
+def test_a_corpus_without_its_geometry_is_not_trained(corpus, tmp_path):
     import shutil
 
     old = tmp_path / "old"
@@ -234,11 +234,11 @@ def test_a_corpus_of_format_2_0_opens_but_is_not_trained_without_its_geometry(co
     info = json.loads((old / INFO_FILE).read_text())
     for key in ("sensors", "bev_grid", "commands"):
         del info[key]
-    (old / INFO_FILE).write_text(json.dumps(dict(info, version="2.0")))
-    opened = open_corpus(old)  # the same major: the rows are the same, the check of the shards too
+    (old / INFO_FILE).write_text(json.dumps(info))
+    opened = open_corpus(old)  # the rows are readable, the check of the shards too
     assert opened.sensors is None and verify_shards(old, opened) > 0
-    with pytest.raises(CorpusProblem, match=r"corpus format 2\.0 records no sensors or commands in info\.json "
-                                            r"\(format 2\.1 does\); rebuild it .*pd-describe"):
+    with pytest.raises(CorpusProblem, match=r"corpus format 3\.0 records no sensors or commands in info\.json "
+                                            r"\(format 3\.0 does\); rebuild it .*pd-describe"):
         CorpusStream(old, workers=0)
 
 

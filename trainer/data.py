@@ -37,7 +37,7 @@ PILLAR_FEATURES = 9  # x, y, z, offsets from the pillar's mean (3) and from its 
 
 DRIVER_COLUMNS = ["sample_id", "camera", "lidar_range_cm", "speed", "command", "far_target", "route_ahead",
                   "waypoints", "waypoints_valid", "steer", "throttle", "brake", "prev_steer", "prev_throttle",
-                  "prev_brake", "uncertainty"]
+                  "prev_brake", "error", "task"]
 LM_COLUMNS = DRIVER_COLUMNS + ["system", "prompt", "target", "facts"]
 
 
@@ -83,7 +83,7 @@ class CorpusGeometry:
 
 def corpus_geometry(root: Path, info: CorpusInfo) -> CorpusGeometry:
     """The geometry a corpus's info.json records, checked against what the encoder takes; a CorpusProblem naming
-    the folder for a corpus that records none (format 2.0) or one the encoder cannot read."""
+    the folder for a corpus that records none (an edited info.json) or one the encoder cannot read."""
     missing = [k for k in ("sensors", "commands") if getattr(info, k) is None]
     if missing:
         raise CorpusProblem(f"{root}: corpus format {info.version} records no {' or '.join(missing)} in info.json "
@@ -246,7 +246,8 @@ def decode_row(row: dict, lidar_input: str, geometry: CorpusGeometry, degrees: f
     # The control applied at the previous tick: what the car knows before it acts (the steer turns with the ego).
     out["last_control"] = np.array([row.get("prev_steer", 0.0), row.get("prev_throttle", 0.0),
                                     row.get("prev_brake", 0.0)], dtype=np.float32)
-    out["uncertainty"] = np.float32(-1 if row["uncertainty"] is None else row["uncertainty"])
+    # The uncertainty label (the base model's error data), -1 where the frame was not mined.
+    out["uncertainty"] = np.float32(-1 if row.get("error") is None else row["error"])
     for key in ("system", "prompt", "target", "facts"):
         if key in row:
             out[key] = row[key]
