@@ -156,6 +156,11 @@ class CorpusInfo:
     sensors: dict | None = None
     bev_grid: dict | None = None
     commands: dict | None = None
+    # 3.0: the tasks built and how (descriptor/tasks.py TaskMix), and the error data they came from: the rule, the
+    # pd-mine folders (checkpoint and its hash, corpus, split), the mined frames and error frames of this corpus,
+    # and its error rows (tasks 2, 3 of error frames) and keep rows (task 3 of non-error frames). None: task 1 only.
+    tasks: dict | None = None
+    error_data: dict | None = None
 
     @classmethod
     def from_dict(cls, d: dict) -> "CorpusInfo":
@@ -410,6 +415,33 @@ def sensors_text(info: CorpusInfo) -> list[str]:
     return lines + ["", "info.json's `sensors`, `bev_grid` and `commands` hold them in full."]
 
 
+def tasks_text(info: CorpusInfo) -> list[str]:
+    """The card's section on tasks 2 and 3: the mix, both readings of the paper's 20/80, the rule and the sources."""
+    if not info.tasks:
+        return []
+    t, e = info.tasks, info.error_data or {}
+    rows = ", ".join(f"task {k} ({TASKS[int(k)]}) {v}" for k, v in sorted(info.task_counts.items()))
+    mined = e.get("mined", {})
+    out = ["## Tasks 2 and 3", "",
+           f"- rows: {rows}",
+           f"- error data: {e.get('frames', 0)} frames of this corpus mined, {e.get('error_frames', 0)} of them the "
+           f"base model's errors (across the mined folders: {mined.get('error', 0)} of {mined.get('mined', 0)}, "
+           f"share {mined.get('error_share', 0)})",
+           f"- error rule: {json.dumps(e.get('rule', {}), sort_keys=True)} (an error when |d_throttle| + |d_brake| > "
+           "pedal, |d_steer| > steer or the 2 s waypoint's L2 > waypoint_m; with target_share, that share of the "
+           "mined frames with the largest deviations)",
+           f"- the paper's 20/80, read as the task of each error frame: task 2 with probability {t['task2']}, task 3 "
+           f"with {t['task3']}, drawn from the seed {t['seed']} and the sample id; read as the shares of all error "
+           f"rows, the same in expectation (here: {e.get('error_rows', 0)} error rows)",
+           f"- error_share {t['error_share']}: the share of error frames given an error row; keep_share "
+           f"{t['keep_share']}: the share of non-error mined frames given a task-3 row that keeps the proposal "
+           f"({e.get('keep_rows', 0)} rows); every task-1 row is kept",
+           "- a frame's rows share its sample_id, split and error data; (sample_id, task) identifies a row",
+           "- sources: " + "; ".join(f"{s['folder']} ({s['split']}, checkpoint {s['checkpoint']}, sha256 "
+                                     f"{str(s['checkpoint_sha256'])[:12]})" for s in e.get("sources", [])), ""]
+    return out
+
+
 def card_text(info: CorpusInfo, name: str) -> str:
     """The dataset card: the Hugging Face YAML header (configs, splits, features, licence), then what it holds."""
     splits = [s for s in SPLITS if info.counts.get(s)]
@@ -424,7 +456,8 @@ def card_text(info: CorpusInfo, name: str) -> str:
         lines += [f"  - name: {s}", f"    num_bytes: {size}", f"    num_examples: {info.counts[s]}"]
     lines += ["---", "", f"# {name}", "",
               "Driving frames compiled into prompts and targets by PromptDrive `pd-describe`, for training language",
-              "models with multi-modal prefix tokens to drive (task 1: drive).", "",
+              "models with multi-modal prefix tokens to drive (task 1: drive"
+              + ("; 2: re-query; 3: correction" if info.tasks else "") + ").", "",
               f"- corpus format {info.version}; source run `{info.source_run}` (config {info.source_config_hash})",
               "- rows: " + ", ".join(f"{s} {info.counts[s]}" for s in splits),
               f"- split rule: {info.split_rule}",
@@ -433,7 +466,7 @@ def card_text(info: CorpusInfo, name: str) -> str:
               f"- sampling: cruise_keep {info.cruise_keep} (seed {info.cruise_seed}): {info.cruise_dropped} repetitive "
               "cruising frames left out" if info.cruise_keep < 1 else "- sampling: every frame kept (cruise_keep 1.0)",
               f"- lidar_bev: {'filled (--bev)' if info.bev else 'null (build with --bev to fill it)'}", "",
-              *CONVENTIONS, "", *sensors_text(info), "",
+              *CONVENTIONS, "", *sensors_text(info), "", *tasks_text(info),
               "## Load it", "", "```python",
               "import pyarrow.dataset as ds; t = ds.dataset('data', format='parquet').to_table()",
               "import duckdb; duckdb.sql(\"SELECT prompt, target FROM 'data/*.parquet' LIMIT 3\")",

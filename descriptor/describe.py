@@ -41,6 +41,7 @@ from promptdrive.collector.routes import COMMAND_NAMES
 from promptdrive.collector.sensors.codecs import (
     BevGrid, CalibrationError, CameraLayout, LidarSpec, bev_from_range_cm,
 )
+from promptdrive.evaluator.mine import ErrorRule
 from promptdrive.datasets.format import (
     CARD_FILE, CORPUS_FORMAT, CORPUS_VERSION, INFO_FILE, SCHEMA, SPLITS, CorpusInfo, ShardWriter, card_text,
     is_corpus, sha256_of, split_of, write_atomic,
@@ -48,15 +49,16 @@ from promptdrive.datasets.format import (
 
 from .facts import Facts, facts_of, is_cruising
 from .render import Rendered, Renderer
+from .tasks import TASK_DRIVE, ErrorData, MinedFrame, TaskMix
 
-TASK_DRIVE = 1
 PART_VERSION = 1  # bump when the rows made from the same log, templates and code change meaning
 PART_BATCH_ROWS = 64  # rows per record batch of a part: what a worker holds before writing
 WORK_SUFFIX = ".partial"  # the work folder: <out>.partial/
 _PART_COMPRESSION = "lz4"  # parts are scratch: fast to write and read back; the shards are zstd
 # Modules whose source decides a row's content: a part made by other code is not reused.
 _ROW_MODULES = ("descriptor.facts", "descriptor.render", "descriptor.codec", "descriptor.describe", "datasets.format",
-                "collector.reader", "collector.logformat", "collector.sensors.codecs")
+                "descriptor.language", "descriptor.tasks", "collector.reader", "collector.logformat",
+                "collector.sensors.codecs")
 BEV_GRID = BevGrid()  # TransFuser's: the grid of lidar_bev, recorded in info.json
 
 
@@ -92,10 +94,18 @@ class Sampling:
     bev: bool = False
     cruise_keep: float = 1.0  # share kept, in (0, 1]; 1 keeps every frame
     cruise_seed: int = 0
+    mix: TaskMix = TaskMix()  # the tasks built, and how error frames become task-2/3 rows (descriptor/tasks.py)
+    errors: tuple[Path, ...] = ()  # pd-mine folders (--errors)
+    rule: ErrorRule = ErrorRule()  # which mined frames are errors
 
     def __post_init__(self) -> None:
         if not 0.0 < self.cruise_keep <= 1.0:
             raise BadValue(f"--cruise-keep must be in (0, 1], got {self.cruise_keep}")
+        if self.mix.errors_needed and not self.errors:
+            raise BadValue(f"--tasks {','.join(map(str, self.mix.tasks))}: tasks 2 and 3 are made of the base "
+                           "model's error data; give --errors MINED (a pd-mine --out folder)")
+        if self.errors and not self.mix.errors_needed:
+            raise BadValue("--errors without tasks 2 or 3: add --tasks 1,2,3 (or 1,3)")
 
     def keeps(self, facts: Facts) -> bool:
         if self.cruise_keep >= 1.0 or not is_cruising(facts):
@@ -121,7 +131,10 @@ def build_corpus(run: Path, out: Path, templates: Path | None = None, test_towns
     claim_output(work, WORK, {"run being described": run}, flag=f"--out {out}: the work folder")
     logs = sorted((run / "routes").glob("*.mcap"))
     renderer = _RENDERERS[templates] = Renderer(templates)  # fails early, here, on a bad template folder
-    key = part_key(renderer, test_towns, sampling)
+    if sampling.mix.errors_needed:
+        renderer.require_tasks()
+    errors = error_data(sampling)  # fails early on a folder that is not pd-mine's
+    key = part_key(renderer, test_towns, sampling, errors)
     parts = work / "parts"
     parts.mkdir(parents=True, exist_ok=True)
     with open(work / "lock", "w") as lock:  # the lock goes with the file's closing, or the process's end
@@ -130,7 +143,8 @@ def build_corpus(run: Path, out: Path, templates: Path | None = None, test_towns
         except BlockingIOError:
             raise BuildBusy(f"{out}: another pd-describe is building it ({work} is locked)") from None
         try:
-            build = _build(run, out, logs, renderer, templates, test_towns, key, work, quiet, workers, sampling)
+            build = _build(run, out, logs, renderer, templates, test_towns, key, work, quiet, workers, sampling,
+                           errors)
         except BaseException:
             if not any(parts.glob("*.json")):  # nothing finished to resume from: leave no litter
                 shutil.rmtree(work, ignore_errors=True)
@@ -149,7 +163,7 @@ WORK = OutputKind("describe work folder", f"one holds only {', '.join(sorted(_WO
                   lambda folder: {p.name for p in folder.iterdir()} <= _WORK_ENTRIES)
 
 
-def _build(run, out, logs, renderer, templates, test_towns, key, work, quiet, workers, sampling) -> Build:
+def _build(run, out, logs, renderer, templates, test_towns, key, work, quiet, workers, sampling, errors) -> Build:
     calibration = run_calibration(run, logs)  # before any work: a run of two geometries is refused
     parts = work / "parts"
     for stale in parts.glob("*.tmp-*"):  # left by a killed worker
@@ -165,6 +179,11 @@ def _build(run, out, logs, renderer, templates, test_towns, key, work, quiet, wo
                       bev=sampling.bev, cruise_keep=sampling.cruise_keep, cruise_seed=sampling.cruise_seed,
                       sensors=calibration, bev_grid=asdict(BEV_GRID) if "lidar" in calibration else None,
                       commands={str(i): name for i, name in sorted(COMMAND_NAMES.items())})
+    if errors is not None:
+        info.tasks = sampling.mix.to_dict()
+        info.error_data = {"rule": errors.rule.to_dict(), "sources": errors.sources, "mined": errors.counts(),
+                           "frames": 0, "error_frames": 0, "error_rows": 0, "keep_rows": 0}
+    task_rows = {str(t): 0 for t in sampling.mix.tasks}
     build = Build(info)
     jobs = [(path, parts / f"{path.stem}.arrow", key, templates, test_towns, sampling) for path in logs]
     pool = worker_pool(workers) if workers > 1 and len(logs) > 1 else None
@@ -181,6 +200,11 @@ def _build(run, out, logs, renderer, templates, test_towns, key, work, quiet, wo
             else:
                 info.source_config_hash = part["config_hash"]
                 info.cruise_dropped += part["dropped"]
+                for t, n in part["task_rows"].items():
+                    task_rows[t] += n
+                if info.error_data is not None:
+                    for k in ("frames", "error_frames", "error_rows", "keep_rows"):
+                        info.error_data[k] += part["error_counts"][k]
                 for batch in full_batches(part, sampling.bev):
                     writers[part["split"]].add_batch(batch)
                 build.frames += part["rows"]
@@ -190,7 +214,7 @@ def _build(run, out, logs, renderer, templates, test_towns, key, work, quiet, wo
         for s, w in writers.items():
             info.shards += w.close()
             info.counts[s] = sum(sh["rows"] for sh in w.shards)
-        info.task_counts = {str(TASK_DRIVE): sum(info.counts.values())}
+        info.task_counts = task_rows
         write_atomic(tmp / INFO_FILE, info.to_json())
         write_atomic(tmp / CARD_FILE, card_text(info, out.name))
         if out.exists():
@@ -264,7 +288,8 @@ def _differences(a: dict, b: dict) -> list[str]:
 _CODE_HASH: list[str] = []
 
 
-def part_key(renderer: Renderer, test_towns: tuple[str, ...], sampling: Sampling = Sampling()) -> dict:
+def part_key(renderer: Renderer, test_towns: tuple[str, ...], sampling: Sampling = Sampling(),
+             errors: ErrorData | None = None) -> dict:
     """What a part's rows depend on besides its log: a part made under another key is described again."""
     if not _CODE_HASH:
         h = hashlib.sha256()
@@ -275,10 +300,23 @@ def part_key(renderer: Renderer, test_towns: tuple[str, ...], sampling: Sampling
             "schema": hashlib.sha256(PART_SCHEMA.serialize().to_pybytes()).hexdigest(),
             "template_hash": _combined_hash({n: t.sha256 for n, t in renderer.templates.items()}),
             "test_towns": sorted(test_towns), "code": _CODE_HASH[0],
-            "cruise_keep": sampling.cruise_keep, "cruise_seed": sampling.cruise_seed}
+            "cruise_keep": sampling.cruise_keep, "cruise_seed": sampling.cruise_seed,
+            "tasks": sampling.mix.to_dict(), "errors": errors.content_hash() if errors is not None else None}
 
 
 _RENDERERS: dict = {}  # per process: template folder -> Renderer
+_ERRORS: dict = {}  # per process: (mined folders, rule) -> ErrorData
+
+
+def error_data(sampling: Sampling) -> ErrorData | None:
+    """The build's error data (loaded once per process), None without --errors."""
+    if not sampling.errors:
+        return None
+    key = (sampling.errors, sampling.rule)
+    if key not in _ERRORS:
+        _ERRORS.clear()  # one build's at a time
+        _ERRORS[key] = ErrorData(list(sampling.errors), sampling.rule)
+    return _ERRORS[key]
 
 
 def describe_log(job: tuple) -> dict:
@@ -300,8 +338,11 @@ def describe_log(job: tuple) -> dict:
     renderer = _RENDERERS.get(templates)
     if renderer is None:
         renderer = _RENDERERS[templates] = Renderer(templates)
+    errors = error_data(sampling)
     record = {"key": key, "log": path.name, "log_sha256": log_sha, "split": "", "rows": 0, "sensor_frames": 0,
-              "dropped": 0, "bytes": 0, "config_hash": "", "problem": ""}
+              "dropped": 0, "bytes": 0, "config_hash": "", "problem": "",
+              "task_rows": {str(t): 0 for t in sampling.mix.tasks},
+              "error_counts": {"frames": 0, "error_frames": 0, "error_rows": 0, "keep_rows": 0}}
     tmp = part.with_name(f"{part.name}.tmp-{os.getpid()}")
     try:
         log = RouteLog(path)
@@ -315,9 +356,20 @@ def describe_log(job: tuple) -> dict:
                 if not sampling.keeps(facts):
                     record["dropped"] += 1
                     continue
-                rows.append(corpus_row(frame, facts, renderer.render(facts), split, log.has_sensors))
+                mined = errors.frame(facts.sample_id) if errors is not None else None
+                rows.append(corpus_row(frame, facts, renderer.render(facts), split, log.has_sensors, mined=mined))
+                record["task_rows"]["1"] += 1
+                if mined is not None:
+                    counts = record["error_counts"]
+                    counts["frames"] += 1
+                    counts["error_frames"] += mined.error
+                    for task in sampling.mix.tasks_of(facts.sample_id, mined.error):
+                        text = renderer.render_task(facts, task, mined.proposal, mined.fired)
+                        rows.append(corpus_row(frame, facts, text, split, log.has_sensors, task, mined))
+                        record["task_rows"][str(task)] += 1
+                        counts["error_rows" if mined.error else "keep_rows"] += 1
                 record["sensor_frames"] += log.has_sensors
-                if len(rows) == PART_BATCH_ROWS:
+                if len(rows) >= PART_BATCH_ROWS:
                     writer.write_batch(rows_to_batch(rows))
                     record["rows"] += len(rows)
                     rows = []
@@ -354,10 +406,15 @@ def full_batches(record: dict, bev: bool = False):
     spec = LidarSpec.from_calibration(log.sensors["lidar"]) if "lidar" in log.sensors else None
     grid = asdict(BEV_GRID)
 
+    last: list = [None, None, None]  # the sensor frame found last: a frame's task rows follow one another
+
     def sensors_at(log_time: int) -> tuple:
         """The sensor frame logged at `log_time`, passing those of frames left out (down-sampled)."""
+        if last[0] == log_time:
+            return last[1], last[2]
         for t, jpeg, range_cm in sensors:
             if t == log_time:
+                last[:] = t, jpeg, range_cm
                 return jpeg, range_cm
             if t > log_time:
                 break
@@ -395,14 +452,16 @@ SENSOR_COLUMNS = ("camera", "lidar_range_cm", "lidar_bev")
 PART_SCHEMA = pa.schema([f for f in SCHEMA if f.name not in SENSOR_COLUMNS] + [("has_sensors", pa.bool_())])
 
 
-def corpus_row(frame: Frame, facts: Facts, text: Rendered, split: str, has_sensors: bool) -> dict:
-    """One frame's row, by column name (PART_SCHEMA: the sensor columns come from the log, see full_batches)."""
+def corpus_row(frame: Frame, facts: Facts, text: Rendered, split: str, has_sensors: bool, task: int = TASK_DRIVE,
+               mined: MinedFrame | None = None) -> dict:
+    """One row of a frame, by column name (PART_SCHEMA: the sensor columns come from the log, see full_batches):
+    its task's text, and the frame's error data when it was mined."""
     e = frame.ego
     facts_col = dict(facts.__dict__)  # the struct takes the FACTS fields and leaves the rest
     facts_col["objects"] = [o.__dict__ for o in facts.objects]
     return {
         "sample_id": facts.sample_id, "run": frame.run, "route": frame.route, "town": frame.town,
-        "frame": frame.index, "log_time_ns": frame.log_time_ns, "split": split, "task": TASK_DRIVE,
+        "frame": frame.index, "log_time_ns": frame.log_time_ns, "split": split, "task": task,
         "weather": frame.weather,
         "has_sensors": has_sensors,
         "speed": e.speed, "accel": e.accel, "yaw_rate": e.yaw_rate, "x": e.x, "y": e.y, "yaw": e.yaw,
@@ -413,10 +472,13 @@ def corpus_row(frame: Frame, facts: Facts, text: Rendered, split: str, has_senso
         "steer": e.steer, "throttle": e.throttle, "brake": e.brake, "prev_steer": e.prev_steer,
         "prev_throttle": e.prev_throttle, "prev_brake": e.prev_brake, "facts": facts_col,
         "system": text.system, "prompt": text.prompt, "target": text.target,
-        "template_ids": ",".join(text.template_ids[n] for n in ("system", "prompt", "target")),
+        "template_ids": ",".join(text.template_ids.values()),  # system, prompt, target of its task
         "template_hash": _combined_hash(text.template_hashes),
-        "error": None, "error_rule": None, "proposal": None, "deviations": None,
+        **(mined.columns() if mined is not None else _NOT_MINED),
     }
+
+
+_NOT_MINED = {"error": None, "error_rule": None, "proposal": None, "deviations": None}
 
 
 def rows_to_batch(rows: list[dict]) -> pa.RecordBatch:

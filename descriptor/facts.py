@@ -22,6 +22,8 @@ import numpy as np
 
 from promptdrive.collector.logformat import Frame
 
+from .codec import NumberCodec
+
 RELATIONS = ("same_lane", "left", "right", "opposite", "crossing")  # a lane relation of the log
 PEDESTRIAN_RANGE = 30.0  # [m] pedestrians nearer than this are always mentioned
 COLLISION_TTC = 4.0  # [s] an object closing in faster than this is "on a collision course"
@@ -36,6 +38,7 @@ AHEAD_BEARINGS = frozenset({"ahead", "front-left", "front-right"})
 MOTIONS = ("stopped", "same_direction", "opposite_direction", "leftward", "rightward")
 # What the expert does, from its controls (the label): see action_of.
 ACTIONS = ("hold", "brake", "coast", "accelerate", "keep")
+TEXT_CONTROL_DECIMALS = NumberCodec.control_decimals  # the precision the shipped codec writes controls with
 
 
 @dataclass
@@ -105,6 +108,29 @@ class Facts:
         return asdict(self)
 
 
+@dataclass
+class Proposal:
+    """What a driving model proposed at a frame (tasks 2 and 3): its waypoints and own controls, the controls
+    TransFuser's PID makes of its waypoints, its uncertainty, and how far the two controls are apart. float32, as
+    the corpus's `proposal` column stores them."""
+
+    waypoints: list[tuple[float, float]]  # 4 at 0.5 s, ego frame [m]
+    steer: float
+    throttle: float
+    brake: float
+    pid_steer: float
+    pid_throttle: float
+    pid_brake: float
+    uncertainty: float | None = None
+    disagreement: float = 0.0  # sum of |own - PID| over the three controls
+
+    @classmethod
+    def of(cls, waypoints, steer, throttle, brake, pid_steer, pid_throttle, pid_brake, uncertainty=None):
+        own, pid = (f32(steer), f32(throttle), f32(brake)), (f32(pid_steer), f32(pid_throttle), f32(pid_brake))
+        return cls([(f32(x), f32(y)) for x, y in waypoints], *own, *pid, _opt32(uncertainty),
+                   f32(sum(abs(a - b) for a, b in zip(own, pid))))
+
+
 def f32(value: float) -> float:
     """The value as the corpus stores it (float32), so that text and column agree."""
     return float(np.float32(value))
@@ -134,7 +160,8 @@ def facts_of(frame: Frame) -> Facts:
     tx, ty = f32(plan.far_target[0]), f32(plan.far_target[1])
     speed, target_speed = f32(ego.speed), f32(ego.target_speed)
     steer, throttle, brake = f32(ego.steer), f32(ego.throttle), f32(ego.brake)
-    action = action_of(steer, throttle, brake, speed, target_speed)
+    # The action of the controls as the text writes them: a brake of 0.004 reads "brake 0.00", which is no braking.
+    action = action_of(*(round(v, TEXT_CONTROL_DECIMALS) for v in (steer, throttle, brake)), speed, target_speed)
     described = {o.id for o in objects}
     cause_id = frame.blocker_id if frame.blocker_id in described else None
     return Facts(

@@ -133,3 +133,62 @@ def reason_lead(reason: str) -> str | None:
     """The lead of a reason (a key of REASON_LEADS) it starts with, if any."""
     m = _LEAD.match(reason.strip().lower())
     return m.group(0) if m else None
+
+
+# --- tasks 2 and 3: what a driving model's proposal does, and what is wrong with it -----------------------------
+# What a proposal's controls do (an ACTIONS key, facts.action_of), said of the proposal.
+PROPOSAL_VERBS = {"hold": "stays stopped", "brake": "brakes", "coast": "rolls on without throttle",
+                  "accelerate": "accelerates", "keep": "keeps its speed"}
+STEER_STRAIGHT = 0.02  # |steer| below this steers straight on
+WAYPOINT_HORIZON = 3  # the 2 s waypoint: the one the error rule measures
+
+
+def proposal_action(f: Facts, p, codec: NumberCodec) -> str:
+    """What the proposal's controls do (facts.action_of), from the controls as the prompt writes them."""
+    from .facts import action_of
+
+    steer, throttle, brake = (codec.rounded("control", v) for v in (p.steer, p.throttle, p.brake))
+    return action_of(steer, throttle, brake, f.speed, f.target_speed)
+
+
+def steer_direction(steer: float) -> str:
+    return "straight on" if abs(steer) < STEER_STRAIGHT else "left" if steer > 0 else "right"
+
+
+def proposal_faults(f: Facts, p, fired: str, codec: NumberCodec) -> list[str]:
+    """What is wrong with a driving model's proposal `p` (waypoints, steer, throttle, brake), one clause per part of
+    the error rule that fired ("pedal", "steer", "waypoint"), each said from the frame's facts: the proposal's own
+    action against the expert's (with its reason), its steer direction against the expert's, its 2 s waypoint
+    against the expert's. No clause puts a number right after a control's name, so the codec reads the target's
+    action and nothing else."""
+    parts = set(filter(None, fired.split(",")))
+    out = []
+    steer, throttle, brake = (codec.rounded("control", v) for v in (p.steer, p.throttle, p.brake))  # as the prompt says
+    if "pedal" in parts:
+        mine = proposal_action(f, p, codec)
+        if mine != f.action and {mine, f.action} != {"hold", "brake"}:
+            out.append(f"it {PROPOSAL_VERBS[mine]} where the right action is {reason_text(f, codec)}")
+        elif brake > 0 or f.brake > 0:
+            how = "too hard" if brake > f.brake else "too softly"
+            out.append(f"it brakes {how}: the right action is {reason_text(f, codec)}")
+        else:
+            how = "too hard" if throttle > f.throttle else "too gently"
+            out.append(f"it accelerates {how}: the right action is {reason_text(f, codec)}")
+    if "steer" in parts:
+        mine, right = steer_direction(steer), steer_direction(f.steer)
+        if mine != right:
+            out.append(f"it steers {mine} where the road needs {right}" if right != "straight on"
+                       else f"it steers {mine} where the road goes straight on")
+        else:
+            how = "too much" if abs(steer) > abs(f.steer) else "too little"
+            out.append(f"it steers {how} to the {right}")
+    if "waypoint" in parts:
+        (px, py), (ex, ey) = p.waypoints[WAYPOINT_HORIZON], f.waypoints[WAYPOINT_HORIZON]
+        d = codec.distance
+        if abs(px - ex) >= abs(py - ey):
+            pace = "too far" if px > ex else "too short"
+            out.append(f"its path runs {pace}: {d(px)} ahead in 2 s where {d(ex)} is right")
+        else:
+            side = "left" if py > ey else "right"
+            out.append(f"its path ends {d(abs(py - ey))} too far to the {side}")
+    return out

@@ -23,13 +23,16 @@ from promptdrive.collector.logformat import Frame
 from promptdrive.collector.reader import RouteLog
 
 from .codec import NUMBER, NumberCodec
-from .facts import Facts, action_of, facts_of
-from .language import ACTION_CONTROLS, BEARING_TEXT, REASON_LEADS, WEATHER_TEXT
-from .render import DEFAULT_DIR, MM_TOKENS, Rendered, Renderer
+from .facts import Facts, Proposal, action_of, facts_of
+from .language import (
+    ACTION_CONTROLS, BEARING_TEXT, PROPOSAL_VERBS, REASON_LEADS, STEER_STRAIGHT, WAYPOINT_HORIZON, WEATHER_TEXT,
+)
+from .render import DEFAULT_DIR, MM_TOKENS, TASK_TEMPLATE_NAMES, Rendered, Renderer
 
 SAMPLE_LOGS = sorted((DEFAULT_DIR / "samples").glob("*.mcap"))
 PLACEHOLDERS = ("{{", "}}", "{%", "%}", "{#", "#}")
 MAX_PROMPT_TOKENS = 160  # [tokens] without the multi-modal tokens
+MAX_TASK_PROMPT_TOKENS = 240  # tasks 2 and 3: the proposal's 8 coordinates and 3 controls besides task 1's status
 MAX_TARGET_TOKENS = 320  # v2 describes up to 8 objects (the lead and the yield target always)
 VOCAB_SIZE = 2000
 SPECIAL_TOKENS = ("<pad>", "<bos>", "<eos>", MM_TOKENS)
@@ -54,7 +57,8 @@ class LintReport:
         p, t = np.array(self.prompt_tokens or [0]), np.array(self.target_tokens or [0])
         seen = ", ".join(f"{k} {sorted(v)}" for k, v in sorted(self.variants_seen.items()))
         lines = [f"{self.samples} samples rendered; phrasings used: {seen}",
-                 f"prompt tokens: mean {p.mean():.0f}, max {p.max()} (budget {MAX_PROMPT_TOKENS}); "
+                 f"prompt tokens: mean {p.mean():.0f}, max {p.max()} (budget {MAX_PROMPT_TOKENS}, tasks 2 and 3 "
+                 f"{MAX_TASK_PROMPT_TOKENS}); "
                  f"target tokens: mean {t.mean():.0f}, max {t.max()} (budget {MAX_TARGET_TOKENS})"]
         lines.append("consistency: " + "; ".join(f"{k} {self.checked[k] - self.failed[k]}/{self.checked[k]} ok"
                                                    for k in sorted(self.checked)))
@@ -84,58 +88,33 @@ def train_bpe(texts: Iterable[str], vocab_size: int = VOCAB_SIZE):
 
 
 def lint(frames: Iterable[Frame], renderer: Renderer) -> LintReport:
+    """Render every frame's task-1 text, and its task-2 and task-3 text when the folder has those templates (with
+    a stand-in proposal, lint_proposal, flagged by the default error rule), and check each (module docstring)."""
     codec: NumberCodec = renderer.codec
     report = LintReport(variants_seen={n: set() for n in renderer.templates})
+    tasks = all(n in renderer.templates for n in TASK_TEMPLATE_NAMES)
     rendered = []
     for frame in frames:
         facts = facts_of(frame)
-        text = renderer.render(facts)
         report.samples += 1
-        where = f"{facts.sample_id}"
-        for name in ("system", "prompt", "target"):
-            out = getattr(text, name)
-            report.variants_seen[name].add(text.variants[name])
-            if not out.strip():
-                report.problems.append(f"{where} {name}@{text.variants[name]}: empty")
-            for mark in PLACEHOLDERS:
-                if mark in out:
-                    report.problems.append(f"{where} {name}@{text.variants[name]}: unrendered '{mark}'")
-        if MM_TOKENS not in text.prompt:
-            report.problems.append(f"{where} prompt@{text.variants['prompt']}: no {MM_TOKENS} placeholder")
-        got = codec.parse(text.target)
-        for problem in got.problems:
-            report.problems.append(f"{where} target@{text.variants['target']}: {problem}")
-        if got.missing:
-            report.problems.append(f"{where} target@{text.variants['target']}: cannot read back {got.missing}")
-        elif got.waypoints != [tuple(codec.rounded("waypoint", v) for v in p) for p in facts.waypoints] or (
-                got.steer, got.throttle, got.brake) != tuple(
-                codec.rounded("control", v) for v in (facts.steer, facts.throttle, facts.brake)):
-            report.problems.append(f"{where} target@{text.variants['target']}: numbers read back differ")
-        status = codec.parse(text.prompt)
-        if status.speed != codec.rounded("speed", facts.speed) or status.target_point != (
-                codec.rounded("waypoint", facts.target_x), codec.rounded("waypoint", facts.target_y)):
-            report.problems.append(f"{where} prompt@{text.variants['prompt']}: speed or target point not readable")
-        previous = tuple(codec.rounded("control", v) for v in (facts.prev_steer, facts.prev_throttle, facts.prev_brake))
-        if status.previous is not None and status.previous != previous:
-            report.problems.append(f"{where} prompt@{text.variants['prompt']}: last control reads back "
-                                   f"{status.previous}, the frame's is {previous}")
-        if status.previous == tuple(codec.rounded("control", v) for v in (facts.steer, facts.throttle, facts.brake)):
-            report.prompt_control_is_label += 1
-        for check, problem in consistency(facts, text, codec):
-            report.checked[check] += 1
-            if problem:
-                report.failed[check] += 1
-                report.problems.append(f"{where} target@{text.variants['target']}: {check}: {problem}")
-        rendered.append(text)
+        texts = [(1, renderer.render(facts), None, "")]
+        if tasks:
+            proposal, fired = lint_proposal(facts)
+            texts += [(task, renderer.render_task(facts, task, proposal, fired), proposal, fired) for task in (2, 3)]
+            texts.append((3, renderer.render_task(facts, 3, proposal, ""), proposal, ""))  # the "keep it" answer
+        for task, text, proposal, fired in texts:
+            _check(report, facts, text, codec, task, proposal, fired)
+            rendered.append((task, text))
     if rendered:
-        tok = train_bpe([t.system + "\n" + t.prompt + "\n" + t.target for t in rendered])
-        for text in rendered:
+        tok = train_bpe([t.system + "\n" + t.prompt + "\n" + t.target for _, t in rendered])
+        for task, text in rendered:
             p = len(tok.encode(text.prompt.replace(MM_TOKENS, "")).ids)
             t = len(tok.encode(text.target).ids)
             report.prompt_tokens.append(p)
             report.target_tokens.append(t)
-            if p > MAX_PROMPT_TOKENS:
-                report.problems.append(f"prompt of {p} tokens is over the budget of {MAX_PROMPT_TOKENS}")
+            budget = MAX_PROMPT_TOKENS if task == 1 else MAX_TASK_PROMPT_TOKENS
+            if p > budget:
+                report.problems.append(f"task-{task} prompt of {p} tokens is over the budget of {budget}")
             if t > MAX_TARGET_TOKENS:
                 report.problems.append(f"target of {t} tokens is over the budget of {MAX_TARGET_TOKENS}")
     return report
@@ -150,7 +129,120 @@ _LEADS = re.compile(r"(?:^|[:;]\s+)(" + "|".join(sorted((re.escape(k) for k in R
                     + r")\b", re.MULTILINE)
 
 
-def consistency(facts: Facts, text: Rendered, codec: NumberCodec) -> list[tuple[str, str]]:
+def _check(report: LintReport, facts: Facts, text: Rendered, codec: NumberCodec, task: int,
+           proposal: Proposal | None, fired: str) -> None:
+    """One rendered text's checks, into the report."""
+    names = list(text.variants)  # system, prompt and target of the text's task
+    where = f"{facts.sample_id} task {task}"
+    label = {n: f"{n}@{text.variants[n]}" for n in names}
+    for name, out in zip(names, (text.system, text.prompt, text.target)):
+        report.variants_seen[name].add(text.variants[name])
+        if not out.strip():
+            report.problems.append(f"{where} {label[name]}: empty")
+        for mark in PLACEHOLDERS:
+            if mark in out:
+                report.problems.append(f"{where} {label[name]}: unrendered '{mark}'")
+    prompt, target = label[names[1]], label[names[2]]
+    if MM_TOKENS not in text.prompt:
+        report.problems.append(f"{where} {prompt}: no {MM_TOKENS} placeholder")
+    got = codec.parse(text.target)
+    for problem in got.problems:
+        report.problems.append(f"{where} {target}: {problem}")
+    if got.missing:
+        report.problems.append(f"{where} {target}: cannot read back {got.missing}")
+    elif got.waypoints != [tuple(codec.rounded("waypoint", v) for v in p) for p in facts.waypoints] or (
+            got.steer, got.throttle, got.brake) != tuple(
+            codec.rounded("control", v) for v in (facts.steer, facts.throttle, facts.brake)):
+        report.problems.append(f"{where} {target}: numbers read back differ")
+    status = codec.parse(text.prompt)
+    if status.speed != codec.rounded("speed", facts.speed) or status.target_point != (
+            codec.rounded("waypoint", facts.target_x), codec.rounded("waypoint", facts.target_y)):
+        report.problems.append(f"{where} {prompt}: speed or target point not readable")
+    previous = tuple(codec.rounded("control", v) for v in (facts.prev_steer, facts.prev_throttle, facts.prev_brake))
+    if status.previous is not None and status.previous != previous:
+        report.problems.append(f"{where} {prompt}: last control reads back {status.previous}, the frame's is "
+                               f"{previous}")
+    if proposal is not None:  # the proposal is the prompt's action: it reads back as written
+        said = (status.waypoints, (status.steer, status.throttle, status.brake))
+        if said != ([tuple(codec.rounded("waypoint", v) for v in p) for p in proposal.waypoints],
+                    tuple(codec.rounded("control", v) for v in (proposal.steer, proposal.throttle, proposal.brake))):
+            report.problems.append(f"{where} {prompt}: the proposal does not read back")
+    elif status.previous == tuple(codec.rounded("control", v) for v in (facts.steer, facts.throttle, facts.brake)):
+        report.prompt_control_is_label += 1
+    for check, problem in consistency(facts, text, codec, task, proposal, fired):
+        report.checked[check] += 1
+        if problem:
+            report.failed[check] += 1
+            report.problems.append(f"{where} {target}: {check}: {problem}")
+
+
+def lint_proposal(facts: Facts) -> tuple[Proposal, str]:
+    """A stand-in for a driving model's proposal, to lint the task-2/3 templates without one: the previous control,
+    waypoints straight ahead at the current speed, the PID's controls a fixed gentle throttle; and the parts of the
+    default error rule (evaluator/mine.py ErrorRule) it fires."""
+    import pyarrow as pa
+
+    from promptdrive.evaluator.mine import ErrorRule, deviations
+
+    waypoints = [(facts.speed * 0.5 * (k + 1), 0.0) for k in range(4)]
+    proposal = Proposal.of(waypoints, facts.prev_steer, facts.prev_throttle, facts.prev_brake, 0.0, 0.3, 0.0, 0.5)
+    own = np.array([[proposal.steer, proposal.throttle, proposal.brake]], np.float32)
+    dev = deviations(np.array([waypoints], np.float32), own, np.array([[0.0, 0.3, 0.0]], np.float32),
+                     np.array([facts.waypoints], np.float32),
+                     np.array([[facts.steer, facts.throttle, facts.brake]], np.float32))
+    _, fired = ErrorRule().flag(pa.table({k: v for k, v in dev.items()}))
+    return proposal, fired[0]
+
+
+_FAULT_VERBS = {v: k for k, v in PROPOSAL_VERBS.items()}
+_FAULT_ACTION = re.compile(r"\bit (" + "|".join(re.escape(v) for v in PROPOSAL_VERBS.values()) + r") where\b")
+_FAULT_PEDAL = re.compile(r"\bit (brakes|accelerates) (too hard|too softly|too gently):")
+_FAULT_STEER = re.compile(r"\bit steers (left|right|straight on) where"
+                          r"|\bit steers too (much|little) to the (left|right)")
+_FAULT_PATH = re.compile(rf"\bits path runs (too far|too short): ({NUMBER}) m ahead in 2 s where ({NUMBER}) m is right")
+_FAULT_SIDE = re.compile(rf"\bits path ends ({NUMBER}) m too far to the (left|right)")
+
+
+def correction_checks(facts: Facts, target: str, proposal: Proposal, fired: str,
+                      codec: NumberCodec) -> list[tuple[str, str]]:
+    """A task-3 target's account of the proposal, checked against the proposal's and the expert's numbers: a
+    correction exactly when the rule fired; what it says the proposal does is what its controls do; its steer
+    directions and path lengths are the proposal's and the expert's."""
+    out = []
+    corrects = bool(_FAULT_ACTION.search(target) or _FAULT_PEDAL.search(target) or _FAULT_STEER.search(target)
+                    or _FAULT_PATH.search(target) or _FAULT_SIDE.search(target))
+    out.append(("correction", "" if corrects == bool(fired) else
+                f"{'corrects' if corrects else 'keeps'} a proposal where the rule fired {fired!r}"))
+    steer, throttle, brake = (codec.rounded("control", v) for v in (proposal.steer, proposal.throttle, proposal.brake))
+    for verb in _FAULT_ACTION.findall(target):
+        action = _FAULT_VERBS[verb]
+        throttle_on, brake_on = ACTION_CONTROLS[action]
+        ok = (throttle > 0, brake > 0) == (throttle_on, brake_on) or (action == "coast" and throttle == 0
+                                                                       and brake == 0)
+        out.append(("correction", "" if ok else f"says the proposal {verb}, its throttle {throttle}, brake {brake}"))
+    for pedal, how in _FAULT_PEDAL.findall(target):
+        mine, right = (brake, facts.brake) if pedal == "brakes" else (throttle, facts.throttle)
+        ok = (mine > right) == (how == "too hard")
+        out.append(("correction", "" if ok else f"says it {pedal} {how}: {mine} against the expert's {right}"))
+    for direction, how, side in _FAULT_STEER.findall(target):
+        said = direction or side
+        ok = (abs(steer) < STEER_STRAIGHT) if said == "straight on" else (steer > 0) == (said == "left")
+        if how:
+            ok = ok and (abs(steer) > abs(facts.steer)) == (how == "much")
+        out.append(("correction", "" if ok else f"says it steers {how or ''} {said}; its steer is {steer}"))
+    (px, py), (ex, ey) = proposal.waypoints[WAYPOINT_HORIZON], facts.waypoints[WAYPOINT_HORIZON]
+    for pace, mine, right in _FAULT_PATH.findall(target):
+        ok = (float(mine), float(right)) == (codec.rounded("distance", px), codec.rounded("distance", ex)) and (
+            (px > ex) == (pace == "too far"))
+        out.append(("correction", "" if ok else f"path {pace} {mine} vs {right}; the 2 s waypoints {px} and {ex}"))
+    for offset, side in _FAULT_SIDE.findall(target):
+        ok = float(offset) == codec.rounded("distance", abs(py - ey)) and (py > ey) == (side == "left")
+        out.append(("correction", "" if ok else f"path {offset} m to the {side}; lateral {py} against {ey}"))
+    return out
+
+
+def consistency(facts: Facts, text: Rendered, codec: NumberCodec, task: int = 1, proposal: Proposal | None = None,
+                fired: str = "") -> list[tuple[str, str]]:
     """(check, problem or "") for every statement of the target that can be checked against the frame's numbers.
 
     reason: each reason lead (REASON_LEADS) fits the action the target's own controls make;
@@ -184,10 +276,13 @@ def consistency(facts: Facts, text: Rendered, codec: NumberCodec) -> list[tuple[
             codec.rounded("distance", facts.traffic_light_distance))
         out.append(("lights", "" if ok else f"{state} light in {dist} m; perception: {facts.traffic_light} at "
                                             f"{facts.traffic_light_distance}"))
-    out.append(("weather", "" if WEATHER_TEXT[facts.weather] in target else f"{facts.weather!r} not said"))
+    if task != 3:  # a correction says the action and why, not the scene
+        out.append(("weather", "" if WEATHER_TEXT[facts.weather] in target else f"{facts.weather!r} not said"))
     if facts.waypoints_valid < codec.waypoint_count:
         out.append(("route end", "" if "route ends" in target else
                     f"{facts.waypoints_valid} of {codec.waypoint_count} waypoints real, not marked"))
+    if task == 3 and proposal is not None:
+        out += correction_checks(facts, target, proposal, fired, codec)
     return out
 
 

@@ -1,6 +1,7 @@
-"""pd-describe: compiles route logs into a Parquet corpus of prompts and targets (task 1), or shows one frame.
+"""pd-describe: compiles route logs into a Parquet corpus of prompts and targets (tasks 1-3), or shows one frame.
 
     pd-describe runs/demo --out corpora/demo --workers 2           # the corpus of a run (run it again to resume)
+    pd-describe runs/demo --out corpora/demo3 --tasks 1,2,3 --errors mined/demo   # with the error data's tasks
     pd-describe runs/demo/routes/route-00003.mcap --frame 42       # the prompt and target of one frame
     pd-describe runs/demo/routes/route-00003.mcap --frame 42 --json  # ... and its facts
     pd-describe --lint [--templates DIR] [RUN]                     # check templates against real frames
@@ -32,6 +33,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cruise-keep", type=float, default=1.0, help="share of repetitive cruising frames kept, "
                    "drawn from --cruise-seed and the sample id (1: keep every frame)")
     p.add_argument("--cruise-seed", type=int, default=0, help="seed of the --cruise-keep down-sampling")
+    p.add_argument("--tasks", default="1", help="tasks to build: 1 (drive), 2 (re-query), 3 (correction); 2 and 3 "
+                   "need --errors (docs/corpus.md, Tasks 2 and 3)")
+    p.add_argument("--errors", action="append", type=Path, default=[], metavar="MINED",
+                   help="a pd-mine --out folder (repeat for each split mined)")
+    p.add_argument("--mix", default="task2=0.2,task3=0.8", help="how an error frame's row is drawn: task 2 with "
+                   "this probability, task 3 otherwise (the paper's 20/80)")
+    p.add_argument("--error-share", type=float, default=1.0, help="share of the error frames given an error row "
+                   "(sets the ratio of error rows to task-1 rows)")
+    p.add_argument("--keep-share", type=float, default=0.1, help="share of the non-error mined frames given a "
+                   "task-3 row that keeps the proposal")
+    p.add_argument("--task-seed", type=int, default=0, help="seed of the task draws")
+    p.add_argument("--error-rule", default="", help="the error rule's fields, e.g. pedal=0.2,steer=0.1,"
+                   "waypoint_m=1.0 (Roach's, the default), or target_share=0.2")
     p.add_argument("--frame", type=int, default=None, help="show this frame of the log given as source")
     p.add_argument("--json", action="store_true", help="with --frame: also print the frame's facts as JSON")
     p.add_argument("--lint", action="store_true", help="lint the templates against real frames (the source's, "
@@ -69,12 +83,19 @@ def main(argv: list[str] | None = None) -> int:
         if not (args.source / "routes").is_dir():
             raise BadValue(f"{args.source}: not a run folder (expected {args.source / 'routes'}/ of pd-collect)")
         from .describe import Sampling, build_corpus, work_dir
+        from .tasks import TaskMix, parse_mix, parse_rule
 
         tests = tuple(t for t in args.test_towns.split(",") if t)
         if args.workers < 1:
             raise BadValue(f"--workers must be at least 1, got {args.workers}")
         out = args.out or Path("corpora") / args.source.name
-        sampling = Sampling(args.bev, args.cruise_keep, args.cruise_seed)
+        try:
+            tasks = tuple(sorted({int(t) for t in args.tasks.split(",") if t.strip()}))
+        except ValueError:
+            raise BadValue(f"--tasks {args.tasks}: expected task numbers like 1,2,3") from None
+        mix = TaskMix(tasks, parse_mix(args.mix), args.error_share, args.keep_share, args.task_seed)
+        sampling = Sampling(args.bev, args.cruise_keep, args.cruise_seed, mix, tuple(args.errors),
+                            parse_rule(args.error_rule))
         build = build_corpus(args.source, out, args.templates, tests, quiet=args.quiet, workers=args.workers,
                              sampling=sampling)
     except PromptDriveError as e:
@@ -93,6 +114,11 @@ def main(argv: list[str] | None = None) -> int:
     if info.cruise_dropped:
         resumed += f"; {info.cruise_dropped} cruising frames left out (--cruise-keep {info.cruise_keep})"
     print(f"corpus:  {out}  ({counts} rows; {len(info.skipped_logs)} logs skipped{resumed})")
+    if info.tasks:
+        e = info.error_data
+        print("tasks:   " + ", ".join(f"task {t} {n}" for t, n in sorted(info.task_counts.items()))
+              + f"  ({e['error_frames']} of {e['frames']} mined frames are errors; {e['error_rows']} error rows, "
+              f"{e['keep_rows']} keep rows)")
     print(f"shards:  {out / 'data'}")
     print(f"card:    {out / 'README.md'}")
     return 0

@@ -18,10 +18,14 @@ from jinja2.sandbox import SandboxedEnvironment
 from promptdrive.collector.errors import PromptDriveError, TimeLimitExceeded, time_limit
 
 from .codec import NumberCodec
-from .facts import Facts, ObjectFact
-from .language import WEATHER_TEXT, object_text, reason_text
+from .facts import Facts, ObjectFact, Proposal
+from .language import WEATHER_TEXT, object_text, proposal_faults, reason_text
 
 TEMPLATE_NAMES = ("system", "prompt", "target")
+# Tasks 2 and 3 (docs/corpus.md): the re-query prompt, the correction prompt and its target. A template folder
+# without them builds task 1 only. Task 2's target is task 1's (the consistent action); both share the system text.
+TASK_TEMPLATE_NAMES = ("requery", "correction", "correction_target")
+TASK_TEMPLATES = {2: ("system", "requery", "target"), 3: ("system", "correction", "correction_target")}
 MM_TOKENS = "<mm_tokens>"  # where the trainer puts the joint camera + LiDAR tokens
 DEFAULT_DIR = Path(__file__).resolve().parents[1] / "prompts"
 _HEADER = re.compile(r"\{#-?\s*id:\s*(\w+)\s+version:\s*(\d+)\s+variants:\s*(\d+)\s*-?#\}")
@@ -56,7 +60,7 @@ class _Sandbox(SandboxedEnvironment):
     `**` and `*` are bounded (a huge power or string would hang or eat the memory), and what `{{ }}` prints must be
     data (a function's repr holds a memory address, which would change the text from build to build)."""
 
-    _FIELDS: ClassVar[dict] = {cls: frozenset(f.name for f in fields(cls)) for cls in (Facts, ObjectFact)}
+    _FIELDS: ClassVar[dict] = {cls: frozenset(f.name for f in fields(cls)) for cls in (Facts, ObjectFact, Proposal)}
     intercepted_binops = frozenset({"**", "*"})
 
     def call_binop(self, context, operator, left, right):
@@ -107,10 +111,13 @@ class Rendered:
 
 
 def load_templates(folder: str | Path | None = None) -> dict[str, Template]:
+    """The folder's templates: the task-1 ones (required) and the task-2/3 ones where the folder has them."""
     folder = Path(folder) if folder is not None else DEFAULT_DIR
     out = {}
-    for name in TEMPLATE_NAMES:
+    for name in TEMPLATE_NAMES + TASK_TEMPLATE_NAMES:
         path = folder / f"{name}.j2"
+        if not path.is_file() and name in TASK_TEMPLATE_NAMES:
+            continue
         if not path.is_file():
             names = ", ".join(n + ".j2" for n in TEMPLATE_NAMES)
             raise TemplateProblem(f"{path}: missing (a template folder holds {names})")
@@ -148,10 +155,37 @@ class Renderer:
                 raise TemplateProblem(f"{t.path}: {e}") from e
         self._ids = {n: f"{t.id}@{t.version}" for n, t in self.templates.items()}
         self._hashes = {n: t.sha256 for n, t in self.templates.items()}
+        self.folder = Path(folder) if folder is not None else DEFAULT_DIR
 
     def render(self, facts: Facts) -> Rendered:
-        out, variants = self._render(facts, tuple(self.templates))
-        return Rendered(out["system"], out["prompt"], out["target"], dict(self._ids), dict(self._hashes), variants)
+        """Task 1: the system text, the prompt and the target of a frame."""
+        return self._rendered(facts, TEMPLATE_NAMES)
+
+    def require_tasks(self) -> None:
+        """TemplateProblem naming the files when the folder lacks the task-2/3 templates."""
+        missing = [f"{n}.j2" for n in TASK_TEMPLATE_NAMES if n not in self.templates]
+        if missing:
+            raise TemplateProblem(f"{self.folder}: tasks 2 and 3 need {', '.join(missing)} (see the shipped "
+                                  f"prompts/)")
+
+    def render_task(self, facts: Facts, task: int, proposal: Proposal, fired: str = "") -> Rendered:
+        """Task 2 (re-query: the proposal as the previous answer, with its disagreement) or task 3 (correction: the
+        proposal to check; `fired`, the error rule's parts, says what the target corrects, "" to keep it)."""
+        faults = proposal_faults(facts, proposal, fired, self.codec) if task == 3 else []
+        return self._rendered(facts, TASK_TEMPLATES[task], p=proposal, faults=faults)
+
+    def render_task_context(self, facts, task: int, proposal: Proposal) -> tuple[str, str]:
+        """The system text and the task-2/3 prompt only: what a driving LM is given when it is re-queried (task 2)
+        or asked to correct a driving model (task 3); `facts` as for render_context."""
+        names = TASK_TEMPLATES[task][:2]
+        out, _ = self._render(facts, names, p=proposal, faults=[])
+        return out[names[0]], out[names[1]]
+
+    def _rendered(self, facts, names: tuple[str, str, str], **extra) -> Rendered:
+        out, variants = self._render(facts, names, **extra)
+        system, prompt, target = names
+        return Rendered(out[system], out[prompt], out[target], {n: self._ids[n] for n in names},
+                        {n: self._hashes[n] for n in names}, variants)
 
     def render_context(self, facts) -> tuple[str, str]:
         """The system text and the prompt only: what a driving LM is given (pd-eval's lm agent). They read what the
@@ -160,7 +194,7 @@ class Renderer:
         out, _ = self._render(facts, ("system", "prompt"))
         return out["system"], out["prompt"]
 
-    def _render(self, facts, names: tuple[str, ...]) -> tuple[dict[str, str], dict[str, int]]:
+    def _render(self, facts, names: tuple[str, ...], **extra) -> tuple[dict[str, str], dict[str, int]]:
         out, variants = {}, {}
         for name in names:
             t = self.templates[name]
@@ -172,7 +206,8 @@ class Renderer:
             try:
                 with time_limit(MAX_RENDER_SECONDS, "render"):
                     out[name] = self._compiled[name].render(f=facts, variant=variant,
-                                                            command_text=COMMAND_TEXT[facts.command]).strip()
+                                                            command_text=COMMAND_TEXT[facts.command],
+                                                            **extra).strip()
             except (TemplateError, _Bounded, TimeLimitExceeded, OverflowError, MemoryError, RecursionError) as e:
                 what = str(e) or type(e).__name__
                 raise TemplateProblem(f"{t.path}: {what} (sample {facts.sample_id})") from None

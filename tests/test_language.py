@@ -52,9 +52,10 @@ def described(frames):
 def test_reasons_are_led_by_what_the_controls_do(described):
     kinds = set()
     for _, facts, text in described:
-        action = action_of(facts.steer, facts.throttle, facts.brake, facts.speed, facts.target_speed)
+        said = [codec.rounded("control", v) for v in (facts.steer, facts.throttle, facts.brake)]  # as the text has it
+        action = action_of(*said, facts.speed, facts.target_speed)
         throttle_on, brake_on = ACTION_CONTROLS[action]
-        assert (facts.throttle > 0, facts.brake > 0) == (throttle_on, brake_on), facts.sample_id
+        assert (said[1] > 0, said[2] > 0) == (throttle_on, brake_on), facts.sample_id
         reason = reason_text(facts, codec)
         lead = reason_lead(reason)
         assert lead is not None and action in REASON_LEADS[lead], (reason, action)
