@@ -144,11 +144,15 @@ WAYPOINT_HORIZON = 3  # the 2 s waypoint: the one the error rule measures
 
 
 def proposal_action(f: Facts, p, codec: NumberCodec) -> str:
-    """What the proposal's controls do (facts.action_of), from the controls as the prompt writes them."""
-    from .facts import action_of
+    """What the proposal's controls do, from the controls as the prompt writes them: hold (braking at rest), brake,
+    coast or accelerate. Not "keep": that compares with the expert's target speed, which the proposal does not
+    know."""
+    from .facts import STOPPED_SPEED
 
-    steer, throttle, brake = (codec.rounded("control", v) for v in (p.steer, p.throttle, p.brake))
-    return action_of(steer, throttle, brake, f.speed, f.target_speed)
+    throttle, brake = (codec.rounded("control", v) for v in (p.throttle, p.brake))
+    if brake > 0:
+        return "hold" if f.speed < STOPPED_SPEED else "brake"
+    return "accelerate" if throttle > 0 else "coast"
 
 
 def steer_direction(steer: float) -> str:
@@ -166,14 +170,15 @@ def proposal_faults(f: Facts, p, fired: str, codec: NumberCodec) -> list[str]:
     steer, throttle, brake = (codec.rounded("control", v) for v in (p.steer, p.throttle, p.brake))  # as the prompt says
     if "pedal" in parts:
         mine = proposal_action(f, p, codec)
-        if mine != f.action and {mine, f.action} != {"hold", "brake"}:
-            out.append(f"it {PROPOSAL_VERBS[mine]} where the right action is {reason_text(f, codec)}")
+        same = {mine, f.action} <= {"hold", "brake"} or {mine, f.action} <= {"accelerate", "keep"}
+        if not same:
+            out.append(f"it {PROPOSAL_VERBS[mine]} where I should be {reason_text(f, codec)}")
         elif brake > 0 or f.brake > 0:
             how = "too hard" if brake > f.brake else "too softly"
-            out.append(f"it brakes {how}: the right action is {reason_text(f, codec)}")
+            out.append(f"it brakes {how}: I should be {reason_text(f, codec)}")
         else:
             how = "too hard" if throttle > f.throttle else "too gently"
-            out.append(f"it accelerates {how}: the right action is {reason_text(f, codec)}")
+            out.append(f"it accelerates {how}: I should be {reason_text(f, codec)}")
     if "steer" in parts:
         mine, right = steer_direction(steer), steer_direction(f.steer)
         if mine != right:

@@ -180,18 +180,13 @@ def lint_proposal(facts: Facts) -> tuple[Proposal, str]:
     """A stand-in for a driving model's proposal, to lint the task-2/3 templates without one: the previous control,
     waypoints straight ahead at the current speed, the PID's controls a fixed gentle throttle; and the parts of the
     default error rule (evaluator/mine.py ErrorRule) it fires."""
-    import pyarrow as pa
+    from promptdrive.evaluator.mine import ErrorRule
 
-    from promptdrive.evaluator.mine import ErrorRule, deviations
+    from .tasks import rule_parts
 
     waypoints = [(facts.speed * 0.5 * (k + 1), 0.0) for k in range(4)]
     proposal = Proposal.of(waypoints, facts.prev_steer, facts.prev_throttle, facts.prev_brake, 0.0, 0.3, 0.0, 0.5)
-    own = np.array([[proposal.steer, proposal.throttle, proposal.brake]], np.float32)
-    dev = deviations(np.array([waypoints], np.float32), own, np.array([[0.0, 0.3, 0.0]], np.float32),
-                     np.array([facts.waypoints], np.float32),
-                     np.array([[facts.steer, facts.throttle, facts.brake]], np.float32))
-    _, fired = ErrorRule().flag(pa.table({k: v for k, v in dev.items()}))
-    return proposal, fired[0]
+    return proposal, rule_parts(ErrorRule(), facts, proposal)
 
 
 _FAULT_VERBS = {v: k for k, v in PROPOSAL_VERBS.items()}

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -116,6 +116,19 @@ def parse_rule(text: str) -> ErrorRule:
     return ErrorRule(**values)
 
 
+def rule_parts(rule: ErrorRule, facts, proposal: Proposal) -> str:
+    """The parts of `rule` that a proposal fires at a frame, computed as pd-mine's deviations are ("" for none)."""
+    import pyarrow as pa
+
+    from promptdrive.evaluator.mine import deviations
+
+    own = np.array([[proposal.steer, proposal.throttle, proposal.brake]], np.float32)
+    pid = np.array([[proposal.pid_steer, proposal.pid_throttle, proposal.pid_brake]], np.float32)
+    dev = deviations(np.array([proposal.waypoints], np.float32), own, pid, np.array([facts.waypoints], np.float32),
+                     np.array([[facts.steer, facts.throttle, facts.brake]], np.float32))
+    return rule.flag(pa.table(dev))[1][0]
+
+
 @dataclass
 class MinedFrame:
     """One mined frame: its error label, the rule's parts that fired, the proposal and the deviations."""
@@ -195,12 +208,3 @@ class ErrorData:
         return MinedFrame(bool(self.error[i]), self.fired[i], proposal, deviations)
 
 
-@dataclass
-class TaskCounts:
-    """What a build made of the error data (info.json `error_data`)."""
-
-    rows: dict = field(default_factory=dict)  # task -> rows
-    error_rows: int = 0  # task-2/3 rows of error frames
-    keep_rows: int = 0  # task-3 rows that keep the proposal
-    mined_frames: int = 0  # frames of the corpus with error data
-    error_frames: int = 0  # of those, flagged by the rule

@@ -41,6 +41,42 @@ def test_golden_log_renders_byte_for_byte():
     assert golden_text(SAMPLE_LOG, Renderer()) == expected
 
 
+GOLDEN_TASK_FRAMES = (10, 40, 70)  # a start, a cruise and a stop of the sample log
+
+
+def golden_task_text(log_path: Path, renderer: Renderer) -> str:
+    """One task-2 row and two task-3 rows (a correction of every kind, and the same frame kept) of a few frames, as
+    the golden file holds them. The proposal errs in every part the rule measures: the pedals swapped, the steer
+    pushed right, the path at 40 % (the rule fires where that is far enough off)."""
+    from promptdrive.descriptor.facts import Proposal
+    from promptdrive.descriptor.tasks import rule_parts
+    from promptdrive.evaluator.mine import ErrorRule
+
+    parts = []
+    for frame in RouteLog(log_path).frames():
+        if frame.index not in GOLDEN_TASK_FRAMES:
+            continue
+        facts = facts_of(frame)
+        throttle, brake = (0.0, 0.8) if facts.brake == 0 else (0.6, 0.0)
+        proposal = Proposal.of([(0.4 * x, 0.4 * y) for x, y in facts.waypoints], facts.steer - 0.3, throttle, brake,
+                               facts.steer, facts.throttle, facts.brake, 0.7)
+        fired = rule_parts(ErrorRule(), facts, proposal)
+        for task, rule in ((2, fired), (3, fired), (3, "")):
+            text = renderer.render_task(facts, task, proposal, rule)
+            parts.append(f"=== frame {frame.index} task {task} rule {rule!r} ===\n[prompt]\n{text.prompt}\n"
+                         f"[target]\n{text.target}\n")
+    return "".join(parts)
+
+
+def test_golden_task_rows_render_byte_for_byte():
+    # Regenerate after an intended change of the task templates or the correction wording:
+    #   python -c "from tests.test_descriptor import *; (GOLDEN / 'route-00000-tasks.txt').write_text(
+    #   golden_task_text(SAMPLE_LOG, Renderer()))"
+    expected = (GOLDEN / "route-00000-tasks.txt").read_text()
+    assert golden_task_text(SAMPLE_LOG, Renderer()) == expected
+    assert expected.count("task 2 rule") == expected.count("task 3 rule ''") == len(GOLDEN_TASK_FRAMES)
+
+
 @pytest.fixture(scope="module")
 def frames():
     return list(RouteLog(SAMPLE_LOG).frames())
