@@ -1,5 +1,6 @@
-"""A collection run: routes planned from the config, driven in a pool of worker processes (one simulator each),
-resumable, with the run's index (`routes.parquet`) and the expert's scores at the end."""
+"""A collection run: routes planned from the config, driven in worker processes (one simulator each) of a local pool
+or of Ray (collector/engine.py), resumable, with the run's index (`routes.parquet`) and the expert's scores at the
+end."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import os
 import sys
 import time
 import traceback
+from contextlib import closing
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +22,8 @@ from tqdm import tqdm
 from .config import CollectConfig, ConfigError, RouteSpec, plan_routes
 from .index import RouteRow
 from .infractions import INFRACTION_KINDS
-from .errors import PromptDriveError, worker_pool
+from .engine import map_jobs
+from .errors import PromptDriveError
 from .logformat import LOG_FORMAT_VERSION
 from .outputs import OutputKind, claim_output, read_json_object
 from .towns import TOWNS
@@ -68,6 +71,14 @@ def _run_one(args: tuple[RouteSpec, CollectConfig, str, str]) -> RouteRow:
         row = _crash_row(spec, e, started)
     except Exception as e:  # noqa: BLE001 - any crash of one route is recorded and the run goes on
         row = _crash_row(spec, e, started)
+    _write_json_atomic(Path(out) / ROUTES_DIR / f"{spec.name}.json", row.columns())
+    return row
+
+
+def _lost_row(job: tuple[RouteSpec, CollectConfig, str, str], e: Exception) -> RouteRow:
+    """The row of a route whose worker process died on every try (Ray): a crash, run again on the next rerun."""
+    spec, _, _, out = job
+    row = RouteRow.crashed(spec, f"{type(e).__name__}: its worker process died on every try", 0.0)
     _write_json_atomic(Path(out) / ROUTES_DIR / f"{spec.name}.json", row.columns())
     return row
 
@@ -153,8 +164,11 @@ def _finished(out: Path, spec: RouteSpec) -> tuple[RouteRow | None, str]:
     return row, ""
 
 
-def collect(config: CollectConfig, out: Path, workers: int, quiet: bool = False) -> list[RouteRow]:
-    """Run (or resume) a collection into `out`; returns the index rows, ordered by route."""
+def collect(config: CollectConfig, out: Path, workers: int, quiet: bool = False, engine: str = "pool",
+            ray_address: str | None = None) -> list[RouteRow]:
+    """Run (or resume) a collection into `out`; returns the index rows, ordered by route. `engine`: "pool" (local
+    worker processes) or "ray" (tasks on the cluster at `ray_address`, or on a local Ray of `workers` CPUs); the
+    same config gives the same logs with either."""
     from .backends.base import make_backend
 
     out = claim_output(out, RUN)
@@ -191,27 +205,17 @@ def collect(config: CollectConfig, out: Path, workers: int, quiet: bool = False)
     jobs = [(s, config, run_name, str(out)) for s in todo]
     workers = max(1, min(workers, len(todo) or 1))
     try:
-        if workers == 1:
-            _worker_init()
-            results = map(_run_one, jobs)
-            pool = None
-        else:
-            pool = worker_pool(workers, _worker_init)
-            results = pool.imap_unordered(_run_one, jobs)
-        for row in results:
-            rows[row.route] = row
-            frames += row.frames
-            new_frames += row.frames
-            rate = new_frames / max(time.perf_counter() - started, 1e-9)
-            bar.set_postfix_str(f"{frames} frames, {rate:.0f} frames/s, last {row.town} {row.status}")
-            bar.update(1)
-        if pool is not None:
-            pool.close()
-            pool.join()
+        # Rows carry their route, so they are taken as they finish; leaving the block stops the workers.
+        with closing(map_jobs(_run_one, jobs, engine=engine, workers=workers, ray_address=ray_address,
+                              initializer=_worker_init, ordered=False, on_lost=_lost_row)) as results:
+            for row in results:
+                rows[row.route] = row
+                frames += row.frames
+                new_frames += row.frames
+                rate = new_frames / max(time.perf_counter() - started, 1e-9)
+                bar.set_postfix_str(f"{frames} frames, {rate:.0f} frames/s, last {row.town} {row.status}")
+                bar.update(1)
     except (KeyboardInterrupt, OSError) as e:
-        if pool is not None:
-            pool.terminate()
-            pool.join()
         for stale in (out / ROUTES_DIR).glob("*.tmp-*"):
             stale.unlink()
         bar.close()
@@ -227,6 +231,8 @@ def collect(config: CollectConfig, out: Path, workers: int, quiet: bool = False)
                            "and no partial log is left: free some space and rerun the same command to resume") from None
         raise
     bar.close()
+    for stale in (out / ROUTES_DIR).glob("*.tmp-*"):
+        stale.unlink()  # left by a worker that died (Ray ran its route again)
     ordered = [rows[k] for k in sorted(rows)]
     write_index(out, ordered)
     return ordered

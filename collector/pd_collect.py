@@ -3,6 +3,7 @@
     pd-collect --routes 4 --out runs/demo                      # 4 SUMO routes of about 400 m
     pd-collect --routes 1000 --out runs/big --workers 2        # the full corpus
     pd-collect --sim highway --towns merge-v1,roundabout-v1 --routes 8 --out runs/hw
+    pd-collect --routes 1000 --out /shared/runs/big --engine ray --ray-address auto   # on a Ray cluster
 
 A rerun with the same flags resumes: finished routes are skipped.
 """
@@ -16,6 +17,7 @@ from pathlib import Path
 
 from .backends.base import BACKEND_NAMES, DENSITIES
 from .config import CollectConfig, ConfigError
+from .engine import ENGINES, RAY_INSTALL, check_engine
 from .errors import PromptDriveError, interrupted_status, stop_on_sigterm
 from .scenarios import DEFAULT_RATES, SCENARIO_KINDS
 from .towns import TOWNS
@@ -30,7 +32,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sim", default=d.simulator, help=f"simulator backend: {' | '.join(BACKEND_NAMES)}")
     p.add_argument("--towns", default="", help="comma-separated town ids (default: every town of --sim); "
                    f"known: {', '.join(TOWNS)}")
-    p.add_argument("--workers", type=int, default=2, help="worker processes, one simulator each")
+    p.add_argument("--workers", type=int, default=2, help="worker processes, one simulator each (with --engine ray "
+                   "and no --ray-address: the CPUs of the local Ray)")
+    p.add_argument("--engine", default="pool", help=f"where routes run: {' | '.join(ENGINES)} (Ray tasks, retried "
+                   f"when their worker dies; needs {RAY_INSTALL}); the logs are the same")
+    p.add_argument("--ray-address", default=None, help="with --engine ray: the cluster to run on (host:port, or auto "
+                   "for the one this machine belongs to; the cluster's CPUs decide how many routes run at once); "
+                   "default: a local Ray started and stopped by this run. --out must be a path every node shares")
     p.add_argument("--seed", type=int, default=d.seed, help="seed of the run; the same seed gives the same logs")
     p.add_argument("--route-length", type=float, default=d.route_length, help="mean route length [m]")
     p.add_argument("--record-hz", type=float, default=d.record_hz, help="frames recorded per simulated second")
@@ -52,8 +60,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.workers < 1:
             raise ConfigError(f"--workers must be at least 1, got {args.workers}")
+        check_engine(args.engine, args.ray_address)
         cpus = os.cpu_count() or 1
-        if args.workers > cpus:
+        if args.workers > cpus and args.ray_address is None:
             print(f"pd-collect: --workers {args.workers} capped at {cpus}, the CPUs of this machine (one simulator "
                   "per worker)", file=sys.stderr)
             args.workers = cpus
@@ -64,7 +73,8 @@ def main(argv: list[str] | None = None) -> int:
         )
         from .collect import collect, format_table, summarise
 
-        rows = collect(config, args.out, args.workers, quiet=args.quiet)
+        rows = collect(config, args.out, args.workers, quiet=args.quiet, engine=args.engine,
+                       ray_address=args.ray_address)
     except PromptDriveError as e:
         print(f"pd-collect: error: {e}", file=sys.stderr)
         return 2

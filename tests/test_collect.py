@@ -38,11 +38,20 @@ def reference(tmp_path_factory):
     (["--record-hz", "3"], "--record-hz must divide"),
     (["--density", "rush"], "--density 'rush' is unknown"),
     (["--workers", "0"], "--workers must be at least 1"),
+    (["--engine", "spark"], "--engine 'spark' is unknown: expected one of pool, ray"),
+    (["--ray-address", "auto"], "--ray-address 'auto' needs --engine ray"),
 ])
 def test_bad_input_is_refused_with_exit_status_2(argv, needle, tmp_path, capsys):
     assert main([*argv, "--out", str(tmp_path / "x")]) == 2
     assert needle in capsys.readouterr().err
     assert not (tmp_path / "x").exists()  # nothing written
+
+
+def test_the_ray_engine_without_ray_installed_says_how_to_install_it(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` fails, as where it is not installed
+    assert main(["--engine", "ray", "--out", str(tmp_path / "x")]) == 2
+    assert 'pip install "promptdrive[ray]"' in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
 
 
 def test_an_output_folder_of_another_run_is_refused_and_kept(reference, capsys):

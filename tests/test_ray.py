@@ -1,0 +1,127 @@
+"""The Ray engine (collector/engine.py) on a real local Ray: the same logs and index as the process pool, a task
+whose worker dies is run again, a rerun skips finished routes, Ctrl-C keeps what finished."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+
+ray = pytest.importorskip("ray")
+
+from promptdrive.collector.collect import collect
+from promptdrive.collector.config import CollectConfig
+from promptdrive.collector.engine import JobLost, map_jobs
+
+CONFIG = dict(routes=2, towns=["grid-small-v1"], route_length=100.0, seed=7)
+
+
+@pytest.fixture(scope="module")
+def ray_session():
+    """One local Ray of 2 CPUs for the module (it takes seconds to start); the engine uses it as it is."""
+    from ray import cloudpickle
+
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])  # Ray's workers cannot import this test module
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="WARNING")
+    yield
+    ray.shutdown()
+
+
+def _index(run: Path) -> list[dict]:
+    rows = pq.read_table(run / "routes.parquet").to_pylist()
+    return [{k: v for k, v in r.items() if k != "wall_time_s"} for r in rows]  # all but how long it took
+
+
+@pytest.fixture(scope="module")
+def runs(ray_session, tmp_path_factory):
+    """The same config collected by the pool and by Ray, each into a folder named `run` (the name is in the logs)."""
+    pool, on_ray = tmp_path_factory.mktemp("pool") / "run", tmp_path_factory.mktemp("ray") / "run"
+    collect(CollectConfig(**CONFIG), pool, workers=2, quiet=True)
+    collect(CollectConfig(**CONFIG), on_ray, workers=2, quiet=True, engine="ray")
+    return pool, on_ray
+
+
+def test_ray_writes_the_logs_and_index_of_the_pool_byte_for_byte(runs):
+    pool, on_ray = runs
+    logs = sorted(p.name for p in (pool / "routes").glob("*.mcap"))
+    assert logs == ["route-00000.mcap", "route-00001.mcap"]
+    assert sorted(p.name for p in (on_ray / "routes").glob("*.mcap")) == logs
+    for name in logs:
+        assert (pool / "routes" / name).read_bytes() == (on_ray / "routes" / name).read_bytes(), name
+    assert _index(on_ray) == _index(pool)
+    assert [r["status"] for r in _index(on_ray)] == ["ok", "ok"]
+
+
+def test_a_rerun_on_ray_skips_finished_routes_and_redoes_a_missing_one(runs):
+    _, on_ray = runs
+    kept = on_ray / "routes" / "route-00000.mcap"
+    stamp = kept.stat().st_mtime_ns
+    lost = on_ray / "routes" / "route-00001.mcap"
+    whole = lost.read_bytes()
+    lost.unlink()
+    collect(CollectConfig(**CONFIG), on_ray, workers=2, quiet=True, engine="ray")
+    assert kept.stat().st_mtime_ns == stamp  # not run again
+    assert lost.read_bytes() == whole  # run again, to the same bytes
+
+
+def _die_on_first_try(job):
+    """Kills its own worker process the first time it runs (a marker file remembers), then answers."""
+    marker, value = job
+    if not Path(marker).exists():
+        Path(marker).write_text(str(os.getpid()))
+        os._exit(1)
+    return value, os.getpid() != int(Path(marker).read_text())
+
+
+def _always_die(job):
+    os._exit(1)
+
+
+def test_a_task_whose_worker_dies_is_run_again_and_results_come_in_job_order(ray_session, tmp_path):
+    jobs = [(str(tmp_path / f"marker-{i}"), i) for i in range(3)]
+    results = list(map_jobs(_die_on_first_try, jobs, engine="ray", workers=2))
+    assert results == [(0, True), (1, True), (2, True)]  # each in a new process, in job order
+
+
+def test_a_task_whose_worker_dies_on_every_try_is_reported_lost(ray_session):
+    results = map_jobs(_always_die, ["a"], engine="ray", ray_retries=1, on_lost=lambda job, e: ("lost", job))
+    assert list(results) == [("lost", "a")]
+    with pytest.raises(JobLost, match="died on every try"):
+        list(map_jobs(_always_die, ["b"], engine="ray", ray_retries=0))
+
+
+def test_a_jobs_own_exception_is_raised_as_itself(ray_session):
+    with pytest.raises(ZeroDivisionError):
+        list(map_jobs(_reciprocal, [1, 0], engine="ray"))
+
+
+def _reciprocal(x):
+    return 1 / x
+
+
+def test_ctrl_c_on_ray_exits_130_and_keeps_the_finished_routes(tmp_path):
+    """Its own local Ray, started and stopped by pd-collect (a subprocess: Ctrl-C reaches its whole group)."""
+    from promptdrive.collector.reader import RouteLog
+
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "promptdrive.collector.pd_collect", "--routes", "6", "--towns", "grid-small-v1",
+           "--route-length", "300", "--seed", "2", "--quiet", "--out", str(out), "--workers", "2", "--engine", "ray"]
+    # Ctrl-C as a terminal delivers it, even when this suite runs with SIGINT ignored (a shell's background job).
+    child = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    deadline = time.time() + 120
+    while not (out / "routes" / "route-00000.json").exists() and time.time() < deadline:
+        time.sleep(0.05)
+    os.killpg(child.pid, signal.SIGINT)  # as Ctrl-C: the whole process group
+    _, err = child.communicate(timeout=120)
+    assert child.returncode == 130, err
+    assert "interrupted; finished routes are kept" in err and "Traceback" not in err, err
+    logs = sorted((out / "routes").glob("*.mcap"))
+    assert logs and len(logs) < 6
+    for log in logs:  # every log there is whole
+        assert RouteLog(log).summary is not None
+    assert not list(out.rglob("*.tmp-*"))
