@@ -29,6 +29,7 @@ CLASS_COLOURS = {  # RGBA of each object class's cube
 }
 CUBE_LIFETIME_NS = 600_000_000  # how long Foxglove shows a cube (frames are 0.5 s apart at 2 Hz)
 ROUTE_LINE_EVERY = 2  # every other dense route point (1 m apart) draws the route's line
+CAMERA_IMAGE_FRAME = "camera_front"  # /camera/front's frame: the centre camera's optical frame
 
 
 def stamp(t: float) -> dict:
@@ -91,7 +92,8 @@ def sensor_messages(t: float, shot: SensorFrame, viewable: bool) -> dict:
     msgs = {}
     at = _proto_time(t)
     if shot.jpeg is not None:
-        msgs[TOPIC_CAMERA] = CompressedImage(timestamp=at, frame_id="camera_front", data=shot.jpeg, format="jpeg")
+        msgs[TOPIC_CAMERA] = CompressedImage(timestamp=at, frame_id=CAMERA_IMAGE_FRAME, data=shot.jpeg,
+                                             format="jpeg")
     if shot.range_cm is not None:
         beams, azimuths = shot.range_cm.shape
         msgs[TOPIC_LIDAR] = RawImage(timestamp=at, frame_id="lidar", width=azimuths, height=beams,
@@ -106,23 +108,40 @@ def sensor_messages(t: float, shot: SensorFrame, viewable: bool) -> dict:
 
 
 def static_sensor_messages(calibration: dict) -> list[tuple]:
-    """(topic, time, message) at t = 0: each camera's calibration and the ego -> sensor transforms (they never
-    move). `calibration`: the rig's (SensorRig.calibration)."""
+    """(topic, time, message) at t = 0: the ego -> sensor transforms (they never move) and the camera calibrations.
+    `calibration`: the rig's (SensorRig.calibration).
+
+    /camera/front is the three views side by side. Each view's calibration is in that image's pixels (its width,
+    its principal point shifted by the view's first column), so each view is placed (its optical frame in /tf) and
+    projects into the image; it is exact within its own columns. The image's own frame, `camera_front`, is the
+    centre camera's, and its calibration comes last: Foxglove's Image and 3D panels take a calibration topic's
+    latest message."""
     out = []
-    for cam in calibration.get("camera", {}).get("cameras", []):
-        fx, fy, cx, cy = cam["fx"], cam["fy"], cam["cx"], cam["cy"]
-        frame_id = f"camera_{cam['name']}"
-        out.append((TOPIC_CAMERA_CALIBRATION, 0.0, CameraCalibration(
-            timestamp=_proto_time(0.0), frame_id=frame_id, width=cam["width"], height=cam["height"],
-            distortion_model="plumb_bob", D=[0.0] * 5, K=[fx, 0, cx, 0, fy, cy, 0, 0, 1],
-            R=[1, 0, 0, 0, 1, 0, 0, 0, 1], P=[fx, 0, cx, 0, 0, fy, cy, 0, 0, 0, 1, 0])))
-        # Optical frame: z forward, x right, y down, turned by the camera's yaw about the ego's z axis.
-        out.append((TOPIC_TF, 0.0, _transform(EGO_FRAME, frame_id, cam["position"], _optical(cam["yaw_deg"]))))
+    rig = calibration.get("camera")
+    if rig:
+        size = (rig["image_width"], rig["image_height"])
+        for cam in rig["cameras"]:
+            frame_id = f"camera_{cam['name']}"
+            out.append((TOPIC_CAMERA_CALIBRATION, 0.0, _camera_calibration(frame_id, cam, size)))
+            # Optical frame: z forward, x right, y down, turned by the camera's yaw about the ego's z axis.
+            out.append((TOPIC_TF, 0.0, _transform(EGO_FRAME, frame_id, cam["position"], _optical(cam["yaw_deg"]))))
+        centre = min(rig["cameras"], key=lambda c: abs(c["yaw_deg"]))
+        out.append((TOPIC_TF, 0.0, _transform(EGO_FRAME, CAMERA_IMAGE_FRAME, centre["position"],
+                                              _optical(centre["yaw_deg"]))))
+        out.append((TOPIC_CAMERA_CALIBRATION, 0.0, _camera_calibration(CAMERA_IMAGE_FRAME, centre, size)))
     lidar = calibration.get("lidar")
     if lidar:
         out.append((TOPIC_TF, 0.0, _transform(EGO_FRAME, "lidar", [lidar["x"], lidar["y"], lidar["z"]],
                                               [0.0, 0.0, 0.0, 1.0])))
     return out
+
+
+def _camera_calibration(frame_id: str, cam: dict, size: tuple[int, int]) -> CameraCalibration:
+    """A view's pinhole model in the combined image's pixels."""
+    fx, fy, cx, cy = cam["fx"], cam["fy"], cam["column_offset"] + cam["cx"], cam["cy"]
+    return CameraCalibration(timestamp=_proto_time(0.0), frame_id=frame_id, width=size[0], height=size[1],
+                             distortion_model="plumb_bob", D=[0.0] * 5, K=[fx, 0, cx, 0, fy, cy, 0, 0, 1],
+                             R=[1, 0, 0, 0, 1, 0, 0, 0, 1], P=[fx, 0, cx, 0, 0, fy, cy, 0, 0, 0, 1, 0])
 
 
 def _transform(parent: str, child: str, xyz: list[float], q: list[float]) -> dict:
