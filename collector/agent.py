@@ -53,6 +53,7 @@ class AgentOutput:
     uncertainty: float | None = None
     requeries: int = 0  # LM re-queries made for this call
     parse_failed: bool = False  # the answer did not parse (the agent fell back to braking)
+    uncertainty_triggered: bool = False  # driver+lm: the driver's uncertainty passed the threshold, the LM was asked
     extra: dict = field(default_factory=dict)
 
 

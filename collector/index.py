@@ -26,6 +26,7 @@ class AgentStats:
     agent_latency_p95_ms: float
     requeries: int
     parse_failures: int
+    uncertainty_triggers: int = 0  # driver+lm: answers where the LM corrected the driver
 
 
 _AGENT_COLUMNS = tuple(f.name for f in fields(AgentStats))

@@ -236,6 +236,7 @@ class AgentFrame:
     requeries: int
     parse_failed: bool
     latency_ms: float  # [ms] of its last call
+    uncertainty_triggered: bool = False  # driver+lm: the LM was asked to correct the driver at this answer
 
 
 @dataclass(kw_only=True)

@@ -175,7 +175,7 @@ class _AgentDriver:
         self.held = Control(0.0, 0.0, 1.0)  # braking until the first answer
         self.last: AgentOutput | None = None
         self.latencies: list[float] = []
-        self.requeries = self.parse_failures = 0
+        self.requeries = self.parse_failures = self.uncertainty_triggers = 0
         self.failure = ""
         targets = [tuple(map(float, p)) for p in route.far_targets]
         plan = SparsePlan(targets, [gps_of(x, y) for x, y in targets],
@@ -196,7 +196,8 @@ class _AgentDriver:
         except Exception as e:  # noqa: BLE001 - any error of the agent fails its route, and the run goes on
             self.failure = f"agent_error: {type(e).__name__}: {e}"[:300]
             return None
-        self.latencies.append(wallclock.perf_counter() - started)
+        if what == "act":  # the latency of a call to drive (setup loads models: not a driving call)
+            self.latencies.append(wallclock.perf_counter() - started)
         return result
 
     def control(self, tick: int, ego: EgoState, previous: Control, index: int, shot: SensorFrame | None) -> Control:
@@ -221,6 +222,7 @@ class _AgentDriver:
         self.last = out
         self.requeries += out.requeries
         self.parse_failures += out.parse_failed
+        self.uncertainty_triggers += out.uncertainty_triggered
         self.held = out.control.clipped()
         return self.held
 
@@ -234,14 +236,15 @@ class _AgentDriver:
             text="" if out is None or out.text is None else out.text,
             uncertainty=None if out is None or out.uncertainty is None else rounded(out.uncertainty, 4),
             requeries=0 if out is None else out.requeries, parse_failed=bool(out and out.parse_failed),
-            latency_ms=rounded(self.latencies[-1] * 1000, 2) if self.latencies else 0.0), frame=frame)
+            latency_ms=rounded(self.latencies[-1] * 1000, 2) if self.latencies else 0.0,
+            uncertainty_triggered=bool(out and out.uncertainty_triggered)), frame=frame)
 
     def stats(self) -> AgentStats:
         lat = np.array(self.latencies or [0.0]) * 1000
         return AgentStats(agent_calls=len(self.latencies),
                           agent_latency_p50_ms=round(float(np.percentile(lat, 50)), 3),
                           agent_latency_p95_ms=round(float(np.percentile(lat, 95)), 3), requeries=self.requeries,
-                          parse_failures=self.parse_failures)
+                          parse_failures=self.parse_failures, uncertainty_triggers=self.uncertainty_triggers)
 
 
 def _far_ahead(route: Route, i: int) -> int:

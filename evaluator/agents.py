@@ -10,10 +10,12 @@ from dataclasses import dataclass
 
 from promptdrive.collector.agent import Agent, AgentOutput, Observation, SparsePlan
 from promptdrive.collector.errors import PromptDriveError
+from promptdrive.collector.world import Control
 
 from .controller import WaypointController
 
-BUILTIN = ("expert", "driver", "lm")
+BUILTIN = ("expert", "driver", "lm", "driver+lm")
+MODELS = ("driver", "lm", "driver+lm")  # the agents that load checkpoints (once per worker)
 
 
 class AgentProblem(PromptDriveError, ValueError):
@@ -24,9 +26,11 @@ class AgentProblem(PromptDriveError, ValueError):
 class AgentSpec:
     """What pd-eval was asked to run; recorded in the results, and used to resume."""
 
-    name: str  # expert | driver | module:Class
-    ckpt: str | None = None
+    name: str  # expert | driver | lm | driver+lm | module:Class
+    ckpt: str | None = None  # driver, driver+lm: the driver's; lm: the LM's
     device: str = "cpu"
+    lm_ckpt: str | None = None  # driver+lm: the LM that corrects the driver
+    uncertainty_threshold: float = 0.5  # driver+lm: the LM is asked when the driver's uncertainty reaches this
 
     @property
     def mode(self) -> str:
@@ -35,10 +39,13 @@ class AgentSpec:
 
 def check_spec(spec: AgentSpec) -> None:
     """Fail early, in the parent, on an agent that cannot be built."""
-    if spec.name in ("driver", "lm") and not spec.ckpt:
-        raise AgentProblem(f"--agent {spec.name} needs --ckpt (a pd-train {spec.name} --out folder)")
+    if spec.name in MODELS and not spec.ckpt:
+        kind = "driver" if spec.name == "driver+lm" else spec.name
+        raise AgentProblem(f"--agent {spec.name} needs --ckpt (a pd-train {kind} --out folder)")
+    if spec.name == "driver+lm" and not spec.lm_ckpt:
+        raise AgentProblem("--agent driver+lm needs --lm-ckpt (a pd-train lm --out folder, trained with task 3)")
     if spec.name not in BUILTIN and ":" not in spec.name:
-        raise AgentProblem(f"--agent {spec.name!r}: expected expert, driver, lm or module:Class")
+        raise AgentProblem(f"--agent {spec.name!r}: expected expert, driver, lm, driver+lm or module:Class")
     make_agent(spec)
 
 
@@ -52,6 +59,10 @@ def make_agent(spec: AgentSpec) -> Agent | None:
         from .lm_agent import LMAgent
 
         return LMAgent(spec.ckpt, spec.device)
+    if spec.name == "driver+lm":
+        from .lm_agent import DriverLMAgent
+
+        return DriverLMAgent(spec.ckpt, spec.lm_ckpt, spec.device, spec.uncertainty_threshold)
     module_name, _, class_name = spec.name.partition(":")
     try:
         cls = getattr(importlib.import_module(module_name), class_name)
@@ -89,16 +100,20 @@ class DriverAgent:
         self.geometry = agent_geometry(self.state, plan.calibration)
         self.controller = WaypointController()
 
-    def act(self, obs: Observation) -> AgentOutput:
+    def predict(self, obs: Observation) -> tuple[list, Control, float]:
+        """(its waypoints, its control head's control, its uncertainty): what pd-mine records of it."""
         import torch
 
         batch = observation_batch(obs, self.preset, self.geometry, self.device)
         with torch.no_grad():
             out = self.model(batch)
-        waypoints = out["waypoints"][0].cpu().numpy()
-        control = self.controller.control(waypoints, obs.speed)
-        return AgentOutput(control, waypoints=[tuple(map(float, p)) for p in waypoints],
-                           uncertainty=float(torch.sigmoid(out["uncertainty_logit"][0])))
+        waypoints = [tuple(map(float, p)) for p in out["waypoints"][0].cpu().numpy()]
+        own = Control(*map(float, out["controls"][0].cpu().numpy())).clipped()
+        return waypoints, own, float(torch.sigmoid(out["uncertainty_logit"][0]))
+
+    def act(self, obs: Observation) -> AgentOutput:
+        waypoints, _, uncertainty = self.predict(obs)
+        return AgentOutput(self.controller.control(waypoints, obs.speed), waypoints=waypoints, uncertainty=uncertainty)
 
 
 def trained_checkpoint(ckpt: str, kind: str):

@@ -1,10 +1,17 @@
-"""The `lm` agent: a pd-train lm checkpoint drives from the corpus's own prompt (docs/evaluation.md).
+"""The `lm` and `driver+lm` agents: a pd-train lm checkpoint drives from the corpus's own prompts
+(docs/evaluation.md).
 
-Each call renders the system text and the prompt from what the car knows (its speed, the previous control, the
-target point, the command), generates the target greedily and parses it with the number codec. An answer the codec
-cannot read is counted and the car brakes. The paper's re-query rule: when the controls that TransFuser's PID makes
-of the answer's waypoints disagree with the answer's own controls, the LM is asked once more with the disagreement
-in the prompt; if they still disagree, the waypoints lead.
+`lm`: each call renders the system text and the prompt from what the car knows (its speed, the previous control,
+the target point, the command), generates the target greedily and parses it with the number codec. An answer the
+codec cannot read is counted and the car brakes. The paper's re-query rule: when the controls that TransFuser's PID
+makes of the answer's waypoints disagree with the answer's own controls, the LM is asked once more with the task-2
+(re-query) prompt, which gives that answer and the disagreement, as the corpus does; if they still disagree, the
+waypoints lead.
+
+`driver+lm`: the driver drives (its waypoints through the PID); when its uncertainty head reaches the threshold,
+the LM is given the driver's proposal in the task-3 (correction) prompt and its answer drives instead, under the
+same agreement rule (its controls, or its waypoints' where they disagree). An unreadable correction leaves the
+driver's control.
 """
 
 from __future__ import annotations
@@ -30,11 +37,21 @@ def disagreement(a: Control, b: Control) -> float:
                abs((a.throttle - a.brake) - (b.throttle - b.brake)) / PEDAL_AGREEMENT)
 
 
-def requery_note(waypoint_control: Control, codec) -> str:
-    """The sentence appended to the prompt when the answer's controls disagree with its waypoints."""
-    c = waypoint_control
-    return f"Your waypoints ask for {codec.controls(c.steer, c.throttle, c.brake)}, which your controls contradict. " \
-           "Answer again."
+def proposal_of(waypoints, own: Control, led: Control):
+    """An answer (or a driver's output) as the task-2/3 templates give it: waypoints, own and PID controls."""
+    from promptdrive.descriptor.facts import Proposal
+
+    return Proposal.of(waypoints, own.steer, own.throttle, own.brake, led.steer, led.throttle, led.brake)
+
+
+def context_of(obs: Observation):
+    """What the car knows before it acts, as the templates read it (Renderer.render_context)."""
+    from promptdrive.descriptor.facts import f32
+
+    return SimpleNamespace(
+        sample_id=f"eval/{obs.time:.2f}", speed=f32(obs.speed), prev_steer=f32(obs.last_control.steer),
+        prev_throttle=f32(obs.last_control.throttle), prev_brake=f32(obs.last_control.brake),
+        target_x=f32(obs.target_point[0]), target_y=f32(obs.target_point[1]), command=obs.command)
 
 
 class LMAgent:
@@ -58,6 +75,7 @@ class LMAgent:
         self.model.to(self.device).eval()
         self.tokenizer = tokenizer
         self.renderer = Renderer()
+        self.renderer.require_tasks()  # re-queries speak task 2
         self.codec = self.renderer.codec
         self.state = state
         self.geometry = agent_geometry(state)
@@ -71,7 +89,12 @@ class LMAgent:
 
     def _answer(self, joint, system: str, prompt: str) -> str:
         ids = self.model.context_ids(system, prompt)
-        return self.tokenizer.decode(self.model.generate([ids], joint, MAX_NEW_TOKENS)[0])
+        room = MAX_NEW_TOKENS
+        if not self.state.get("lm_path"):  # the built-in LM's positions end at its max_len
+            room = min(room, self.preset.lm.max_len - self.model.num_prefix_tokens - len(ids))
+        if room <= 0:
+            return ""  # no room to answer: unreadable, counted as such
+        return self.tokenizer.decode(self.model.generate([ids], joint, room)[0])
 
     def _read(self, text: str, speed: float) -> tuple[Control, Control, list] | None:
         """(the answer's controls, the PID's controls of its waypoints, the waypoints), or None if unreadable."""
@@ -84,30 +107,66 @@ class LMAgent:
     def act(self, obs: Observation) -> AgentOutput:
         import torch
 
-        from promptdrive.descriptor.facts import f32
-
-        batch = observation_batch(obs, self.preset, self.geometry, self.device)
-        context = SimpleNamespace(
-            sample_id=f"eval/{obs.time:.2f}", speed=f32(obs.speed), prev_steer=f32(obs.last_control.steer),
-            prev_throttle=f32(obs.last_control.throttle), prev_brake=f32(obs.last_control.brake),
-            target_x=f32(obs.target_point[0]), target_y=f32(obs.target_point[1]), command=obs.command)
+        context = context_of(obs)
         system, prompt = self.renderer.render_context(context)
         with torch.no_grad():
-            joint = self.model.encoder(batch)
+            joint = self.model.encoder(observation_batch(obs, self.preset, self.geometry, self.device))
             text = self._answer(joint, system, prompt)
             read = self._read(text, obs.speed)
             if read is None:
                 return AgentOutput(BRAKE, text=text, parse_failed=True)
-            own, led, waypoints = read
-            requeries = 0
-            if self.requery and disagreement(own, led) > 1.0:
-                requeries = 1
-                text = self._answer(joint, system, f"{prompt}\n{requery_note(led, self.codec)}")
-                again = self._read(text, obs.speed)
-                if again is not None:
-                    own, led, waypoints = again
-                control = own if again is not None and disagreement(own, led) <= 1.0 else led
-            else:
-                control = own
+            return self.agreed(joint, context, obs.speed, text, read)
+
+    def agreed(self, joint, context, speed: float, text: str, read: tuple) -> AgentOutput:
+        """The re-query rule on a readable answer: its controls where they agree with its waypoints', else one
+        task-2 re-query, else the waypoints lead."""
+        own, led, waypoints = read
+        requeries = 0
+        if self.requery and disagreement(own, led) > 1.0:
+            requeries = 1
+            system, prompt = self.renderer.render_task_context(context, 2, proposal_of(waypoints, own, led))
+            text = self._answer(joint, system, prompt)
+            again = self._read(text, speed)
+            if again is not None:
+                own, led, waypoints = again
+            control = own if again is not None and disagreement(own, led) <= 1.0 else led
+        else:
+            control = own
         return AgentOutput(control, waypoints=[tuple(map(float, p)) for p in waypoints], text=text,
                            requeries=requeries)
+
+
+class DriverLMAgent:
+    """driver+lm (module docstring): the driver drives, the LM corrects it where the driver is uncertain."""
+
+    def __init__(self, driver_ckpt: str, lm_ckpt: str, device: str = "cpu", threshold: float = 0.5):
+        from .agents import DriverAgent
+
+        self.driver = DriverAgent(driver_ckpt, device)
+        self.lm = LMAgent(lm_ckpt, device)
+        self.threshold = threshold
+
+    def setup(self, plan: SparsePlan) -> None:
+        self.driver.setup(plan)
+        self.lm.setup(plan)
+
+    def act(self, obs: Observation) -> AgentOutput:
+        import torch
+
+        waypoints, own, uncertainty = self.driver.predict(obs)
+        control = self.driver.controller.control(waypoints, obs.speed)
+        if uncertainty < self.threshold:
+            return AgentOutput(control, waypoints=waypoints, uncertainty=uncertainty)
+        lm = self.lm
+        context = context_of(obs)
+        system, prompt = lm.renderer.render_task_context(context, 3, proposal_of(waypoints, own, control))
+        with torch.no_grad():
+            joint = lm.model.encoder(observation_batch(obs, lm.preset, lm.geometry, lm.device))
+            text = lm._answer(joint, system, prompt)
+            read = lm._read(text, obs.speed)
+            if read is None:  # the correction is unreadable: the driver's own action stands
+                return AgentOutput(control, waypoints=waypoints, text=text, uncertainty=uncertainty,
+                                   parse_failed=True, uncertainty_triggered=True)
+            out = lm.agreed(joint, context, obs.speed, text, read)
+        out.uncertainty, out.uncertainty_triggered = uncertainty, True
+        return out

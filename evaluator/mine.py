@@ -196,7 +196,9 @@ def driver_predictor(ckpt: str, device: str = "cpu"):
     def predict(batch: dict) -> dict:
         dev = {k: v.to(agent.device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
         o = agent.model(dev)
-        return {"waypoints": o["waypoints"].cpu().numpy(), "controls": o["controls"].cpu().numpy(),
+        # Its controls as a car applies them (what the driver+lm agent proposes to the LM, DriverAgent.predict).
+        controls = np.clip(o["controls"].cpu().numpy(), [-1.0, 0.0, 0.0], [1.0, 1.0, 1.0]).astype(np.float32)
+        return {"waypoints": o["waypoints"].cpu().numpy(), "controls": controls,
                 "uncertainty": torch.sigmoid(o["uncertainty_logit"]).cpu().numpy()}
 
     source = {"checkpoint": agent.checkpoint,

@@ -30,8 +30,11 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="evaluate an agent closed-loop",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    r.add_argument("--agent", required=True, help="expert | driver | lm | module:Class")
-    r.add_argument("--ckpt", default=None, help="driver / lm: a pd-train driver / lm --out folder")
+    r.add_argument("--agent", required=True, help="expert | driver | lm | driver+lm | module:Class")
+    r.add_argument("--ckpt", default=None, help="driver, driver+lm / lm: a pd-train driver / lm --out folder")
+    r.add_argument("--lm-ckpt", default=None, help="driver+lm: the pd-train lm --out folder that corrects the driver")
+    r.add_argument("--uncertainty-threshold", type=float, default=0.5, help="driver+lm: the LM corrects the "
+                   "driver where its uncertainty head (sigmoid) reaches this")
     r.add_argument("--bench", default="smoke", help=f"benchmark: {' | '.join(BENCHMARKS)}")
     r.add_argument("--seeds", type=int, default=3, help="evaluation seeds (the traffic changes, the routes do not)")
     r.add_argument("--out", type=Path, required=True, help="results.json and the logs of the evaluated routes")
@@ -123,7 +126,10 @@ def _run(args) -> int:
         raise BadValue(f"--agent-hz must be in (0, 20] (the simulation's rate), got {args.agent_hz}")
     if args.agent_timeout < 0:
         raise BadValue(f"--agent-timeout must be ≥ 0, got {args.agent_timeout}")
-    spec = AgentSpec(args.agent, args.ckpt, args.device)
+    if not 0.0 <= args.uncertainty_threshold <= 1.0:
+        raise BadValue(f"--uncertainty-threshold {args.uncertainty_threshold}: must be in [0, 1]")
+    spec = AgentSpec(args.agent, args.ckpt, args.device, args.lm_ckpt if args.agent == "driver+lm" else None,
+                     args.uncertainty_threshold if args.agent == "driver+lm" else 0.5)
     check_spec(spec)
     bench = BENCHMARKS[args.bench]
     if args.limit < 0:

@@ -27,7 +27,7 @@ from promptdrive.collector.infractions import INFRACTION_KINDS
 from promptdrive.collector.outputs import OutputKind, OutputRefused, claim_output, read_json_object
 from promptdrive.collector.reader import LogError, RouteLog
 
-from .agents import AgentSpec, make_agent
+from .agents import MODELS, AgentSpec, make_agent
 from .benchmarks import Benchmark, traffic_seed
 
 RESULTS_FILE = "results.json"
@@ -77,10 +77,10 @@ def _eval_one(job: tuple) -> dict:
         backend = _workers.get(route.simulator)
         if backend is None:
             backend = _workers[route.simulator] = make_backend(route.simulator)
-        agent = _workers.get(spec) if spec.name in ("driver", "lm") else None
+        agent = _workers.get(spec) if spec.name in MODELS else None
         if agent is None:
             agent = make_agent(spec)
-            if spec.name in ("driver", "lm"):  # a model is loaded once per worker
+            if spec.name in MODELS:  # a model is loaded once per worker
                 _workers[spec] = agent
         row = run_route(backend, route, config, Path(out).name, log, agent=agent, agent_hz=agent_hz,
                         agent_timeout=agent_timeout, traffic_seed=traffic_seed(route, seed))
@@ -125,7 +125,7 @@ def record_of(route: RouteSpec, seed: int, spec: AgentSpec, row: dict, log: Path
         "infraction_counts": {k: row.get(f"n_{k}", 0) for k in INFRACTION_KINDS},
         "agent_calls": row.get("agent_calls", 0), "agent_latency_p50_ms": row.get("agent_latency_p50_ms"),
         "agent_latency_p95_ms": row.get("agent_latency_p95_ms"), "requeries": row.get("requeries", 0),
-        "parse_failures": row.get("parse_failures", 0),
+        "parse_failures": row.get("parse_failures", 0), "uncertainty_triggers": row.get("uncertainty_triggers", 0),
         "log": f"{LOGS_DIR}/{log.name}" if log is not None else "",
     }
 
@@ -168,6 +168,7 @@ def global_record(records: list[dict], planned: int, seeds: list[int]) -> dict:
         "success_rate": round(sum(r["status"] == "Perfect" for r in records) / max(planned, 1), 4),
         "km": round(km, 3),
         "requeries": sum(r["requeries"] for r in records), "parse_failures": sum(r["parse_failures"] for r in records),
+        "uncertainty_triggers": sum(r.get("uncertainty_triggers", 0) for r in records),
         # Per route p50 / p95 of the agent's calls, the median over routes.
         "agent_latency_p50_ms": round(float(np.median(latencies)), 3) if latencies else None,
         "agent_latency_p95_ms": round(float(np.median(tails)), 3) if tails else None,

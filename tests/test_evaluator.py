@@ -169,7 +169,7 @@ def test_table_prints_one_row_per_evaluation_and_saves_plots(expert_eval, tmp_pa
 @pytest.mark.parametrize("argv, needle", [
     (["run", "--agent", "expert", "--bench", "nope"], "--bench 'nope': expected one of"),
     (["run", "--agent", "expert", "--seeds", "0"], "--seeds must be at least 1"),
-    (["run", "--agent", "nope"], "--agent 'nope': expected expert, driver, lm or module:Class"),
+    (["run", "--agent", "nope"], "--agent 'nope': expected expert, driver, lm, driver+lm or module:Class"),
     (["table", "garbled"], "results.json: unreadable"),
 ])
 def test_bad_input_exits_2_and_names_it(tmp_path, capsys, argv, needle):
@@ -319,3 +319,69 @@ def test_the_requery_rule(tiny_lm, monkeypatch):
     answers("I see a car ahead.")
     unreadable = agent.act(obs)
     assert unreadable.parse_failed and unreadable.control == Control(0.0, 0.0, 1.0)
+
+
+@pytest.fixture(scope="module")
+def tiny_driver(tiny_lm):
+    """A pd-train driver checkpoint trained a few steps on the tiny LM's corpus."""
+    from promptdrive.trainer.pd_train import main as train
+
+    assert train(["driver", "--data", str(tiny_lm / "corpus"), "--out", str(tiny_lm / "driver"), "--steps", "3",
+                  "--quiet", "--workers", "0"]) == 0
+    return tiny_lm / "driver"
+
+
+def test_driver_plus_lm_asks_the_lm_only_where_the_driver_is_uncertain(tiny_lm, tiny_driver, monkeypatch):
+    """The LM gets the driver's proposal in the task-3 prompt; its readable answer drives (under the agreement
+    rule), an unreadable one leaves the driver's control; below the threshold the LM is not asked."""
+    import copy
+
+    from promptdrive.collector.agent import Observation
+    from promptdrive.collector.reader import RouteLog
+    from promptdrive.collector.world import Control
+    from promptdrive.evaluator.lm_agent import DriverLMAgent
+
+    agent = DriverLMAgent(str(tiny_driver), str(tiny_lm / "ck"), threshold=0.0)
+    codec = agent.lm.codec
+    _, jpeg, range_cm = next(RouteLog(sorted((tiny_lm / "run" / "routes").glob("*.mcap"))[0]).sensor_frames())
+    obs = Observation(1.0, 3.0, Control(0.0, 0.3, 0.0), "follow_lane", (20.0, 0.0), (0.0, 0.0), 0.0, jpeg, range_cm)
+    prompts = []
+
+    def answer(text):
+        monkeypatch.setattr(agent.lm, "_answer", lambda joint, system, prompt: prompts.append(prompt) or text)
+
+    waypoints, own, _ = agent.driver.predict(obs)
+    stop = [(0.0, 0.0)] * 4
+    answer(f"Correction: it accelerates where I should be braking. Action: {codec.waypoints(stop)}; "
+           f"{codec.controls(0.0, 0.0, 1.0)}.")
+    out = agent.act(obs)
+    assert out.uncertainty_triggered and out.control == Control(0.0, 0.0, 1.0) and not out.parse_failed
+    # The task-3 prompt holds the driver's proposal as the corpus writes it.
+    assert "driving model" in prompts[-1].lower() and codec.waypoints(waypoints) in prompts[-1]
+    assert codec.controls(own.steer, own.throttle, own.brake) in prompts[-1]
+    answer("no idea")
+    pid = copy.deepcopy(agent.driver.controller)  # the PID keeps state: what it would answer now
+    out = agent.act(obs)
+    assert out.uncertainty_triggered and out.parse_failed and out.control == pid.control(waypoints, obs.speed)
+    agent.threshold = 1.01  # never uncertain enough
+    calls = len(prompts)
+    pid = copy.deepcopy(agent.driver.controller)
+    out = agent.act(obs)
+    assert not out.uncertainty_triggered and len(prompts) == calls
+    assert out.control == pid.control(waypoints, obs.speed)
+
+
+@pytest.mark.slow
+def test_driver_plus_lm_drives_closed_loop_and_counts_its_corrections(tiny_lm, tiny_driver, tmp_path, capsys):
+    out = tmp_path / "dl"
+    assert main(["run", "--agent", "driver+lm", "--ckpt", str(tiny_driver), "--lm-ckpt", str(tiny_lm / "ck"),
+                 "--uncertainty-threshold", "0", "--bench", "smoke", "--seeds", "1", "--limit", "1", "--out",
+                 str(out), "--quiet", "--agent-hz", "0.5"]) == 0
+    data = results(out)
+    [r] = data["_checkpoint"]["records"]
+    assert r["agent_mode"] == "driver+lm" and r["agent_calls"] > 3
+    assert r["uncertainty_triggers"] == r["agent_calls"]  # threshold 0: every answer is a correction
+    assert data["_checkpoint"]["global_record"]["uncertainty_triggers"] == r["uncertainty_triggers"]
+    assert main(["run", "--agent", "driver+lm", "--ckpt", str(tiny_driver), "--bench", "smoke",
+                 "--out", str(tmp_path / "x")]) == 2
+    assert "needs --lm-ckpt" in capsys.readouterr().err
