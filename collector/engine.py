@@ -22,10 +22,11 @@ from __future__ import annotations
 
 import os
 import signal
+import threading
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 
-from .errors import BadValue, MissingDependency, worker_pool
+from .errors import BadValue, MissingDependency, Terminated, worker_pool
 
 ENGINES = ("pool", "ray")
 RAY_RETRIES = 3  # runs of a job after its worker died: a simulator crash, not a bug, is what this absorbs
@@ -107,14 +108,18 @@ def _ray_map(fn, jobs, workers, ray_address, initializer, ordered, retries, max_
         try:
             pending = list(refs)
             while pending:
-                if ordered:
-                    ref = pending.pop(0)
-                else:
-                    (ref,), pending = ray.wait(pending, num_returns=1)
+                ref = None
                 try:
-                    result = _result(ray, ref, job_of[ref], on_lost)
-                except KeyboardInterrupt:
-                    raise  # Ctrl-C while waiting: the job may still run
+                    with _sigterm_noted() as sigterm:
+                        if ordered:
+                            ref = pending.pop(0)
+                        else:
+                            (ref,), pending = ray.wait(pending, num_returns=1)
+                        result = _result(ray, ref, job_of[ref], on_lost)
+                except KeyboardInterrupt as e:  # Ctrl-C or SIGTERM while waiting: the job may still run
+                    if sigterm and not isinstance(e, Terminated):
+                        raise Terminated() from None  # Ray's wait turns the handler's Terminated into Ctrl-C's
+                    raise
                 except BaseException:
                     unfinished.discard(ref)  # it failed: over too
                     raise
@@ -127,6 +132,26 @@ def _ray_map(fn, jobs, workers, ray_address, initializer, ordered, retries, max_
             if not started_here:
                 for ref in unfinished:
                     ray.cancel(ref, force=True)
+
+
+@contextmanager
+def _sigterm_noted():
+    """A list that holds the signal once SIGTERM arrived in the block; the handler in place still runs."""
+    noted: list[int] = []
+    previous = signal.getsignal(signal.SIGTERM)
+    if not callable(previous) or threading.current_thread() is not threading.main_thread():
+        yield noted
+        return
+
+    def note(signum, frame):
+        noted.append(signum)
+        previous(signum, frame)
+
+    signal.signal(signal.SIGTERM, note)
+    try:
+        yield noted
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _result(ray, ref, job, on_lost):

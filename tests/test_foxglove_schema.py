@@ -210,3 +210,21 @@ def test_every_camera_frame_is_in_tf_and_each_view_projects_where_the_renderer_d
     centre = next(c for c in make_cameras() if c.yaw == 0.0)
     assert list(by_frame["camera_front"].K) == list(by_frame[f"camera_{centre.name}"].K)
     assert tf["camera_front"]["rotation"] == tf[f"camera_{centre.name}"]["rotation"]
+
+
+def test_the_foxglove_layout_names_topics_and_fields_the_log_has(log):
+    from pathlib import Path
+
+    layout = json.loads((Path(__file__).parents[1] / "docs" / "foxglove-layout.json").read_text())
+    messages = {}
+    for topic, _, _, msg in _messages(log):
+        messages.setdefault(topic, msg)
+    panels = layout["configById"]
+    named = {panels["Image!camera"]["imageMode"]["imageTopic"], panels["Image!camera"]["imageMode"]["calibrationTopic"]}
+    named |= {t for p in panels.values() for t in p.get("topics", {})} - {"/lidar/points"}  # /lidar/points: --viewable
+    assert named <= set(messages), named - set(messages)
+    for panel in ("Plot!speed", "Plot!controls"):
+        for path in panels[panel]["paths"]:
+            topic, field = path["value"].rsplit(".", 1)
+            assert isinstance(messages[topic][field], float), path["value"]
+    assert layout["configById"]["3D!scene"]["followTf"] == "ego"

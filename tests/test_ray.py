@@ -103,8 +103,10 @@ def _reciprocal(x):
     return 1 / x
 
 
-def test_ctrl_c_on_ray_exits_130_and_keeps_the_finished_routes(tmp_path):
-    """Its own local Ray, started and stopped by pd-collect (a subprocess: Ctrl-C reaches its whole group)."""
+@pytest.mark.parametrize("signum, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_ctrl_c_or_sigterm_on_ray_stops_and_keeps_the_finished_routes(tmp_path, signum, status):
+    """Its own local Ray, started and stopped by pd-collect (a subprocess: Ctrl-C reaches its whole group, SIGTERM
+    only pd-collect, as a supervisor sends it)."""
     from promptdrive.collector.reader import RouteLog
 
     out = tmp_path / "run"
@@ -116,9 +118,12 @@ def test_ctrl_c_on_ray_exits_130_and_keeps_the_finished_routes(tmp_path):
     deadline = time.time() + 120
     while not (out / "routes" / "route-00000.json").exists() and time.time() < deadline:
         time.sleep(0.05)
-    os.killpg(child.pid, signal.SIGINT)  # as Ctrl-C: the whole process group
+    if signum == signal.SIGINT:
+        os.killpg(child.pid, signal.SIGINT)  # as Ctrl-C: the whole process group
+    else:
+        os.kill(child.pid, signal.SIGTERM)
     _, err = child.communicate(timeout=120)
-    assert child.returncode == 130, err
+    assert child.returncode == status, err
     assert "interrupted; finished routes are kept" in err and "Traceback" not in err, err
     logs = sorted((out / "routes").glob("*.mcap"))
     assert logs and len(logs) < 6
