@@ -69,7 +69,9 @@ DEVIATIONS = pa.struct([
 ])
 SCHEMA = pa.schema([
     ("sample_id", pa.string()), ("run", pa.string()), ("route", pa.int32()), ("town", pa.string()),
-    ("frame", pa.int32()), ("log_time_ns", pa.int64()), ("split", pa.string()), ("task", pa.int8()),
+    ("frame", pa.int32()), ("log_time_ns", pa.int64()),
+    ("log", pa.string()),  # the frame's MCAP log, relative to source_run; its messages at log_time_ns are the frame
+    ("split", pa.string()), ("task", pa.int8()),
     ("weather", pa.string()),
     # The camera as Hugging Face's Image struct: JPEG bytes (path unused).
     ("camera", pa.struct([("bytes", pa.binary()), ("path", pa.string())])),

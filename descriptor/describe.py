@@ -348,6 +348,7 @@ def describe_log(job: tuple) -> dict:
         log = RouteLog(path)
         m = log.metadata
         split = split_of(m["town"], int(m["route"]), test_towns)
+        log_name = f"{path.parent.name}/{path.name}"  # relative to the run folder
         with pa.OSFile(str(tmp), "wb") as sink, pa.ipc.new_file(
                 sink, PART_SCHEMA, options=pa.ipc.IpcWriteOptions(compression=_PART_COMPRESSION)) as writer:
             rows = []
@@ -357,7 +358,8 @@ def describe_log(job: tuple) -> dict:
                     record["dropped"] += 1
                     continue
                 mined = errors.frame(facts.sample_id) if errors is not None else None
-                rows.append(corpus_row(frame, facts, renderer.render(facts), split, log.has_sensors, mined=mined))
+                rows.append(corpus_row(frame, facts, renderer.render(facts), split, log.has_sensors, mined=mined,
+                                       log=log_name))
                 record["task_rows"]["1"] += 1
                 if mined is not None:
                     counts = record["error_counts"]
@@ -365,7 +367,7 @@ def describe_log(job: tuple) -> dict:
                     counts["error_frames"] += mined.error
                     for task in sampling.mix.tasks_of(facts.sample_id, mined.error):
                         text = renderer.render_task(facts, task, mined.proposal, mined.fired)
-                        rows.append(corpus_row(frame, facts, text, split, log.has_sensors, task, mined))
+                        rows.append(corpus_row(frame, facts, text, split, log.has_sensors, task, mined, log_name))
                         record["task_rows"][str(task)] += 1
                         counts["error_rows" if mined.error else "keep_rows"] += 1
                 record["sensor_frames"] += log.has_sensors
@@ -453,7 +455,7 @@ PART_SCHEMA = pa.schema([f for f in SCHEMA if f.name not in SENSOR_COLUMNS] + [(
 
 
 def corpus_row(frame: Frame, facts: Facts, text: Rendered, split: str, has_sensors: bool, task: int = TASK_DRIVE,
-               mined: MinedFrame | None = None) -> dict:
+               mined: MinedFrame | None = None, log: str = "") -> dict:
     """One row of a frame, by column name (PART_SCHEMA: the sensor columns come from the log, see full_batches):
     its task's text, and the frame's error data when it was mined."""
     e = frame.ego
@@ -461,7 +463,7 @@ def corpus_row(frame: Frame, facts: Facts, text: Rendered, split: str, has_senso
     facts_col["objects"] = [o.__dict__ for o in facts.objects]
     return {
         "sample_id": facts.sample_id, "run": frame.run, "route": frame.route, "town": frame.town,
-        "frame": frame.index, "log_time_ns": frame.log_time_ns, "split": split, "task": task,
+        "frame": frame.index, "log_time_ns": frame.log_time_ns, "log": log, "split": split, "task": task,
         "weather": frame.weather,
         "has_sensors": has_sensors,
         "speed": e.speed, "accel": e.accel, "yaw_rate": e.yaw_rate, "x": e.x, "y": e.y, "yaw": e.yaw,

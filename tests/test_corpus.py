@@ -5,6 +5,7 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
 
@@ -465,3 +466,20 @@ def test_a_second_build_of_the_same_corpus_is_refused(run, tmp_path, capsys):
         assert main([str(run), "--out", str(out), "--quiet"]) == 2
     assert "another pd-describe is building it" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_every_row_joins_back_to_its_mcap_message(corpus, run):
+    from mcap.reader import make_reader
+
+    from promptdrive.collector.logformat import TOPIC_EGO
+
+    table = pq.read_table(shards(corpus)[0], columns=["log", "log_time_ns", "speed", "frame"])
+    info = open_corpus(corpus)
+    checked = 0
+    for log in sorted(set(table.column("log").to_pylist())):
+        with open(Path(info.source_run) / log, "rb") as f:
+            ego = {m.log_time: json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=[TOPIC_EGO])}
+        for row in table.filter(pc.equal(table.column("log"), log)).to_pylist():
+            assert ego[row["log_time_ns"]]["speed"] == pytest.approx(row["speed"], abs=1e-4)
+            checked += 1
+    assert checked == table.num_rows > 50
