@@ -7,7 +7,8 @@
 #   benchmarks/table2.sh --paper --lm /models/vicuna-7b   # the paper's sizes, on a GPU machine
 #
 # Every stage is skipped when its output is complete, so the same command resumes; OUT (default runs/table2) holds
-# everything. Settings come from the environment (defaults below), and each stage's command is printed as it runs.
+# everything. Settings come from the environment (defaults below; STOP_AFTER=STAGE stops there), and each stage's
+# command is printed as it runs.
 set -euo pipefail
 
 PAPER=0
@@ -43,6 +44,7 @@ step() {  # step NAME DONE_FILE COMMAND...: run COMMAND unless DONE_FILE exists
   local started=$SECONDS
   "$@"
   echo "== $name: $((SECONDS - started)) s"
+  if [ "${STOP_AFTER:-}" = "$name" ]; then echo "== stopping after $name (STOP_AFTER)"; exit 0; fi
 }
 steps() { [ -n "$1" ] && echo "--steps $1" || true; }
 
