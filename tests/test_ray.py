@@ -130,3 +130,26 @@ def test_ctrl_c_or_sigterm_on_ray_stops_and_keeps_the_finished_routes(tmp_path, 
     for log in logs:  # every log there is whole
         assert RouteLog(log).summary is not None
     assert not list(out.rglob("*.tmp-*"))
+
+
+def test_a_route_lost_on_every_try_is_a_crashed_row_that_a_rerun_collects_again(tmp_path):
+    from promptdrive.collector.collect import ROUTES_DIR, _finished, _lost_row
+    from promptdrive.collector.config import plan_routes
+
+    config = CollectConfig(**CONFIG)
+    spec = plan_routes(config)[0]
+    (tmp_path / ROUTES_DIR).mkdir()
+    row = _lost_row((spec, config, "run", str(tmp_path)), ray.exceptions.WorkerCrashedError())
+    assert row.simulation_crashed and row.failure.startswith("error: WorkerCrashedError: its worker process died")
+    assert (tmp_path / ROUTES_DIR / f"{spec.name}.json").is_file()
+    assert _finished(tmp_path, spec) == (None, "")  # a crash: collected again on the next run
+
+
+def test_auto_with_no_cluster_is_refused_with_exit_status_2(tmp_path, capsys, monkeypatch):
+    """(A host:port where nothing listens is retried by Ray for minutes before it gives up: not tested.)"""
+    from promptdrive.collector.pd_collect import main
+
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    assert main(["--engine", "ray", "--ray-address", "auto", "--routes", "1", "--towns", "grid-small-v1",
+                 "--out", str(tmp_path / "x"), "--quiet"]) == 2
+    assert "--ray-address auto: no Ray cluster there" in capsys.readouterr().err
