@@ -321,10 +321,12 @@ def test_tiny_lm_overfits_and_writes_waypoints_the_codec_reads(corpus, tmp_path,
         assert "".join(ch for ch in "".join(masked) if ch in "0123456789.-+") == "".join(numbers)
         assert len(numbers) >= 6 and all(a == 0 for a, m in zip(adv, mask) if not m), text
     monkeypatch.undo()
-    # Reward-guided tuning from there: sampled actions parse, so the Monte Carlo rewards are errors in metres.
+    # Reward-guided tuning from there: sampled actions parse, so the Monte Carlo rewards are errors in metres. One
+    # update pass per sample: the default 4 PPO passes, with AdamW's second moments still those of this overfit
+    # LM's tiny MLE gradients, break its text in one step (docs/training.md).
     assert main(["lm", "--data", str(small), "--out", str(out), "--steps", "152", "--batch-size", "4", "--quiet",
                  "--workers", "0", "--rl-weight", "0.5", "--train.rl_samples", "1", "--train.rl_rollouts", "1",
-                 "--train.log_every", "1"]) == 0
+                 "--train.log_every", "1", "--train.rl_epochs", "1"]) == 0
     tuned = [r for r in read_metrics(out / "metrics.jsonl") if r["step"] > 150 and "rl" in r]
     assert [r["step"] for r in tuned] == [151, 152]
     assert all(-PARSE_PENALTY < r["rl_reward"] <= 0 and r["loss"] == pytest.approx(r["mle"] + 0.5 * r["rl"])

@@ -39,6 +39,9 @@ DRIVER_COLUMNS = ["sample_id", "camera", "lidar_range_cm", "speed", "command", "
                   "waypoints", "waypoints_valid", "steer", "throttle", "brake", "prev_steer", "prev_throttle",
                   "prev_brake", "error", "task"]
 LM_COLUMNS = DRIVER_COLUMNS + ["system", "prompt", "target", "facts"]
+# The rows the driver trains on: task 1 (drive). A frame's re-query and correction rows (tasks 2, 3) repeat its
+# sensors and labels with another text, which only the LM reads.
+DRIVER_TASKS = (1,)
 
 
 class CorpusProblem(PromptDriveError):
@@ -106,6 +109,30 @@ class Unit:
     row_group: int
     start: int  # rows [start, stop) of the row group
     stop: int
+    picks: tuple | None = None  # the rows of the row group it holds when the split is filtered by task
+
+    @property
+    def size(self) -> int:
+        return self.stop - self.start if self.picks is None else len(self.picks)
+
+    def read(self, group):
+        """Its rows of the row group's table."""
+        return group.slice(self.start, self.size) if self.picks is None else group.take(list(self.picks))
+
+
+def task_rows(file: pq.ParquetFile, row_group: int, tasks: tuple[int, ...]) -> np.ndarray | None:
+    """The rows of a row group whose task is one of `tasks`; None when all are. The column's statistics decide
+    most row groups (one task only) without reading it; a mixed one reads its int8 task column."""
+    column = file.schema_arrow.get_field_index("task")
+    stats = file.metadata.row_group(row_group).column(column).statistics
+    if stats is not None and stats.has_min_max and stats.null_count == 0:
+        if stats.min == stats.max:
+            return None if stats.min in tasks else np.zeros(0, dtype=np.int64)
+        if not any(stats.min <= t <= stats.max for t in tasks):
+            return np.zeros(0, dtype=np.int64)
+    task = file.read_row_group(row_group, columns=["task"]).column(0).to_numpy(zero_copy_only=False)
+    keep = np.isin(task, tasks)
+    return None if keep.all() else np.flatnonzero(keep)
 
 
 def require_corpus(root: Path):
@@ -115,8 +142,9 @@ def require_corpus(root: Path):
     return open_corpus(root)
 
 
-def split_units(root: str | Path, split: str) -> list[Unit]:
-    """The units of `split`, in shard and row order (checks the corpus's version on the way)."""
+def split_units(root: str | Path, split: str, tasks: tuple[int, ...] | None = None) -> list[Unit]:
+    """The units of `split`, in shard and row order (checks the corpus's version on the way); only the rows of
+    `tasks` when given (task_rows)."""
     root = Path(root)
     info = require_corpus(root)
     shards = [s for s in info.shards if s["split"] == split]
@@ -138,8 +166,15 @@ def split_units(root: str | Path, split: str) -> list[Unit]:
             raise CorpusProblem(f"{path}: columns {missing} missing; expected the corpus schema")
         for g in range(meta.num_row_groups):
             n = meta.row_group(g).num_rows
-            units += [Unit(len(units) + k, str(path), g, a, min(a + UNIT_ROWS, n))
-                      for k, a in enumerate(range(0, n, UNIT_ROWS))]
+            picks = task_rows(file, g, tasks) if tasks is not None else None
+            if picks is None:
+                units += [Unit(len(units) + k, str(path), g, a, min(a + UNIT_ROWS, n))
+                          for k, a in enumerate(range(0, n, UNIT_ROWS))]
+            else:
+                chunks = [tuple(int(r) for r in picks[a:a + UNIT_ROWS]) for a in range(0, len(picks), UNIT_ROWS)]
+                units += [Unit(len(units) + k, str(path), g, c[0], c[-1] + 1, c) for k, c in enumerate(chunks)]
+    if not units and tasks is not None:
+        raise CorpusProblem(f"{root}: no {split!r} rows of task {', '.join(map(str, tasks or ()))} in this corpus")
     return units
 
 
@@ -273,13 +308,15 @@ def collate(samples: list[dict]) -> dict:
 
 class CorpusStream(torch.utils.data.IterableDataset):
     """Batches of one split, streamed (see the module's doc). `infinite` streams epoch after epoch (training);
-    otherwise one pass in corpus order, without augmentation (evaluation)."""
+    otherwise one pass in corpus order, without augmentation (evaluation). `tasks`: only the rows of these tasks
+    (DRIVER_TASKS for the driver); None: every row."""
 
     def __init__(self, root: str | Path, split: str = "train", columns: list[str] = DRIVER_COLUMNS,
                  batch_size: int = 8, seed: int = 0, augment_deg: float = 0.0, lidar_input: str = "pillars",
-                 infinite: bool = True, start_batch: int = 0, rank: int = 0, world: int = 1, workers: int = 1):
+                 infinite: bool = True, start_batch: int = 0, rank: int = 0, world: int = 1, workers: int = 1,
+                 tasks: tuple[int, ...] | None = None):
         self.geometry = corpus_geometry(root, require_corpus(root))
-        self.units = split_units(root, split)
+        self.units = split_units(root, split, tasks)
         if len(self.units) < world:
             raise CorpusProblem(f"{root}: {split} has {len(self.units)} units of ≤{UNIT_ROWS} rows, fewer than "
                                 f"the {world} ranks training on it")
@@ -291,7 +328,7 @@ class CorpusStream(torch.utils.data.IterableDataset):
         self.workers = min(workers, len(self.units) // world)
 
     def rows(self) -> int:
-        return sum(u.stop - u.start for u in self.units)
+        return sum(u.size for u in self.units)
 
     def _stream_units(self, stream: int, streams: int, epoch: int) -> list[Unit]:
         if not self.infinite:
@@ -313,14 +350,14 @@ class CorpusStream(torch.utils.data.IterableDataset):
         cached: tuple = (None, None)
         while True:
             for unit in self._stream_units(stream, streams, epoch):
-                n = unit.stop - unit.start
+                n = unit.size
                 if skip_rows >= n:
                     skip_rows -= n
                     continue
                 key = (unit.shard, unit.row_group)
                 if cached[0] != key:
                     cached = (key, pq.ParquetFile(unit.shard).read_row_group(unit.row_group, columns=self.columns))
-                rows = cached[1].slice(unit.start, n).to_pylist()
+                rows = unit.read(cached[1]).to_pylist()
                 order = (np.random.default_rng([self.seed, epoch, unit.index]).permutation(n)
                          if self.infinite else np.arange(n))
                 for j in order[skip_rows:]:
@@ -342,5 +379,8 @@ class CorpusStream(torch.utils.data.IterableDataset):
 
 
 def make_loader(stream: CorpusStream) -> torch.utils.data.DataLoader:
+    # Its own generator: a loader's iterator draws its base seed from torch's global RNG otherwise, and a resumed run
+    # (which starts one after restoring that RNG) would draw other dropout masks than the run it continues.
     return torch.utils.data.DataLoader(stream, batch_size=None, num_workers=stream.workers,
-                                       prefetch_factor=4 if stream.workers else None)
+                                       prefetch_factor=4 if stream.workers else None,
+                                       generator=torch.Generator().manual_seed(0))

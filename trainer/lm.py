@@ -17,6 +17,7 @@ from promptdrive.collector.errors import BadValue, MissingDependency
 from promptdrive.descriptor.lint import SPECIAL_TOKENS, train_bpe
 from promptdrive.descriptor.render import MM_TOKENS
 from torch import nn
+from torch.utils.checkpoint import checkpoint
 
 from .data import CorpusProblem
 from .encoder import JointTokenEncoder
@@ -111,12 +112,16 @@ class TinyCausalLM(nn.Module):
         self.position = nn.Embedding(cfg.max_len, cfg.width)
         self.blocks = nn.ModuleList(_Block(cfg.width, cfg.heads) for _ in range(cfg.layers))
         self.norm = nn.LayerNorm(cfg.width)
+        self.checkpointing = False  # recompute each block in the backward pass (--train.gradient_checkpointing)
         nn.init.normal_(self.tokens.weight, std=0.02)
         nn.init.normal_(self.position.weight, std=0.02)
 
     @property
     def width(self) -> int:
         return self.cfg.width
+
+    def enable_gradient_checkpointing(self) -> None:
+        self.checkpointing = True
 
     def embed(self, ids: torch.Tensor) -> torch.Tensor:
         return self.tokens(ids)
@@ -134,6 +139,11 @@ class TinyCausalLM(nn.Module):
         h = embeds + self.position(positions)
         key_mask = attention_mask.bool()
         cache = []
+        if self.checkpointing and self.training and torch.is_grad_enabled() and past is None:
+            # Training needs no cache: keep each block's input only, recompute the block in the backward pass.
+            for block in self.blocks:
+                h = checkpoint(lambda x, b=block: b(x, key_mask, None)[0], h, use_reentrant=False)
+            return self.norm(h) @ self.tokens.weight.T, []
         for k, block in enumerate(self.blocks):
             h, kv = block(h, key_mask, None if past is None else past[k])
             cache.append(kv)
@@ -141,9 +151,10 @@ class TinyCausalLM(nn.Module):
 
 
 class HFCausalLM(nn.Module):
-    """A local Hugging Face causal LM behind the same interface (embeddings in, logits out)."""
+    """A local Hugging Face causal LM behind the same interface (embeddings in, logits out). Loaded in `dtype`
+    (fp32 unless a LoRA run holds its frozen weights in bf16), whatever dtype its config.json names."""
 
-    def __init__(self, path: str | Path, tokenizer: TextTokenizer):
+    def __init__(self, path: str | Path, tokenizer: TextTokenizer, dtype: torch.dtype = torch.float32):
         super().__init__()
         try:
             from transformers import AutoModelForCausalLM
@@ -151,11 +162,27 @@ class HFCausalLM(nn.Module):
             raise MissingDependency("--lm needs transformers: pip install 'promptdrive[hf]'") from None
         require_safetensors(Path(path))
         try:
-            self.model = AutoModelForCausalLM.from_pretrained(str(path), use_safetensors=True)
+            # An explicit dtype: transformers 5 would take the config's (a Vicuna's float16) by default.
+            self.model = AutoModelForCausalLM.from_pretrained(str(path), use_safetensors=True, dtype=dtype)
         except (OSError, ValueError) as e:  # the folder is the user's: its config or weights do not load
             raise BadValue(f"--lm {path}: does not load as a causal LM ({e})") from e
-        if self.model.get_input_embeddings().num_embeddings < len(tokenizer):
-            self.model.resize_token_embeddings(len(tokenizer))
+        old = self.model.get_input_embeddings().num_embeddings
+        if old < len(tokenizer):
+            self.model.resize_token_embeddings(len(tokenizer), mean_resizing=False)
+            # The added rows (<mm_tokens>, maybe <pad>) start at the mean of the others, not at random: a LoRA
+            # checkpoint does not hold these frozen rows, so loading it must rebuild them exactly.
+            for table in {id(t): t for t in (self.model.get_input_embeddings(), self.model.get_output_embeddings())
+                          if t is not None}.values():
+                with torch.no_grad():
+                    table.weight[old:] = table.weight[:old].mean(0)
+
+    def enable_gradient_checkpointing(self) -> None:
+        # Not reentrant: the frozen layers of a LoRA run have no parameter that needs a gradient. transformers 5
+        # renamed gradient_checkpointing_enable (deprecated) to activation_checkpointing_enable.
+        if hasattr(self.model, "activation_checkpointing_enable"):
+            self.model.activation_checkpointing_enable(activation_checkpointing_kwargs={"use_reentrant": False})
+        else:
+            self.model.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
 
     @property
     def width(self) -> int:

@@ -1,5 +1,5 @@
 """The training loop of `pd-train`: one process per GPU (or one CPU process), DistributedDataParallel under
-torchrun, checkpoints and resume, metrics as JSON lines and a plot of the loss curves.
+torchrun (FSDP with --fsdp), checkpoints and resume, metrics as JSON lines and a plot of the loss curves.
 
     <out>/metrics.jsonl   {"step", "loss", ...} every log_every steps; {"step", "val_loss", ...} at checkpoints
     <out>/loss.png        the curves
@@ -24,18 +24,19 @@ from promptdrive.collector.outputs import OutputKind, claim_output
 from promptdrive.datasets.format import open_corpus, verify_shards
 from tqdm import tqdm
 
-from . import checkpoint
-from .data import DRIVER_COLUMNS, LM_COLUMNS, CorpusStream, make_loader, require_corpus
+from . import checkpoint, rl, scale
+from .data import (
+    DRIVER_COLUMNS, DRIVER_TASKS, LM_COLUMNS, CorpusStream, make_loader, require_corpus,
+)
 from .driver import DrivingModel, driver_loss
 from .lm import HFCausalLM, MultiModalLM, TextTokenizer, TinyCausalLM, load_hf_tokenizer, train_tokenizer
 from .presets import Preset
-from .rl import rl_loss
 
 METRICS_FILE = "metrics.jsonl"
 PLOT_FILE = "loss.png"
 TOKENIZER_FILE = "tokenizer.json"
 TITLES = {"loss": "loss", "waypoint_l1": "waypoint L1 [m]", "control_l1": "control L1", "mle": "LM cross-entropy",
-          "rl": "L_rl (clipped PG)", "rl_reward": "MC reward [−m]"}
+          "rl": "L_rl (clipped PG)", "rl_reward": "MC reward [−m]", "uncertainty_bce": "uncertainty BCE"}
 
 
 def _is_training_run(folder: Path) -> bool:
@@ -65,12 +66,22 @@ class RunSpec:
     verify_shards: bool = True  # sha256 of every shard against info.json before training (sizes are always checked)
 
 
-def _dist() -> tuple[int, int, int]:
-    """(rank, world, local rank); starts the process group under torchrun."""
+def _dist(fsdp: bool = False) -> tuple[int, int, int]:
+    """(rank, world, local rank); starts the process group under torchrun, and for FSDP on one process too (a
+    group of one in this process, gloo on the CPU)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
+    backend = "nccl" if torch.cuda.is_available() else "gloo"
     if world > 1 and not dist.is_initialized():
-        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+        dist.init_process_group(backend)
+    elif fsdp and not dist.is_initialized():
+        dist.init_process_group(backend, store=dist.HashStore(), rank=0, world_size=1)
     return int(os.environ.get("RANK", "0")), world, int(os.environ.get("LOCAL_RANK", "0"))
+
+
+def stream_tasks(kind: str) -> tuple[int, ...] | None:
+    """The tasks whose rows a model trains on: the driver task 1's (it reads no language), the LM every row (the
+    task is in its prompt)."""
+    return DRIVER_TASKS if kind == "driver" else None
 
 
 def _to(batch: dict, device: torch.device) -> dict:
@@ -88,12 +99,25 @@ def corpus_texts(data: Path, split: str = "train"):
             yield from (f"{s}\n{p}\n{t}" for s, p, t in zip(d["system"], d["prompt"], d["target"]))
 
 
-def build_model(spec: RunSpec, tokenizer: TextTokenizer | None) -> torch.nn.Module:
+def build_model(spec: RunSpec, tokenizer: TextTokenizer | None) -> tuple[torch.nn.Module, dict | None]:
+    """The model to train, and what state.json records of its LoRA adapters (None without)."""
     if spec.kind == "driver":
-        return DrivingModel(spec.preset.encoder)
-    lm = (HFCausalLM(spec.lm_path, tokenizer) if spec.lm_path
+        return DrivingModel(spec.preset.encoder), None
+    cfg, lora = spec.preset.train, spec.preset.lora
+    # A LoRA run's frozen LM needs no fp32 master copy: it is loaded in bf16 under --train.precision bf16.
+    dtype = torch.bfloat16 if lora.rank and cfg.precision == "bf16" else torch.float32
+    lm = (HFCausalLM(spec.lm_path, tokenizer, dtype) if spec.lm_path
           else TinyCausalLM(spec.preset.lm, len(tokenizer)))
-    return MultiModalLM(spec.preset.encoder, lm, tokenizer)
+    if cfg.gradient_checkpointing:
+        lm.enable_gradient_checkpointing()
+    model = MultiModalLM(spec.preset.encoder, lm, tokenizer)
+    return model, scale.apply_lora(model, lora) if lora.rank else None
+
+
+def make_optimizer(model: torch.nn.Module, cfg) -> torch.optim.Optimizer:
+    """AdamW on what trains (with LoRA: the adapters, the projection and the encoder)."""
+    return torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=cfg.lr,
+                             weight_decay=cfg.weight_decay)
 
 
 def lm_tokenizer(spec: RunSpec, rank: int) -> TextTokenizer:
@@ -114,7 +138,8 @@ def lm_tokenizer(spec: RunSpec, rank: int) -> TextTokenizer:
 def train(spec: RunSpec) -> dict:
     """Trains to `spec.preset.train.steps`, resuming from the newest checkpoint in `spec.out`; returns the last
     metrics."""
-    rank, world, local = _dist()
+    cfg = spec.preset.train
+    rank, world, local = _dist(cfg.fsdp)
     device = torch.device(spec.device or (f"cuda:{local}" if torch.cuda.is_available() else "cpu"))
     if device.type == "cuda":
         torch.cuda.set_device(device)
@@ -124,7 +149,6 @@ def train(spec: RunSpec) -> dict:
         for name in checkpoint.remove_litter(spec.out):
             if not spec.quiet:
                 print(f"pd-train: removed {name}, left by a run that was killed", file=sys.stderr)
-    cfg = spec.preset.train
     info = require_corpus(spec.data)  # fails first on a missing or foreign corpus
     verify_shards(spec.data, info, hashes=spec.verify_shards, splits=("train", "validation"))
     expected = {"kind": spec.kind, "preset": spec.preset.to_dict(), "lm_path": spec.lm_path}
@@ -135,35 +159,52 @@ def train(spec: RunSpec) -> dict:
         checkpoint.check_compatible(ckpt, state, expected)
     torch.manual_seed(spec.seed)
     tokenizer = lm_tokenizer(spec, rank) if spec.kind == "lm" else None
-    model = build_model(spec, tokenizer).to(device)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    model, lora = build_model(spec, tokenizer)
+    model = model.to(device)
     generator = torch.Generator().manual_seed(spec.seed + 1000 * rank)
     step = 0
+    if rank == 0 and not spec.quiet and spec.kind == "lm":
+        print(f"pd-train: {memory_line(spec, model, world)}", file=sys.stderr)
+    if cfg.fsdp:
+        # The whole weights are loaded before sharding; the optimizer is built on the shards, then restored.
+        if ckpt is not None:
+            checkpoint.load(ckpt, model, None, generator)
+        scale.shard(model)
+        optimizer = make_optimizer(model, cfg)
+        if ckpt is not None:
+            scale.load_sharded_optimizer(model, optimizer, checkpoint.read_optimizer(ckpt))
+    else:
+        optimizer = make_optimizer(model, cfg)
+        if ckpt is not None:
+            checkpoint.load(ckpt, model, optimizer, generator)
     if ckpt is not None:
-        checkpoint.load(ckpt, model, optimizer, generator)
         step = state["step"]
         for group in optimizer.param_groups:  # training settings may change on resume
             group["lr"], group["weight_decay"] = cfg.lr, cfg.weight_decay
     metrics_path = spec.out / METRICS_FILE
     if rank == 0:
         _truncate_metrics(metrics_path, step)
-    net = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
+    ddp = world > 1 and not cfg.fsdp
+    net = torch.nn.parallel.DistributedDataParallel(model) if ddp else model
+    tasks = stream_tasks(spec.kind)
     stream = CorpusStream(spec.data, "train", LM_COLUMNS if spec.kind == "lm" else DRIVER_COLUMNS, cfg.batch_size,
                           spec.seed, cfg.augment_deg if spec.kind == "driver" else 0.0,
                           spec.preset.encoder.lidar_input, start_batch=step, rank=rank, world=world,
-                          workers=cfg.num_workers)
+                          workers=cfg.num_workers, tasks=tasks)
     has_val = info.counts.get("validation", 0) > 0
     # What the stream's position depends on: a resume must keep them, or it would read other rows.
     position = {"batch_size": cfg.batch_size, "world": world, "loader_workers": stream.workers, "seed": spec.seed,
-                "data": str(spec.data)}
+                "data": str(spec.data), "tasks": list(tasks) if tasks else None}
     if state is not None:
-        changed = [f"{k} {state.get(k)!r} there, {v!r} here" for k, v in position.items() if state.get(k) != v]
+        # A checkpoint from before `tasks` was recorded streamed task-1 rows only: no corpus held others.
+        changed = [f"{k} {state.get(k)!r} there, {v!r} here" for k, v in position.items()
+                   if state.get(k, v if k == "tasks" else None) != v]
         if changed:
             raise checkpoint.CheckpointProblem(
                 f"{ckpt}: resuming needs the same data stream as the run that wrote it ({'; '.join(changed)}); "
                 "keep --data, --batch-size, --workers, --seed and the number of ranks, or start a new --out")
     run_state = {"kind": spec.kind, "preset": spec.preset.to_dict(), "preset_name": spec.preset_name,
-                 "lm_path": spec.lm_path, **position, "corpus_version": info.version,
+                 "lm_path": spec.lm_path, **position, "corpus_version": info.version, "lora": lora,
                  "corpus_source": info.source_run,
                  # The geometry the model was trained on: agents decode by it and map live commands by its vocabulary.
                  "geometry": {"sensors": info.sensors, "bev_grid": info.bev_grid, "commands": info.commands}}
@@ -172,30 +213,40 @@ def train(spec: RunSpec) -> dict:
                disable=spec.quiet or rank != 0, dynamic_ncols=True)
     window_start, window_samples, window_steps, window = time.perf_counter(), 0, 0, {}
     model.train()
-    if rank == 0 and state is None:
+    if (rank == 0 or cfg.fsdp) and state is None:  # a sharded model's probe is a collective: every rank runs it
         check_memory(spec, model, device, stream.lidar_input)
     loader = iter(make_loader(stream))
     while step < cfg.steps:
         batch = _to(next(loader), device)
         for group in optimizer.param_groups:
             group["lr"] = learning_rate(cfg, step)
-        if spec.kind == "driver":
-            out = net(batch)
-            loss, parts = driver_loss(out, batch, cfg.waypoint_weight, cfg.control_weight, cfg.uncertainty_weight)
-        else:
-            loss, aux = net(batch)
-            parts = {"mle": float(loss.detach())}
-            if cfg.rl_weight > 0:
-                rl, rl_parts = rl_loss(model, batch, aux, cfg.rl_samples, cfg.rl_rollouts, cfg.rl_clip,
-                                       cfg.rl_max_new_tokens, generator)
-                loss = loss + cfg.rl_weight * rl
-                parts.update(rl_parts, rl=float(rl.detach()))
+        rollouts = []
+        with scale.autocast(device, cfg.precision):
+            if spec.kind == "driver":
+                out = {k: v.float() for k, v in net(batch).items()}
+                loss, parts = driver_loss(out, batch, cfg.waypoint_weight, cfg.control_weight,
+                                          cfg.uncertainty_weight)
+            else:
+                loss, aux = net(batch)
+                parts = {"mle": float(loss.detach())}
+                if cfg.rl_weight > 0:
+                    rollouts = rl.sample_rollouts(model, batch, aux, cfg.rl_samples, cfg.rl_rollouts,
+                                                  cfg.rl_max_new_tokens, generator)
+                    if not rollouts and world > 1:
+                        rollouts = [rl.null_rollout(model, batch)]  # the other ranks' passes wait for this one's
+                    rl_term, rl_parts = rl.rollout_loss(model, rollouts, aux["joint"], [r.row for r in rollouts],
+                                                        cfg.rl_clip)
+                    loss = loss + cfg.rl_weight * rl_term
+                    rl_parts.pop("rl_clip_fraction")  # 0 on the first pass: the ratio is 1
+                    parts.update(rl_parts, rl=float(rl_term.detach()))
         if not torch.isfinite(loss):
             raise TrainingDiverged(f"step {step + 1}: loss is {float(loss)}; lower --lr (now {cfg.lr})")
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
         optimizer.step()
+        if rollouts and cfg.rl_epochs > 1:
+            parts.update(ppo_passes(net, model, batch, rollouts, cfg, optimizer, device))
         step += 1
         window_samples += len(batch["sample_id"]) * world
         window_steps += 1
@@ -218,16 +269,57 @@ def train(spec: RunSpec) -> dict:
                 last.update(val)
                 if rank == 0:
                     _append_metrics(metrics_path, {"step": step, **val})
+            gathered = scale.gather_state(model, optimizer) if cfg.fsdp else None  # a collective
             if rank == 0:
-                checkpoint.save(spec.out, step, model, optimizer, run_state, generator)
+                checkpoint.save(spec.out, step, model, optimizer, run_state, generator, gathered)
             if world > 1:
                 dist.barrier()
     bar.close()
     if rank == 0:
         plot_metrics(metrics_path, spec.out / PLOT_FILE)
-    if world > 1:
+    if dist.is_initialized():
         dist.destroy_process_group()
     return last
+
+
+def ppo_passes(net: torch.nn.Module, model: MultiModalLM, batch: dict, rollouts: list, cfg,
+               optimizer: torch.optim.Optimizer, device: torch.device) -> dict:
+    """The update passes after the first on the same batch and sampled actions (train.rl_epochs in all), each on
+    the whole loss L_MLE + λ·L_rl (the MLE term keeps the text the LM writes while the surrogate moves its numbers);
+    the ratio is now the updated policy's to the sampling one's. Returns the last pass's clip share."""
+    for _ in range(cfg.rl_epochs - 1):
+        with scale.autocast(device, cfg.precision):
+            mle, aux = net(batch)
+            term, stats = rl.rollout_loss(model, rollouts, aux["joint"], [r.row for r in rollouts], cfg.rl_clip)
+            loss = mle + cfg.rl_weight * term
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        optimizer.step()
+    return {"rl_clip_fraction": stats["rl_clip_fraction"]}
+
+
+def sequence_length(spec: RunSpec, model: MultiModalLM, rows: int = 64) -> int:
+    """The longest sequence (joint tokens, text and EOS) of the first `rows` train rows: what the memory estimate
+    takes for a batch's length (the text columns only are read)."""
+    info = open_corpus(spec.data)
+    shard = next(s for s in info.shards if s["split"] == "train")
+    table = pq.ParquetFile(spec.data / shard["path"]).read_row_group(0, columns=["system", "prompt", "target"])
+    d = table.slice(0, rows).to_pydict()
+    return max(len(model.context_ids(s, p)) + len(model.tokenizer.encode(t)[0]) + 1
+               for s, p, t in zip(d["system"], d["prompt"], d["target"]))
+
+
+def memory_line(spec: RunSpec, model: MultiModalLM, world: int) -> str:
+    """The estimate of what training takes per GPU (scale.estimate_memory), as pd-train prints it."""
+    cfg = spec.preset.train
+    frozen, trained = scale.parameter_counts(model)
+    seq = sequence_length(spec, model)
+    shards = world if cfg.fsdp else 1
+    estimate = scale.estimate_memory(frozen, trained, scale.LMShape.of(model.lm), cfg.batch_size, seq,
+                                     cfg.precision, shards, cfg.gradient_checkpointing)
+    return scale.describe_estimate(estimate, frozen, trained, cfg.precision, spec.preset.lora.rank, shards,
+                                   cfg.batch_size, seq, cfg.gradient_checkpointing)
 
 
 @torch.no_grad()
@@ -235,22 +327,34 @@ def evaluate(spec: RunSpec, model: torch.nn.Module, device: torch.device, lidar_
     """Validation metrics (corpus order, no augmentation) over the first `train.val_rows` rows (0: all). For the
     driver: the loss and its parts, and the waypoint L1 of the model beside the trivial baselines' on the same rows
     (mean absolute coordinate error over the rows with valid waypoints: `val_waypoint_l1`,
-    `val_baseline_cv_straight_l1`, `val_baseline_cv_route_l1`, `val_baseline_cv_target_l1`, `val_baseline_stop_l1`)."""
+    `val_baseline_cv_straight_l1`, `val_baseline_cv_route_l1`, `val_baseline_cv_target_l1`, `val_baseline_stop_l1`),
+    and the uncertainty head's precision and recall at 0.5 over the rows with an error label
+    (`val_uncertainty_precision`, `val_uncertainty_recall`, `val_uncertainty_rows`; None without labelled rows,
+    or without a predicted or a true error)."""
     cfg = spec.preset.train
     stream = CorpusStream(spec.data, "validation", LM_COLUMNS if spec.kind == "lm" else DRIVER_COLUMNS,
-                          cfg.batch_size, spec.seed, 0.0, lidar_input, infinite=False, workers=0)
+                          cfg.batch_size, spec.seed, 0.0, lidar_input, infinite=False, workers=0,
+                          tasks=stream_tasks(spec.kind))
     model.eval()
     totals: dict = {}
     sums: dict = {}
     n = rows = valid_rows = 0
+    hits = {"tp": 0, "fp": 0, "fn": 0, "labelled": 0}
     for batch in stream:
         if cfg.val_rows and rows >= cfg.val_rows:
             break
         batch = _to(batch, device)
         rows += len(batch["sample_id"])
         if spec.kind == "driver":
-            out = model(batch)
+            with scale.autocast(device, cfg.precision):
+                out = {k: v.float() for k, v in model(batch).items()}
             loss, parts = driver_loss(out, batch, cfg.waypoint_weight, cfg.control_weight, cfg.uncertainty_weight)
+            labelled = batch["uncertainty"] >= 0
+            said, truth = out["uncertainty_logit"][labelled] > 0, batch["uncertainty"][labelled] > 0.5  # p >= 0.5
+            hits["tp"] += int((said & truth).sum())
+            hits["fp"] += int((said & ~truth).sum())
+            hits["fn"] += int((~said & truth).sum())
+            hits["labelled"] += int(labelled.sum())
             valid = batch["waypoints_valid"] > 0
             valid_rows += int(valid.sum())
             speed = batch["speed"][:, None]
@@ -265,7 +369,8 @@ def evaluate(spec: RunSpec, model: torch.nn.Module, device: torch.device, lidar_
                 sums[key] = sums.get(key, 0.0) + float(err[valid].sum())
             parts.pop("waypoint_l1", None)
         else:
-            loss, _ = model(batch)
+            with scale.autocast(device, cfg.precision):
+                loss, _ = model(batch)
             parts = {}
         for key, v in {"loss": float(loss), **parts}.items():
             totals[key] = totals.get(key, 0.0) + v
@@ -275,7 +380,17 @@ def evaluate(spec: RunSpec, model: torch.nn.Module, device: torch.device, lidar_
     out.update({f"val_{k}": v / max(valid_rows, 1) for k, v in sums.items()})
     if spec.kind == "driver":
         out["val_rows"] = valid_rows
+        out.update(uncertainty_scores(hits))
     return out
+
+
+def uncertainty_scores(hits: dict) -> dict:
+    """Precision and recall of the uncertainty head from its counts over the labelled rows (None where undefined:
+    no labelled row, no predicted error for the precision, no true error for the recall)."""
+    tp, fp, fn, labelled = hits["tp"], hits["fp"], hits["fn"], hits["labelled"]
+    return {"val_uncertainty_rows": labelled,
+            "val_uncertainty_precision": tp / (tp + fp) if labelled and tp + fp else None,
+            "val_uncertainty_recall": tp / (tp + fn) if labelled and tp + fn else None}
 
 
 def read_metrics(path: Path) -> list[dict]:
@@ -361,18 +476,20 @@ def check_memory(spec: RunSpec, model: torch.nn.Module, device: torch.device, li
     if available is None or batch_size <= PROBE_ROWS:
         return
     probe = CorpusStream(spec.data, "train", LM_COLUMNS if spec.kind == "lm" else DRIVER_COLUMNS, PROBE_ROWS,
-                         spec.seed, 0.0, lidar_input, infinite=False, workers=0)
+                         spec.seed, 0.0, lidar_input, infinite=False, workers=0, tasks=stream_tasks(spec.kind))
     batch = _to(next(iter(probe)), device)
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
         before = torch.cuda.memory_allocated(device)
     else:
         before = _rss_bytes()
-    if spec.kind == "driver":
-        t = spec.preset.train
-        loss, _ = driver_loss(model(batch), batch, t.waypoint_weight, t.control_weight, t.uncertainty_weight)
-    else:
-        loss, _ = model(batch)
+    t = spec.preset.train
+    with scale.autocast(device, t.precision):
+        if spec.kind == "driver":
+            out = {k: v.float() for k, v in model(batch).items()}
+            loss, _ = driver_loss(out, batch, t.waypoint_weight, t.control_weight, t.uncertainty_weight)
+        else:
+            loss, _ = model(batch)
     loss.backward()
     used = (torch.cuda.max_memory_allocated(device) if device.type == "cuda" else _rss_bytes()) - before
     model.zero_grad(set_to_none=True)

@@ -3,6 +3,9 @@
     pd-train driver --data corpora/demo --out ckpt/driver --preset tiny --steps 200
     pd-train lm --data corpora/demo --out ckpt/lm --preset tiny --rl-weight 0.1
     pd-train lm --data corpora/demo --out ckpt/hf --lm /models/some-causal-lm --preset paper  # a local HF causal LM
+    pd-train lm --data ... --out ... --lm /models/vicuna-7b --lora.rank 16 --train.precision bf16 \
+        --train.gradient_checkpointing                                     # the paper's LM sizes on one GPU
+    torchrun --nproc_per_node 8 -m promptdrive.trainer.pd_train lm --data ... --out ... --lm ... --fsdp  # sharded
     pd-train driver --data corpora/demo --out ckpt/bev --encoder.lidar_input bev --train.log_every 1  # any field
     torchrun --nproc_per_node 4 -m promptdrive.trainer.pd_train driver --data ... --out ...   # DDP
 
@@ -68,6 +71,11 @@ def main(argv: list[str] | None = None) -> int:
             raise BadValue("--rl-weight applies to the lm only")
         if args.lm_path and args.model != "lm":
             raise BadValue("--lm applies to pd-train lm only")
+        if preset.lora.rank and not args.lm_path:
+            raise BadValue(f"--lora.rank {preset.lora.rank}: LoRA adapts a Hugging Face LM; give pd-train lm --lm PATH "
+                           "(the small LM and the driver train whole)")
+        if preset.train.gradient_checkpointing and args.model != "lm":
+            raise BadValue("--train.gradient_checkpointing applies to the lm only")
         if args.lm_path and not Path(args.lm_path, "config.json").is_file():
             raise BadValue(f"--lm {args.lm_path}: not a Hugging Face model folder (no config.json)")
         if args.lm_path:
@@ -94,7 +102,15 @@ def main(argv: list[str] | None = None) -> int:
     print(f"checkpoint: {args.out / newest}  metrics: {args.out / 'metrics.jsonl'}  "
           f"plot: {args.out / 'loss.png'}")
     print(f"{args.model}: step {last['step']}; {shown or 'already trained to --steps'}")
+    if "val_uncertainty_rows" in last:
+        rows, p, r = (last[f"val_uncertainty_{k}"] for k in ("rows", "precision", "recall"))
+        print(f"uncertainty head at 0.5 on {rows} labelled validation rows: precision {_share(p)}, recall "
+              f"{_share(r)}" if rows else "uncertainty head: no labelled validation rows (their error is null)")
     return 0
+
+
+def _share(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.3f}"
 
 
 def _message(e: BaseException) -> str:

@@ -73,9 +73,29 @@ class TrainConfig:
     rl_rollouts: int = 2  # Monte Carlo completions per parameter position
     rl_clip: float = 0.2  # PPO ratio clip
     rl_max_new_tokens: int = 120  # tokens a completion samples at most (the 4 waypoints, 3 controls, digit by digit)
+    rl_epochs: int = 4  # PPO update passes of the whole loss per batch and its sampled actions (the clip binds in 2+)
     waypoint_weight: float = 1.0  # the driver's loss: this × L1 of the valid waypoints
     control_weight: float = 0.5  # the driver's loss: + this × L1 of steer, throttle and brake
     uncertainty_weight: float = 0.1  # the driver's loss: + this × BCE of the uncertainty label, where a row has one
+    # fp32, or bf16 autocast (the trained weights, their gradients and AdamW stay fp32; a LoRA run holds its frozen
+    # LM in bf16)
+    precision: str = "fp32"
+    gradient_checkpointing: bool = False  # lm: recompute each LM layer in the backward pass (less activation memory)
+    # Shard weights, gradients and optimizer states over the torchrun ranks (torch FSDP2 fully_shard) instead of DDP
+    fsdp: bool = False
+
+
+@dataclass(frozen=True)
+class LoRAConfig:
+    """LoRA adapters (peft) on a Hugging Face LM (--lm PATH): the LM's own weights stay frozen; the adapters, the
+    multi-modal projection and the joint token encoder train, and checkpoints hold only them."""
+
+    rank: int = 0  # the adapters' rank r (0: no LoRA, the whole LM trains)
+    alpha: float = 16.0  # the adapters' update is scaled by alpha / rank
+    dropout: float = 0.05  # dropout on the adapters' input
+    # Modules that get adapters: auto (peft's default for the architecture, else all-linear), all-linear, or module
+    # names separated by commas (q_proj,v_proj)
+    targets: str = "auto"
 
 
 @dataclass(frozen=True)
@@ -83,6 +103,7 @@ class Preset:
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     lm: LMConfig = field(default_factory=LMConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    lora: LoRAConfig = field(default_factory=LoRAConfig)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -91,7 +112,9 @@ class Preset:
     def from_dict(cls, d: dict) -> Preset:
         enc = dict(d["encoder"])
         enc["fusion_anchors"] = tuple(enc["fusion_anchors"])
-        return cls(EncoderConfig(**enc), LMConfig(**d["lm"]), TrainConfig(**d["train"]))
+        # A checkpoint written before LoRA existed trained without it.
+        return cls(EncoderConfig(**enc), LMConfig(**d["lm"]), TrainConfig(**d["train"]),
+                   LoRAConfig(**d.get("lora", {})))
 
     def check(self) -> None:
         """Refuse sizes and settings that cannot train (BadValue naming the flag and what it needs)."""
@@ -99,7 +122,7 @@ class Preset:
             if not ok:
                 raise BadValue(f"{flag_of(key)} {value}: {what}")
 
-        e, lm, t = self.encoder, self.lm, self.train
+        e, lm, t, lora = self.encoder, self.lm, self.train, self.lora
         for name in ("pillar_channels", "c1", "c2", "fusion_width", "fusion_heads", "token_dim", "token_pool",
                      "encoder_layers", "encoder_heads"):
             need(getattr(e, name) >= 1, f"encoder.{name}", getattr(e, name), "must be at least 1")
@@ -114,8 +137,9 @@ class Preset:
         for name in ("vocab_size", "width", "layers", "heads", "max_len"):
             need(getattr(lm, name) >= 1, f"lm.{name}", getattr(lm, name), "must be at least 1")
         need(lm.width % lm.heads == 0, "lm.heads", lm.heads, f"must divide {flag_of('lm.width')} ({lm.width})")
+        need(t.precision in ("fp32", "bf16"), "train.precision", t.precision, "expected fp32 or bf16")
         for name in ("steps", "batch_size", "checkpoint_every", "log_every", "rl_samples", "rl_rollouts",
-                     "rl_max_new_tokens"):
+                     "rl_max_new_tokens", "rl_epochs"):
             need(getattr(t, name) >= 1, f"train.{name}", getattr(t, name), "must be at least 1")
         need(t.val_rows >= 0, "train.val_rows", t.val_rows, "must be at least 0 (0: the whole split)")
         for name in ("num_workers", "warmup_steps"):
@@ -128,6 +152,11 @@ class Preset:
             strict = name in ("lr", "grad_clip", "rl_clip")
             ok = math.isfinite(v) and (v > low if strict else v >= low) and v <= high
             need(ok, f"train.{name}", v, f"must be a finite number in {'(' if strict else '['}{low}, {high}]")
+        need(lora.rank >= 0, "lora.rank", lora.rank, "must be at least 0 (0: no LoRA)")
+        need(math.isfinite(lora.alpha) and lora.alpha > 0, "lora.alpha", lora.alpha, "must be a number above 0")
+        need(0.0 <= lora.dropout < 1.0, "lora.dropout", lora.dropout, "must be in [0, 1)")
+        need(bool(lora.targets.strip(" ,")), "lora.targets", repr(lora.targets),
+             "expected auto, all-linear or module names separated by commas")
 
 
 _TINY_ENCODER = EncoderConfig(pillar_channels=8, c1=16, c2=32, fusion_width=64, fusion_heads=4, fusion_layers=1,
@@ -154,7 +183,7 @@ PRESETS = {
 SECTIONS = {f.name: f.default_factory for f in fields(Preset)}
 # Short names of the fields set most often: the flags pd-train had before every field was one.
 SHORT_FLAGS = {"train.steps": "--steps", "train.batch_size": "--batch-size", "train.lr": "--lr",
-               "train.rl_weight": "--rl-weight", "train.num_workers": "--workers"}
+               "train.rl_weight": "--rl-weight", "train.num_workers": "--workers", "train.fsdp": "--fsdp"}
 _KINDS = {"int": int, "float": float, "str": str, "bool": bool, "tuple": tuple}  # field annotations, as strings
 _BOOLS = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
 
@@ -225,8 +254,10 @@ def add_preset_flags(parser: argparse.ArgumentParser) -> None:
                                for p, preset in PRESETS.items())
             typed = f"{len(f.default)} {one.__name__}s" if kind is tuple else one.__name__
             text = f"{comments.get(f.name, '')} [{typed}; {values}]".strip().replace("%", "%%")
+            # A true-or-false flag given alone means true (--fsdp).
+            nargs = len(f.default) if kind is tuple else "?" if kind is bool else None
             group.add_argument(f"--{key}", *([SHORT_FLAGS[key]] if key in SHORT_FLAGS else []), dest=key,
-                               type=_converter(one, name), nargs=len(f.default) if kind is tuple else None,
+                               type=_converter(one, name), nargs=nargs, const=True if kind is bool else None,
                                default=argparse.SUPPRESS, metavar=one.__name__.upper(), help=text)
 
 

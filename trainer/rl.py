@@ -5,14 +5,17 @@ Every parameter (number) in it gets a reward by Monte Carlo search: N completion
 of that number are sampled and parsed with the descriptor's codec; the reward is the negative L1 error of their
 waypoints and controls against the expert's, plus a safety term (waypoints into an object, or past a red light).
 The loss is PPO's clipped surrogate masked to the parameter tokens (the reward of any other token is 0), with the
-greedy completion's reward as the baseline (self-critical). With one update per sample, as here, the ratio is 1
-and the clip never binds: the loss is the masked policy gradient with that baseline.
+greedy completion's reward as the baseline (self-critical). The sampled batch is used for several update passes
+(`train.rl_epochs`): the first, with the MLE loss, has the ratio 1 (the masked policy gradient with that
+baseline); the later ones compare the updated policy with the sampling one, so the clip binds where it moved
+further than `train.rl_clip`.
 """
 
 from __future__ import annotations
 
 import math
 import re
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -71,11 +74,26 @@ def token_spans(tokenizer, ids: list[int]) -> list[tuple[int, int]]:
     return spans
 
 
-def rl_loss(model: MultiModalLM, batch: dict, aux: dict, rows: int, rollouts: int, clip: float,
-            max_new_tokens: int, generator: torch.Generator, codec: NumberCodec = CODEC) -> tuple[
-                torch.Tensor, dict]:
+@dataclass
+class Rollout:
+    """One row's sampled action, its parameter tokens and their advantages: what every update pass reuses."""
+
+    row: int  # the row of the batch it was sampled for
+    ids: list[int]  # context + target prefix + sampled tokens
+    start: int  # where the sampled tokens begin in ids
+    mask: torch.Tensor  # (sampled,) True on the tokens of a number
+    advantages: torch.Tensor  # (sampled,) the number's Monte Carlo reward minus the greedy baseline, 0 elsewhere
+    reward: float
+    baseline: float
+    old_logp: torch.Tensor | None = None  # log-probabilities of the sampled tokens under the sampling policy
+
+
+def sample_rollouts(model: MultiModalLM, batch: dict, aux: dict, rows: int, rollouts: int, max_new_tokens: int,
+                    generator: torch.Generator, codec: NumberCodec = CODEC) -> list[Rollout]:
+    """Samples the action of the first `rows` rows of the batch and scores each of its numbers by `rollouts`
+    Monte Carlo completions (no gradients)."""
     tok = model.tokenizer
-    losses, rewards, baselines = [], [], []
+    out = []
     for i in range(min(rows, len(batch["target"]))):
         target = batch["target"][i]
         m = _WAYPOINTS.search(target)
@@ -112,17 +130,58 @@ def rl_loss(model: MultiModalLM, batch: dict, aux: dict, rows: int, rollouts: in
                                    for c in outs) / rollouts
         greedy = model.generate([ctx + prefix], joint, max_new_tokens)[0]
         base = reward(tok.decode(prefix + greedy), truth, controls, facts, codec)
-        seq = torch.tensor([ctx + prefix + sampled], device=joint.device)
-        logits = model.logits(seq, aux["joint"][i:i + 1])[0, len(ctx) + len(prefix) - 1:-1]
-        tokens = seq[0, len(ctx) + len(prefix):]
         mask = torch.tensor([k is not None for k in owner], device=joint.device)
         adv = torch.tensor([number_reward[k] - base if k is not None else 0.0 for k in owner], device=joint.device)
+        out.append(Rollout(i, ctx + prefix + sampled, len(ctx) + len(prefix), mask, adv,
+                           sum(number_reward.values()) / len(number_reward), base))
+    return out
+
+
+def null_rollout(model: MultiModalLM, batch: dict) -> Rollout:
+    """A rollout of row 0 with no parameter token: its loss is 0, but computing it runs the model, as the ranks of
+    a distributed run must all do when one of them has nothing to score."""
+    ctx = model.context_ids(batch["system"][0], batch["prompt"][0])
+    zero = torch.zeros(1, device=batch["speed"].device)
+    return Rollout(0, ctx + [model.tokenizer.eos_id], len(ctx), zero.bool(), zero, math.nan, math.nan, zero)
+
+
+def rollout_loss(model: MultiModalLM, samples: list[Rollout], joint: torch.Tensor, where: list[int],
+                 clip: float) -> tuple[torch.Tensor, dict]:
+    """The mean clipped surrogate of the rollouts, rollout k read with joint tokens `joint[where[k]]`. The first
+    pass records each rollout's sampling log-probabilities (its ratio is then 1). Returns it with the mean reward,
+    baseline and the share of parameter tokens where the clip binds (`rl_clip_fraction`: the clipped term is the
+    smaller one and the ratio is outside [1 - clip, 1 + clip], so those tokens get no gradient)."""
+    losses, bound, counted = [], 0, 0
+    for k, r in enumerate(samples):
+        seq = torch.tensor([r.ids], device=joint.device)
+        logits = model.logits(seq, joint[where[k]:where[k] + 1])[0, r.start - 1:-1]
+        tokens = seq[0, r.start:]
+        if r.old_logp is None:
+            with torch.no_grad():
+                r.old_logp = F.log_softmax(logits.float(), -1).gather(1, tokens[:, None])[:, 0]
+        losses.append(clipped_pg_loss(logits, tokens, r.old_logp, r.advantages, r.mask, clip))
         with torch.no_grad():
-            old = F.log_softmax(logits.float(), -1).gather(1, tokens[:, None])[:, 0]
-        losses.append(clipped_pg_loss(logits, tokens, old, adv, mask, clip))
-        rewards.append(sum(number_reward.values()) / len(number_reward))
-        baselines.append(base)
+            ratio = torch.exp(F.log_softmax(logits.float(), -1).gather(1, tokens[:, None])[:, 0] - r.old_logp)
+            bound += int((clip_binds(ratio, r.advantages, clip) & r.mask).sum())
+            counted += int(r.mask.sum())
+    scored = [r for r in samples if not math.isnan(r.reward)]
     if not losses:
-        return aux["joint"].sum() * 0, {"rl_reward": float("nan"), "rl_baseline": float("nan")}
-    return torch.stack(losses).mean(), {"rl_reward": sum(rewards) / len(rewards),
-                                        "rl_baseline": sum(baselines) / len(baselines)}
+        return joint.sum() * 0, {"rl_reward": math.nan, "rl_baseline": math.nan, "rl_clip_fraction": math.nan}
+    return torch.stack(losses).mean(), {
+        "rl_reward": sum(r.reward for r in scored) / len(scored) if scored else math.nan,
+        "rl_baseline": sum(r.baseline for r in scored) / len(scored) if scored else math.nan,
+        "rl_clip_fraction": bound / counted if counted else math.nan}
+
+
+def clip_binds(ratio: torch.Tensor, advantages: torch.Tensor, clip: float) -> torch.Tensor:
+    """Where PPO's minimum takes the clipped term at a clipped ratio: there the token's gradient is zero."""
+    return ((advantages > 0) & (ratio > 1 + clip)) | ((advantages < 0) & (ratio < 1 - clip))
+
+
+def rl_loss(model: MultiModalLM, batch: dict, aux: dict, rows: int, rollouts: int, clip: float,
+            max_new_tokens: int, generator: torch.Generator, codec: NumberCodec = CODEC) -> tuple[
+                torch.Tensor, dict]:
+    """One update pass's reward-guided loss on freshly sampled actions (sample_rollouts, then rollout_loss)."""
+    samples = sample_rollouts(model, batch, aux, rows, rollouts, max_new_tokens, generator, codec)
+    loss, stats = rollout_loss(model, samples, aux["joint"], [r.row for r in samples], clip)
+    return loss, {"rl_reward": stats["rl_reward"], "rl_baseline": stats["rl_baseline"]}
