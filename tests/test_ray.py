@@ -20,6 +20,18 @@ from promptdrive.collector.engine import JobLost, map_jobs
 CONFIG = dict(routes=2, towns=["grid-small-v1"], route_length=100.0, seed=7)
 
 
+def test_auto_with_no_cluster_is_refused_with_exit_status_2(tmp_path):
+    """First in the module: `auto` would find the module's local Ray once it runs (and in this process the engine
+    uses an initialised Ray whatever the address). A host:port where nothing listens is retried by Ray for minutes
+    before it gives up: not tested."""
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    done = subprocess.run([sys.executable, "-m", "promptdrive.collector.pd_collect", "--engine", "ray", "--ray-address",
+                           "auto", "--routes", "1", "--towns", "grid-small-v1", "--out", str(tmp_path / "x"),
+                           "--quiet"], capture_output=True, text=True, env=env, timeout=120)
+    assert done.returncode == 2, done.stderr
+    assert "--ray-address auto: no Ray cluster there" in done.stderr
+
+
 @pytest.fixture(scope="module")
 def ray_session():
     """One local Ray of 2 CPUs for the module (it takes seconds to start); the engine uses it as it is."""
@@ -144,12 +156,3 @@ def test_a_route_lost_on_every_try_is_a_crashed_row_that_a_rerun_collects_again(
     assert (tmp_path / ROUTES_DIR / f"{spec.name}.json").is_file()
     assert _finished(tmp_path, spec) == (None, "")  # a crash: collected again on the next run
 
-
-def test_auto_with_no_cluster_is_refused_with_exit_status_2(tmp_path, capsys, monkeypatch):
-    """(A host:port where nothing listens is retried by Ray for minutes before it gives up: not tested.)"""
-    from promptdrive.collector.pd_collect import main
-
-    monkeypatch.delenv("RAY_ADDRESS", raising=False)
-    assert main(["--engine", "ray", "--ray-address", "auto", "--routes", "1", "--towns", "grid-small-v1",
-                 "--out", str(tmp_path / "x"), "--quiet"]) == 2
-    assert "--ray-address auto: no Ray cluster there" in capsys.readouterr().err
