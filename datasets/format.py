@@ -17,6 +17,7 @@ import warnings
 import zlib
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
+from typing import NamedTuple
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -95,6 +96,149 @@ SCHEMA = pa.schema([
     ("proposal", PROPOSAL),  # what the base model proposed at this frame
     ("deviations", DEVIATIONS),  # how far the proposal is from the expert
 ])
+
+
+class ColumnDoc(NamedTuple):
+    """What a column holds, beyond its dtype (SCHEMA's): "" where a part does not apply."""
+
+    shape: str
+    units: str
+    frame: str
+    meaning: str
+
+
+_EGO = "ego (x forward, y left)"
+_WORLD = "the town's world (x east, y north)"
+_CTRL = "[-1, 1], + = left (CARLA's is −)"
+# Every SCHEMA column and struct field, in one place: the card's Columns section is written from it and
+# tests/test_card.py checks it covers SCHEMA. Struct fields are `column.field` (a list of structs: its items').
+COLUMN_DOCS: dict[str, ColumnDoc] = {
+    "sample_id": ColumnDoc("", "", "", "the frame's id `run/route/frame` (zero-padded), stable across rebuilds; a "
+                           "frame's rows share it, (sample_id, task) identifies a row"),
+    "run": ColumnDoc("", "", "", "the source run's name"),
+    "route": ColumnDoc("", "", "", "the route's number in the run"),
+    "town": ColumnDoc("", "", "", "the town the route was driven in (whose world frame `x`, `y` are in)"),
+    "frame": ColumnDoc("", "", "", "the frame's number in its route (frames at the run's record rate, 2 Hz by "
+                       "default)"),
+    "log_time_ns": ColumnDoc("", "ns", "MCAP log time", "the log time of the frame's messages in `log`: the two "
+                             "join a row back to its MCAP messages"),
+    "log": ColumnDoc("", "", "", "the frame's MCAP log, relative to info.json's `source_run`"),
+    "split": ColumnDoc("", "", "", "train, validation or test (the split rule: every frame of a route in one)"),
+    "task": ColumnDoc("", "", "", "1 drive, 2 re-query, 3 correction"),
+    "weather": ColumnDoc("", "", "", "the weather and lighting preset"),
+    "camera": ColumnDoc("(image_height, image_width, 3) JPEG (info.json `sensors.camera`)", "px",
+                        "the views' optical frames, side by side", "Hugging Face's Image struct: {bytes: the JPEG, "
+                        "path: null}; null without a camera"),
+    "lidar_range_cm": ColumnDoc("(beams, azimuths) uint16 **little-endian**, row-major (info.json `sensors.lidar`)",
+                                "cm, 0 = no return", "LiDAR: row 0 the lowest beam, column j at −180° + (j + ½)·360°/"
+                                "azimuths counter-clockwise from forward", "the range along each beam; "
+                                "`codecs.range_image(bytes, LidarSpec.from_calibration(info['sensors']['lidar']))`"),
+    "lidar_bev": ColumnDoc("(2, rows, cols) uint8 (no byte order), row-major (info.json `bev_grid`)",
+                           "points per cell, clipped at `bev_grid.clip`", "ego BEV: row 0 the far end (x just under "
+                           "ahead_m), the last row at the ego; column 0 the left edge (y = +side_m)", "TransFuser's "
+                           "BEV: channel 0 points at z ≤ split_height, channel 1 above; null unless built with --bev"),
+    "speed": ColumnDoc("", "m/s", "", "the ego's speed"),
+    "accel": ColumnDoc("", "m/s²", "", "the ego's acceleration"),
+    "yaw_rate": ColumnDoc("", "rad/s", "", "the ego's yaw rate, + = turning left"),
+    "x": ColumnDoc("", "m", _WORLD, "the ego's position"),
+    "y": ColumnDoc("", "m", _WORLD, "the ego's position"),
+    "yaw": ColumnDoc("", "rad", _WORLD, "the ego's heading, counter-clockwise from +x"),
+    "latitude": ColumnDoc("", "deg", "GPS-like, on the town's local tangent plane", "the ego's position"),
+    "longitude": ColumnDoc("", "deg", "GPS-like, on the town's local tangent plane", "the ego's position"),
+    "speed_limit": ColumnDoc("", "m/s", "", "the lane's speed limit"),
+    "target_speed": ColumnDoc("", "m/s", "", "the expert's target speed"),
+    "command": ColumnDoc("", "", "", "the high-level command's name (info.json `commands`: CARLA's RoadOption)"),
+    "far_target": ColumnDoc("(x, y)", "m", _EGO, "the route's next far target point"),
+    "route_ahead": ColumnDoc("(n ≤ 30, 2)", "m", _EGO, "the next dense route points, 1 m apart"),
+    "waypoints": ColumnDoc("(4, 2)", "m", _EGO + " of this frame", "the ego's own future centre positions at 0.5, "
+                           "1.0, 1.5, 2.0 s (the label)"),
+    "waypoints_valid": ColumnDoc("", "", "", "how many waypoints lie before the route's end (the rest hold its last "
+                                 "pose)"),
+    "steer": ColumnDoc("", _CTRL, "", "the expert's steer at this frame (the label)"),
+    "throttle": ColumnDoc("", "[0, 1]", "", "the expert's throttle at this frame (the label)"),
+    "brake": ColumnDoc("", "[0, 1]", "", "the expert's brake at this frame (the label)"),
+    "prev_steer": ColumnDoc("", _CTRL, "", "the steer applied at the previous 20 Hz tick (0 at the first)"),
+    "prev_throttle": ColumnDoc("", "[0, 1]", "", "the throttle applied at the previous tick"),
+    "prev_brake": ColumnDoc("", "[0, 1]", "", "the brake applied at the previous tick"),
+    "facts": ColumnDoc("", "", "", "what the templates read (its fields below)"),
+    "system": ColumnDoc("", "", "", "the system text"),
+    "prompt": ColumnDoc("", "", "", "the prompt, `<mm_tokens>` where the sensor tokens go"),
+    "target": ColumnDoc("", "", "", "the answer to learn"),
+    "template_ids": ColumnDoc("", "", "", "the system, prompt and target templates, `name@version` each"),
+    "template_hash": ColumnDoc("", "", "", "sha256 (hex) over the three templates' sources"),
+    "error": ColumnDoc("", "", "", "1 = the base model erred at this frame (the error rule), 0 = not; null where "
+                       "the frame was not mined (tasks 2, 3: a frame's rows share it)"),
+    "error_rule": ColumnDoc("", "", "", "the parts of the error rule that fired (`pedal`, `steer`, `waypoint`, "
+                            "comma-separated), \"\" for none; null where not mined"),
+    "proposal": ColumnDoc("", "", "", "what the base model proposed at this frame (its fields below); null where "
+                          "not mined"),
+    "deviations": ColumnDoc("", "", "", "how far the proposal is from the expert (its fields below); null where not "
+                            "mined"),
+    # facts
+    "facts.speed": ColumnDoc("", "m/s", "", "as `speed`"),
+    "facts.accel": ColumnDoc("", "m/s²", "", "as `accel`"),
+    "facts.speed_limit": ColumnDoc("", "m/s", "", "as `speed_limit`"),
+    "facts.command": ColumnDoc("", "", "", "as `command`"),
+    "facts.target_x": ColumnDoc("", "m", _EGO, "the far target point's x (as `far_target`)"),
+    "facts.target_y": ColumnDoc("", "m", _EGO, "the far target point's y"),
+    "facts.target_distance": ColumnDoc("", "m", "", "the distance to the far target point"),
+    "facts.objects": ColumnDoc("(n,)", "", "", "the objects that matter, nearest first (their fields below)"),
+    "facts.objects.id": ColumnDoc("", "", "", "the actor's id in the log"),
+    "facts.objects.cls": ColumnDoc("", "", "", "car, truck, bus, bicycle, motorcycle, pedestrian"),
+    "facts.objects.relation": ColumnDoc("", "", "", "its lane relation: same_lane, left, right, opposite, crossing, "
+                                        "sidewalk, other"),
+    "facts.objects.x": ColumnDoc("", "m", _EGO, "its centre"),
+    "facts.objects.y": ColumnDoc("", "m", _EGO, "its centre"),
+    "facts.objects.distance": ColumnDoc("", "m", "", "centre to centre, straight line"),
+    "facts.objects.speed": ColumnDoc("", "m/s", "", "its own speed"),
+    "facts.objects.closing_ttc": ColumnDoc("", "s", "", "time until it reaches the ego at the closing speed; null "
+                                           "unless closing"),
+    "facts.objects.why": ColumnDoc("", "", "", "why it is described: lead, blocker, nearest_in_lane, pedestrian, "
+                                   "collision_course"),
+    "facts.objects.bearing": ColumnDoc("", "", _EGO, "the 45° sector it is in: ahead, front-left, left, rear-left, "
+                                       "behind, rear-right, right, front-right"),
+    "facts.objects.motion": ColumnDoc("", "", "", "stopped (< 0.3 m/s), same_direction, opposite_direction, "
+                                      "leftward, rightward"),
+    "facts.objects.heading": ColumnDoc("", "deg", _EGO, "its heading relative to the ego's, (−180, 180], + = left"),
+    "facts.traffic_light": ColumnDoc("", "", "", "red, yellow, green: the light ahead within 50 m; null without"),
+    "facts.traffic_light_distance": ColumnDoc("", "m", "", "front bumper to its stop line"),
+    "facts.stop_sign_distance": ColumnDoc("", "m", "", "front bumper to its stop line; null without"),
+    "facts.in_junction": ColumnDoc("", "", "", "whether the ego is in a junction"),
+    "facts.lane_index": ColumnDoc("", "", "", "0 = the rightmost lane (the text counts from 1: lane 1 = rightmost)"),
+    "facts.lane_count": ColumnDoc("", "", "", "how many lanes `lane_index` counts (the text's \"lane 1 of N\")"),
+    "facts.lead_id": ColumnDoc("", "", "", "the lead vehicle's id; null without"),
+    "facts.lead_gap": ColumnDoc("", "m", "", "bumper to bumper along the route (a column only, not in the text)"),
+    "facts.lead_relative_speed": ColumnDoc("", "m/s", "", "the lead's speed minus the ego's"),
+    "facts.lead_ttc": ColumnDoc("", "s", "", "time to contact with the lead; null unless closing"),
+    "facts.hazards": ColumnDoc("(n,)", "", "", "vehicle, pedestrian, red_light, stop_sign"),
+    "facts.weather": ColumnDoc("", "", "", "as `weather`"),
+    "facts.prev_steer": ColumnDoc("", _CTRL, "", "as `prev_steer`"),
+    "facts.prev_throttle": ColumnDoc("", "[0, 1]", "", "as `prev_throttle`"),
+    "facts.prev_brake": ColumnDoc("", "[0, 1]", "", "as `prev_brake`"),
+    "facts.target_speed": ColumnDoc("", "m/s", "", "as `target_speed`"),
+    "facts.action": ColumnDoc("", "", "", "what the label's controls do: hold, brake, coast, accelerate, keep"),
+    "facts.cause": ColumnDoc("", "", "", "what bounds the expert's speed: lane, turn_left, turn_right, red_light, "
+                             "yellow_light, stop_sign, follow, yield, goal, overtake"),
+    "facts.cause_id": ColumnDoc("", "", "", "the object the cause is about (follow, yield); null without"),
+    "facts.goal_distance": ColumnDoc("", "m", "", "front bumper to the route's end, when the goal is the cause"),
+    "facts.reason": ColumnDoc("", "", "", "`action:cause`, e.g. `brake:red_light`"),
+    # proposal (pd-mine)
+    "proposal.waypoints": ColumnDoc("(4, 2)", "m", _EGO, "its waypoints at 0.5, 1.0, 1.5, 2.0 s"),
+    "proposal.steer": ColumnDoc("", _CTRL, "", "its own control head"),
+    "proposal.throttle": ColumnDoc("", "[0, 1]", "", "its own control head"),
+    "proposal.brake": ColumnDoc("", "[0, 1]", "", "its own control head"),
+    "proposal.pid_steer": ColumnDoc("", _CTRL, "", "TransFuser's PID of its waypoints"),
+    "proposal.pid_throttle": ColumnDoc("", "[0, 1]", "", "TransFuser's PID of its waypoints"),
+    "proposal.pid_brake": ColumnDoc("", "[0, 1]", "", "TransFuser's PID of its waypoints"),
+    "proposal.uncertainty": ColumnDoc("", "[0, 1]", "", "its uncertainty head (sigmoid)"),
+    # deviations (pd-mine)
+    "deviations.waypoint_l1": ColumnDoc("", "m", _EGO, "mean |Δ| of its waypoints against the expert's"),
+    "deviations.waypoint_l2": ColumnDoc("(4,)", "m", _EGO, "L2 error per waypoint (0.5, 1.0, 1.5, 2.0 s)"),
+    "deviations.d_steer": ColumnDoc("", "", "", "|Δ| of its own steer against the expert's"),
+    "deviations.d_throttle": ColumnDoc("", "", "", "|Δ| of its own throttle against the expert's"),
+    "deviations.d_brake": ColumnDoc("", "", "", "|Δ| of its own brake against the expert's"),
+    "deviations.pid_disagreement": ColumnDoc("", "", "", "Σ |own controls − PID controls| (the re-query signal)"),
+}
 
 
 class CorpusVersionError(PromptDriveError):
@@ -444,37 +588,160 @@ def tasks_text(info: CorpusInfo) -> list[str]:
     return out
 
 
-def card_text(info: CorpusInfo, name: str) -> str:
-    """The dataset card: the Hugging Face YAML header (configs, splits, features, licence), then what it holds."""
+# Hugging Face's size_categories buckets (the Hub's card metadata), by the row count's upper bound.
+_SIZE_CATEGORIES = ((10**3, "n<1K"), (10**4, "1K<n<10K"), (10**5, "10K<n<100K"), (10**6, "100K<n<1M"),
+                    (10**7, "1M<n<10M"), (10**8, "10M<n<100M"), (10**9, "100M<n<1B"), (10**10, "1B<n<10B"),
+                    (10**11, "10B<n<100B"), (10**12, "100B<n<1T"))
+
+
+def size_category(rows: int) -> str:
+    """The Hub's size_categories bucket of a row count."""
+    return next((name for bound, name in _SIZE_CATEGORIES if rows < bound), "n>1T")
+
+
+def features_yaml(features: dict | None = None) -> list:
+    """features_of() in the card's YAML form (`- name: ..., dtype: ...`), as Hugging Face `datasets` writes it
+    (Features._to_yaml_list: lists as `list:` with their `length`, structs as `struct:`, the Image as a dtype)."""
+    def simplify(inner: dict):
+        if list(inner) == ["dtype"]:
+            return inner["dtype"]
+        return inner["struct"] if list(inner) == ["struct"] else inner
+
+    def feat(f: dict) -> dict:
+        kind = f.get("_type")
+        if kind == "List":
+            return {"list": simplify(feat(f["feature"])), **({"length": f["length"]} if "length" in f else {})}
+        if kind == "Value":
+            return {"dtype": f["dtype"]}
+        if kind == "Image":
+            return {"dtype": "image"}
+        return {"struct": [{"name": k, **feat(v)} for k, v in f.items()]}
+
+    return feat(features_of() if features is None else features)["struct"]
+
+
+# YAML 1.1 words a plain scalar would turn into a bool or null somewhere: quoted.
+_YAML_WORDS = {"y", "n", "yes", "no", "on", "off", "true", "false", "null", "~"}
+
+
+def _yaml_scalar(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    text = str(value)
+    plain = (text[:1].isalpha() or text[:1] == "_") and text.lower() not in _YAML_WORDS and all(
+        c.isalnum() or c in "_-./*<>" for c in text)
+    return text if plain else json.dumps(text)  # a JSON string is a YAML double-quoted scalar
+
+
+def yaml_lines(obj, indent: int = 0) -> list[str]:
+    """Block YAML of dicts, lists and scalars, laid out as the Hub's cards are (a list under its key, unindented):
+    written here so the card needs no YAML library."""
+    pad, out = " " * indent, []
+    if isinstance(obj, dict):
+        for key, value in obj.items():
+            if isinstance(value, (dict, list)) and value:
+                out.append(f"{pad}{key}:")
+                out += yaml_lines(value, indent + 2 if isinstance(value, dict) else indent)
+            else:
+                out.append(f"{pad}{key}: " + (("{}" if isinstance(value, dict) else "[]")
+                                              if isinstance(value, (dict, list)) else _yaml_scalar(value)))
+        return out
+    for item in obj:
+        if isinstance(item, (dict, list)) and item:
+            sub = yaml_lines(item, indent + 2)
+            out += [f"{pad}- {sub[0][indent + 2:]}", *sub[1:]]
+        else:
+            out.append(f"{pad}- {_yaml_scalar(item)}")
+    return out
+
+
+def dtype_text(t: pa.DataType) -> str:
+    """A column's Arrow type in a table cell: list<float32>[2], struct, ..."""
+    if pa.types.is_struct(t):
+        return "struct"
+    if pa.types.is_fixed_size_list(t):
+        return f"list<{dtype_text(t.value_type)}>[{t.list_size}]"
+    if pa.types.is_list(t):
+        return f"list<{dtype_text(t.value_type)}>"
+    return {"float": "float32", "double": "float64"}.get(str(t), str(t))
+
+
+def struct_fields(schema: pa.Schema = SCHEMA) -> list[tuple[str, pa.DataType]]:
+    """(`column.field`, type) of every struct field, depth first (a list of structs: its items' fields); the camera
+    is Hugging Face's Image, documented whole."""
+    out = []
+
+    def walk(prefix: str, t: pa.DataType) -> None:
+        while pa.types.is_list(t) or pa.types.is_fixed_size_list(t):
+            t = t.value_type
+        if pa.types.is_struct(t):
+            for i in range(t.num_fields):
+                f = t.field(i)
+                out.append((f"{prefix}.{f.name}", f.type))
+                walk(f"{prefix}.{f.name}", f.type)
+
+    for f in schema:
+        if f.name != "camera":
+            walk(f.name, f.type)
+    return out
+
+
+def _cell(text: str) -> str:
+    return text.replace("|", "\\|") or "—"
+
+
+def columns_text() -> list[str]:
+    """The card's Columns section, from SCHEMA and COLUMN_DOCS."""
+    head = ["| column | dtype | shape | units | frame | meaning |", "|---|---|---|---|---|---|"]
+
+    def rows(names_types) -> list[str]:
+        return [f"| `{n}` | `{'Image' if n == 'camera' else dtype_text(t)}` | "
+                + " | ".join(_cell(part) for part in COLUMN_DOCS[n]) + " |" for n, t in names_types]
+
+    return ["## Columns", "",
+            "Numbers are typed Parquet columns (Parquet keeps their byte order); the binary columns hold raw arrays, "
+            "their layout and byte order given. Shapes are per row; — is a scalar, or no unit or frame.", "",
+            *head, *rows((f.name, f.type) for f in SCHEMA), "", "Struct fields:", "",
+            *head, *rows(struct_fields()), ""]
+
+
+def card_text(info: CorpusInfo, name: str, statistics: list[str] | None = None) -> str:
+    """The dataset card: the Hugging Face YAML header (configs, splits, features, licence, size), then what it holds.
+    `statistics`: the Statistics section, counted from the shards (datasets/card.py); None: not counted."""
     splits = [s for s in SPLITS if info.counts.get(s)]
-    lines = ["---", "license: apache-2.0", "task_categories:", "- text-generation", "- robotics", "tags:",
-             "- autonomous-driving", "- multimodal", "- sumo", "- highway-env", "configs:", "- config_name: default",
-             "  data_files:"]
-    for s in splits:
-        lines += [f"  - split: {s}", f"    path: data/{s}-*.parquet"]
-    lines += ["dataset_info:", "  splits:"]
-    for s in splits:
-        size = sum(sh["bytes"] for sh in info.shards if sh["split"] == s)
-        lines += [f"  - name: {s}", f"    num_bytes: {size}", f"    num_examples: {info.counts[s]}"]
-    lines += ["---", "", f"# {name}", "",
-              "Driving frames compiled into prompts and targets by PromptDrive `pd-describe`, for training language",
-              "models with multi-modal prefix tokens to drive (task 1: drive"
-              + ("; 2: re-query; 3: correction" if info.tasks else "") + ").", "",
-              f"- corpus format {info.version}; source run `{info.source_run}` (config {info.source_config_hash})",
-              "- rows: " + ", ".join(f"{s} {info.counts[s]}" for s in splits),
-              f"- split rule: {info.split_rule}",
-              "- templates: " + ", ".join(f"{k} {v['id']}@{v['version']} ({v['sha256'][:12]})"
-                                          for k, v in sorted(info.templates.items())),
-              f"- sampling: cruise_keep {info.cruise_keep} (seed {info.cruise_seed}): {info.cruise_dropped} repetitive "
-              "cruising frames left out" if info.cruise_keep < 1 else "- sampling: every frame kept (cruise_keep 1.0)",
-              f"- lidar_bev: {'filled (--bev)' if info.bev else 'null (build with --bev to fill it)'}", "",
-              *CONVENTIONS, "", *sensors_text(info), "", *tasks_text(info),
-              "## Load it", "", "```python",
-              "import pyarrow.dataset as ds; t = ds.dataset('data', format='parquet').to_table()",
-              "import duckdb; duckdb.sql(\"SELECT prompt, target FROM 'data/*.parquet' LIMIT 3\")",
-              "import polars as pl; pl.scan_parquet('data/*.parquet').select('prompt', 'target').head(3).collect()",
-              "from datasets import load_dataset",
-              "load_dataset('parquet', data_files={'train': 'data/train-*.parquet'})",
-              "```", "", "## Columns", ""]
-    lines += [f"- `{f.name}`: {f.type}" for f in SCHEMA]
-    return "\n".join(lines) + "\n"
+    header = {
+        "license": "apache-2.0", "language": ["en"], "pretty_name": f"PromptDrive {name}",
+        "size_categories": [size_category(sum(info.counts.values()))],
+        "task_categories": ["text-generation", "robotics"],
+        "tags": ["autonomous-driving", "multimodal", "sumo", "highway-env"],
+        "configs": [{"config_name": "default",
+                     "data_files": [{"split": s, "path": f"data/{s}-*.parquet"} for s in splits]}],
+        "dataset_info": {"features": features_yaml(info.features or None), "splits": [
+            {"name": s, "num_bytes": sum(sh["bytes"] for sh in info.shards if sh["split"] == s),
+             "num_examples": info.counts[s]} for s in splits]},
+    }
+    if statistics is None:
+        statistics = ["## Statistics", "", "- not counted (datasets/card.py `write_card` counts them from the shards)"]
+    lines = ["---", *yaml_lines(header), "---", "", f"# {name}", "",
+             "Driving frames compiled into prompts and targets by PromptDrive `pd-describe`, for training language",
+             "models with multi-modal prefix tokens to drive (task 1: drive"
+             + ("; 2: re-query; 3: correction" if info.tasks else "") + ").", "",
+             f"- corpus format {info.version}; source run `{info.source_run}` (config {info.source_config_hash})",
+             "- rows: " + ", ".join(f"{s} {info.counts[s]}" for s in splits),
+             f"- split rule: {info.split_rule}",
+             "- templates: " + ", ".join(f"{k} {v['id']}@{v['version']} ({v['sha256'][:12]})"
+                                         for k, v in sorted(info.templates.items())),
+             f"- sampling: cruise_keep {info.cruise_keep} (seed {info.cruise_seed}): {info.cruise_dropped} repetitive "
+             "cruising frames left out" if info.cruise_keep < 1 else "- sampling: every frame kept (cruise_keep 1.0)",
+             f"- lidar_bev: {'filled (--bev)' if info.bev else 'null (build with --bev to fill it)'}", "",
+             *statistics, "", *CONVENTIONS, "", *sensors_text(info), "", *tasks_text(info),
+             "## Load it", "", "```python",
+             "import pyarrow.dataset as ds; t = ds.dataset('data', format='parquet').to_table()",
+             "import duckdb; duckdb.sql(\"SELECT prompt, target FROM 'data/*.parquet' LIMIT 3\")",
+             "import polars as pl; pl.scan_parquet('data/*.parquet').select('prompt', 'target').head(3).collect()",
+             "from datasets import load_dataset",
+             "load_dataset('parquet', data_files={'train': 'data/train-*.parquet'})",
+             "```", "", *columns_text()]
+    return "\n".join(lines)

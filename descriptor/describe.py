@@ -42,9 +42,10 @@ from promptdrive.collector.sensors.codecs import (
     BevGrid, CalibrationError, CameraLayout, LidarSpec, bev_from_range_cm,
 )
 from promptdrive.evaluator.mine import ErrorRule
+from promptdrive.datasets.card import write_card
 from promptdrive.datasets.format import (
-    CARD_FILE, CORPUS_FORMAT, CORPUS_VERSION, INFO_FILE, SCHEMA, SPLITS, CorpusInfo, ShardWriter, card_text,
-    is_corpus, sha256_of, split_of, write_atomic,
+    CORPUS_FORMAT, CORPUS_VERSION, INFO_FILE, SCHEMA, SPLITS, CorpusInfo, ShardWriter, is_corpus, sha256_of, split_of,
+    write_atomic,
 )
 
 from .facts import Facts, facts_of, is_cruising
@@ -216,7 +217,7 @@ def _build(run, out, logs, renderer, templates, test_towns, key, work, quiet, wo
             info.counts[s] = sum(sh["rows"] for sh in w.shards)
         info.task_counts = task_rows
         write_atomic(tmp / INFO_FILE, info.to_json())
-        write_atomic(tmp / CARD_FILE, card_text(info, out.name))
+        write_card(tmp, info, out.name)  # its statistics and plots read back from the closed shards
         if out.exists():
             out.rename(old)  # out is never half old, half new
         tmp.rename(out)
