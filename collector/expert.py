@@ -193,6 +193,20 @@ class Expert:
                 envelope[j], origin[j] = reach, origin[j + 1]
         return lane, envelope, origin, np.sign(turn)
 
+    def twin(self) -> "Expert":
+        """A copy that can act ahead without changing this one (the expert's rollouts of DAgger mining): the route,
+        the roadmap, the config and the route's arrays shared, the state that act() changes copied."""
+        import copy
+
+        twin = copy.copy(self)
+        memo = {id(self.route): self.route, id(self.config): self.config}
+        if self.roadmap is not None:
+            memo[id(self.roadmap)] = self.roadmap
+        for name, value in vars(self).items():
+            if not isinstance(value, (np.ndarray, int, float, str, bool, type(None), Route, RoadMap, ExpertConfig)):
+                setattr(twin, name, copy.deepcopy(value, memo))
+        return twin
+
     def act(self, ego: EgoState, actors: list[Actor], signal_states: dict[int, str]) -> ExpertDecision:
         """`signal_states` maps an index of `route.signals` to its current link state (SUMO characters)."""
         route = self.route

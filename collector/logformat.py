@@ -237,6 +237,7 @@ class AgentFrame:
     parse_failed: bool
     latency_ms: float  # [ms] of its last call
     uncertainty_triggered: bool = False  # driver+lm: the LM was asked to correct the driver at this answer
+    own_control: list[float] = field(default_factory=list)  # a driver's control head (steer, throttle, brake); []
 
 
 @dataclass(kw_only=True)

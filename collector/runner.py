@@ -22,7 +22,7 @@ from .expert import EXPERT_PRESETS, Expert, ExpertDecision
 from .geometry import gps_of, world_to_ego
 from .index import AgentStats, RouteRow
 from .infractions import Infraction, InfractionMonitor
-from .labels import waypoint_labels
+from .labels import expert_rollout, waypoint_labels
 from .logformat import (
     LOG_FORMAT_VERSION, METADATA_PLAN, METADATA_ROUTE, METADATA_SENSORS, TOPIC_AFFORDANCES, TOPIC_AGENT, TOPIC_EGO,
     TOPIC_EXPERT, TOPIC_INFRACTION, TOPIC_OBJECTS, TOPIC_ROUTE, TOPIC_ROUTE_MAP, TOPIC_SUMMARY, TOPIC_WAYPOINTS,
@@ -58,13 +58,18 @@ class StageTimes:
 
 def run_route(backend: Backend, spec: RouteSpec, config: CollectConfig, run_name: str, log_path: Path,
               times: StageTimes | None = None, agent: Agent | None = None, agent_hz: float = 10.0,
-              agent_timeout: float | None = None, traffic_seed: int | None = None) -> RouteRow:
+              agent_timeout: float | None = None, traffic_seed: int | None = None,
+              dagger_beta: float | None = None) -> RouteRow:
     """Drive the route, write its log at `log_path` and return its row of the run's index.
 
     Without `agent` the expert drives. With one (pd-eval), the agent drives at `agent_hz` (its control held in
     between) from what a real car has (agent.Observation), while the expert still labels every frame; an agent
     call that raises or runs past `agent_timeout` seconds ends the route as failed with the reason.
-    `traffic_seed` starts the background traffic from another seed than the route's (evaluation seeds)."""
+    `traffic_seed` starts the background traffic from another seed than the route's (evaluation seeds).
+    `dagger_beta` (DAgger mining, with an agent): at each agent call the expert's control is applied instead of the
+    agent's with this probability (seeded by the route), and the frames are labelled with what the expert would do
+    (its control, and its rollout's waypoints: labels.expert_rollout), so the log teaches the expert's action in the
+    states the agent drives into; the applied control is the agent output's and the next frame's previous control."""
     started = wallclock.perf_counter()
     lap = (times or StageTimes()).lap
     lap("other")
@@ -90,6 +95,8 @@ def run_route(backend: Backend, spec: RouteSpec, config: CollectConfig, run_name
     actors = _with_scripted(backend.actors(ego, OBJECT_RADIUS), scripted, ego)
     previous = Control(0.0, 0.0, 0.0)  # the control applied at the previous tick (none before the first)
     driver = _AgentDriver(agent, route, rig, agent_hz, agent_timeout, backend.dt) if agent is not None else None
+    dagger = driver is not None and dagger_beta is not None
+    expert_turn = False  # DAgger: the expert drives until the agent's next call
     tick = 0
     lap("start")
     while not monitor.done and tick < max_ticks:
@@ -106,11 +113,18 @@ def run_route(backend: Backend, spec: RouteSpec, config: CollectConfig, run_name
             applied = driver.control(tick, ego, previous, expert.tracker.index, shot)
             if driver.failure:
                 break
+            if dagger and driver.due(tick):
+                expert_turn = _draw(spec.seed, spec.index, tick) < dagger_beta
+            if expert_turn:
+                applied = decision.control
             lap("agent")
         if tick % per_frame == 0:
             t = tick * backend.dt
-            msgs = _frame_messages(len(frames), t, ego, decision, applied, previous, route, roadmap, expert,
-                                   actors, states)
+            msgs = _frame_messages(len(frames), t, ego, decision, decision.control if dagger else applied,
+                                   previous, route, roadmap, expert, actors, states)
+            if dagger:
+                msgs[TOPIC_WAYPOINTS] = to_message(TOPIC_WAYPOINTS, expert_rollout(
+                    expert, model, ego, decision.control, actors, states, backend.dt), frame=len(frames))
             if driver is not None:
                 msgs[TOPIC_AGENT] = driver.message(len(frames))
             lap("frame")
@@ -144,6 +158,8 @@ def run_route(backend: Backend, spec: RouteSpec, config: CollectConfig, run_name
         "scenarios": json.dumps(director.record(), sort_keys=True),
         "expert_events": json.dumps(expert.events, sort_keys=True),
     }
+    if dagger:
+        meta["labels"] = json.dumps({"kind": "dagger", "beta": dagger_beta, "waypoints": "expert_rollout"})
     sensors = {"calibration": json.dumps(rig.calibration(), sort_keys=True),
                "weather": json.dumps(weather.to_dict(), sort_keys=True)}
     _write_log(log_path, meta, sensors, route, frames, events, trajectory, backend.dt, score, tick)
@@ -155,6 +171,14 @@ def run_route(backend: Backend, spec: RouteSpec, config: CollectConfig, run_name
                            frames=len(frames), ticks=tick, sim_time_s=round(tick * backend.dt, 3),
                            wall_time_s=round(wallclock.perf_counter() - started, 3), score=score,
                            agent=driver.stats() if driver is not None else None)
+
+
+def _draw(seed: int, route: int, tick: int) -> float:
+    """A uniform number in [0, 1) of the route and tick: DAgger's mixing, the same on every run."""
+    import hashlib
+
+    digest = hashlib.sha256(f"dagger:{seed}:{route}:{tick}".encode()).digest()
+    return int.from_bytes(digest[:8], "big") / 2**64
 
 
 def _with_scripted(actors: list[Actor], scripted: list[Actor], ego: EgoState) -> list[Actor]:
@@ -237,7 +261,9 @@ class _AgentDriver:
             uncertainty=None if out is None or out.uncertainty is None else rounded(out.uncertainty, 4),
             requeries=0 if out is None else out.requeries, parse_failed=bool(out and out.parse_failed),
             latency_ms=rounded(self.latencies[-1] * 1000, 2) if self.latencies else 0.0,
-            uncertainty_triggered=bool(out and out.uncertainty_triggered)), frame=frame)
+            uncertainty_triggered=bool(out and out.uncertainty_triggered),
+            own_control=[rounded(v, 5) for v in (out.extra.get("own_control", []) if out is not None else [])]),
+            frame=frame)
 
     def stats(self) -> AgentStats:
         lat = np.array(self.latencies or [0.0]) * 1000
@@ -338,8 +364,9 @@ def _write_log(path: Path, meta: dict, sensors: dict, route: Route, frames: list
             while pending and pending[0].time <= t:
                 event = pending.pop(0)
                 log.write(TOPIC_INFRACTION, event.time, to_message(TOPIC_INFRACTION, event))
-            labels = waypoint_labels(trajectory, tick, dt)
-            msgs[TOPIC_WAYPOINTS] = to_message(TOPIC_WAYPOINTS, labels, frame=index)
+            if TOPIC_WAYPOINTS not in msgs:  # DAgger frames carry the expert's rollout already
+                msgs[TOPIC_WAYPOINTS] = to_message(TOPIC_WAYPOINTS, waypoint_labels(trajectory, tick, dt),
+                                                   frame=index)
             for topic, payload in msgs.items():
                 log.write(topic, t, payload)
         for event in pending:

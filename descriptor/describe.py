@@ -130,7 +130,7 @@ def build_corpus(run: Path, out: Path, templates: Path | None = None, test_towns
     out = claim_output(out, CORPUS, {"run being described": run})
     work = work_dir(out)
     claim_output(work, WORK, {"run being described": run}, flag=f"--out {out}: the work folder")
-    logs = sorted((run / "routes").glob("*.mcap"))
+    logs = run_logs(run)
     renderer = _RENDERERS[templates] = Renderer(templates)  # fails early, here, on a bad template folder
     if sampling.mix.errors_needed:
         renderer.require_tasks()
@@ -152,6 +152,12 @@ def build_corpus(run: Path, out: Path, templates: Path | None = None, test_towns
             raise
         shutil.rmtree(work, ignore_errors=True)  # complete: nothing to resume (removed while still locked)
     return build
+
+
+def run_logs(run: Path) -> list[Path]:
+    """The route logs of a pd-collect run (routes/) or of a pd-eval evaluation (logs/: DAgger mining's)."""
+    folder = run / "routes" if (run / "routes").is_dir() else run / "logs"
+    return sorted(folder.glob("*.mcap"))
 
 
 def work_dir(out: Path) -> Path:

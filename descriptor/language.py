@@ -161,9 +161,10 @@ def steer_direction(steer: float) -> str:
 
 def proposal_faults(f: Facts, p, fired: str, codec: NumberCodec) -> list[str]:
     """What is wrong with a driving model's proposal `p` (waypoints, steer, throttle, brake), one clause per part of
-    the error rule that fired ("pedal", "steer", "waypoint"), each said from the frame's facts: the proposal's own
-    action against the expert's (with its reason), its steer direction against the expert's, its 2 s waypoint
-    against the expert's. No clause puts a number right after a control's name, so the codec reads the target's
+    the error rule that fired ("pedal", "steer", "waypoint"; "infraction", one ahead in closed-loop data, is no
+    fault of this frame's and says nothing), each said from the frame's facts: the proposal's own action against
+    the expert's (with its reason), its steer direction against the expert's, its 2 s waypoint against the
+    expert's. No clause puts a number right after a control's name, so the codec reads the target's
     action and nothing else."""
     parts = set(filter(None, fired.split(",")))
     out = []

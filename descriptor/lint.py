@@ -206,7 +206,8 @@ def correction_checks(facts: Facts, target: str, proposal: Proposal, fired: str,
     out = []
     corrects = bool(_FAULT_ACTION.search(target) or _FAULT_PEDAL.search(target) or _FAULT_STEER.search(target)
                     or _FAULT_PATH.search(target) or _FAULT_SIDE.search(target))
-    out.append(("correction", "" if corrects == bool(fired) else
+    said = set(filter(None, fired.split(","))) - {"infraction"}  # an infraction ahead is no fault of this frame's
+    out.append(("correction", "" if corrects == bool(said) else
                 f"{'corrects' if corrects else 'keeps'} a proposal where the rule fired {fired!r}"))
     steer, throttle, brake = (codec.rounded("control", v) for v in (proposal.steer, proposal.throttle, proposal.brake))
     for verb in _FAULT_ACTION.findall(target):

@@ -60,11 +60,12 @@ def main(argv: list[str] | None = None) -> int:
     out = None  # the corpus, once a build has started
     try:
         if args.lint:
+            from .describe import run_logs
             from .lint import SAMPLE_LOGS, frames_of, lint
             from .render import Renderer
 
             logs = SAMPLE_LOGS if args.source is None else (
-                [args.source] if args.source.is_file() else sorted((args.source / "routes").glob("*.mcap")))
+                [args.source] if args.source.is_file() else run_logs(args.source))
             report = lint(frames_of(logs), Renderer(args.templates))
             print(report.summary())
             return 0 if report.ok else 1
@@ -80,8 +81,9 @@ def main(argv: list[str] | None = None) -> int:
             if args.json:
                 print("\n[facts]\n" + json.dumps(facts.to_dict(), indent=1))
             return 0
-        if not (args.source / "routes").is_dir():
-            raise BadValue(f"{args.source}: not a run folder (expected {args.source / 'routes'}/ of pd-collect)")
+        if not (args.source / "routes").is_dir() and not (args.source / "logs").is_dir():
+            raise BadValue(f"{args.source}: not a run folder (expected {args.source / 'routes'}/ of pd-collect, or "
+                           f"{args.source / 'logs'}/ of pd-eval)")
         from .describe import Sampling, build_corpus, work_dir
         from .tasks import TaskMix, parse_mix, parse_rule
 

@@ -106,6 +106,11 @@ def parse_rule(text: str) -> ErrorRule:
         key, _, value = item.partition("=")
         if key not in names:
             raise BadValue(f"--error-rule {text}: unknown field {key!r} (fields: {', '.join(names)})")
+        if key == "infraction":
+            if value not in ("0", "1"):
+                raise BadValue(f"--error-rule {text}: infraction must be 0 or 1, got {value!r}")
+            values[key] = value == "1"
+            continue
         try:
             values[key] = float(value)
         except ValueError:

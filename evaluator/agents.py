@@ -112,8 +112,9 @@ class DriverAgent:
         return waypoints, own, float(torch.sigmoid(out["uncertainty_logit"][0]))
 
     def act(self, obs: Observation) -> AgentOutput:
-        waypoints, _, uncertainty = self.predict(obs)
-        return AgentOutput(self.controller.control(waypoints, obs.speed), waypoints=waypoints, uncertainty=uncertainty)
+        waypoints, own, uncertainty = self.predict(obs)
+        return AgentOutput(self.controller.control(waypoints, obs.speed), waypoints=waypoints, uncertainty=uncertainty,
+                           extra={"own_control": [own.steer, own.throttle, own.brake]})
 
 
 def trained_checkpoint(ckpt: str, kind: str):

@@ -48,13 +48,15 @@ MINED = OutputKind("mined folder", f"one holds the {MINED_INFO} of pd-mine", _is
 class ErrorRule:
     """Which frames are the base model's errors. Default after Roach's expert-disagreement rule: the pedals differ by
     more than `pedal` in |Δthrottle| + |Δbrake|, or the steer by more than `steer`, or the 2 s waypoint by more than
-    `waypoint_m`. With `target_share`, the thresholds are ignored and the frames with the largest deviations (the sum
-    of each deviation over its threshold) are flagged until that share is reached."""
+    `waypoint_m`; in closed-loop data (evaluator/dagger.py), also a frame just before an infraction. With
+    `target_share`, the thresholds are ignored and the frames with the largest deviations (the sum of each deviation
+    over its threshold) are flagged until that share is reached."""
 
     pedal: float = 0.2
     steer: float = 0.1
     waypoint_m: float = 1.0  # [m] L2 of the 2 s waypoint
     target_share: float | None = None
+    infraction: bool = True  # closed-loop data: a frame shortly before an infraction is an error (its column)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -63,8 +65,11 @@ class ErrorRule:
         """Each deviation over its threshold (> 1: that part of the rule fires)."""
         d = {c: table.column(c).to_numpy(zero_copy_only=False) for c in
              ("d_throttle", "d_brake", "d_steer", "waypoint_l2_2.0s")}
-        return {"pedal": (d["d_throttle"] + d["d_brake"]) / self.pedal, "steer": d["d_steer"] / self.steer,
-                "waypoint": d["waypoint_l2_2.0s"] / self.waypoint_m}
+        out = {"pedal": (d["d_throttle"] + d["d_brake"]) / self.pedal, "steer": d["d_steer"] / self.steer,
+               "waypoint": d["waypoint_l2_2.0s"] / self.waypoint_m}
+        if self.infraction and "before_infraction" in table.column_names:
+            out["infraction"] = 2.0 * table.column("before_infraction").to_numpy(zero_copy_only=False)
+        return out
 
     def flag(self, table: pa.Table) -> tuple[np.ndarray, list[str]]:
         """(error per row, the parts of the rule that fired, comma-separated, "" for none)."""

@@ -1,7 +1,9 @@
-"""pd-mine: the base driving model's error data over a corpus split (docs/mining.md).
+"""pd-mine: the base driving model's error data over a corpus split, or closed-loop (docs/mining.md).
 
     pd-mine --data corpora/x --ckpt ckpt/driver --out mined/x                 # the train split
     pd-mine --data corpora/x --ckpt ckpt/driver --out mined/x-val --split validation
+    pd-mine --closed-loop --bench short --ckpt ckpt/driver --out mined/dagger --beta 0.5   # DAgger, in the simulator
+    pd-describe mined/dagger/eval --out corpora/dagger --tasks 1,2,3 --errors mined/dagger  # ... its corpus
 """
 
 from __future__ import annotations
@@ -18,12 +20,20 @@ SPLITS = ("train", "validation", "test")
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="pd-mine", description=__doc__.split("\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--data", type=Path, required=True, help="a pd-describe corpus")
+    p.add_argument("--data", type=Path, default=None, help="a pd-describe corpus (offline mining)")
     p.add_argument("--ckpt", required=True, help="the base driver: a pd-train driver --out folder")
     p.add_argument("--out", type=Path, required=True, help="the mined folder (mined.parquet, mined.json)")
     p.add_argument("--split", default="train", help=f"the corpus split to mine: {' | '.join(SPLITS)}")
     p.add_argument("--batch-size", type=int, default=32, help="frames per forward pass")
     p.add_argument("--device", default="cpu", help="torch device")
+    p.add_argument("--closed-loop", action="store_true", help="DAgger: the driver drives --bench routes, the expert "
+                   "labels every frame and takes over at a share --beta of the driver's calls")
+    p.add_argument("--bench", default="short", help="--closed-loop: the benchmark whose routes are driven")
+    p.add_argument("--seeds", type=int, default=1, help="--closed-loop: traffic seeds per route")
+    p.add_argument("--beta", type=float, default=0.5, help="--closed-loop: the share of agent calls the expert "
+                   "drives instead (DAgger's mixing)")
+    p.add_argument("--agent-hz", type=float, default=10.0, help="--closed-loop: driver calls per simulated second")
+    p.add_argument("--workers", type=int, default=1, help="--closed-loop: simulator processes")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     return p
 
@@ -36,6 +46,22 @@ def main(argv: list[str] | None = None) -> int:
             raise BadValue(f"--split {args.split!r}: expected one of {', '.join(SPLITS)}")
         if args.batch_size < 1:
             raise BadValue(f"--batch-size must be at least 1, got {args.batch_size}")
+        if args.closed_loop:
+            from .benchmarks import BENCHMARKS
+            from .dagger import mine_closed_loop
+
+            if args.bench not in BENCHMARKS:
+                raise BadValue(f"--bench {args.bench!r}: expected one of {', '.join(BENCHMARKS)}")
+            if args.seeds < 1 or args.workers < 1:
+                raise BadValue("--seeds and --workers must be at least 1")
+            meta = mine_closed_loop(BENCHMARKS[args.bench], args.ckpt, args.out, list(range(args.seeds)), args.beta,
+                                    args.workers, args.agent_hz, args.device, args.quiet)
+            print(f"pd-mine: {meta['rows']} closed-loop frames of {args.bench} (beta {args.beta}), "
+                  f"{meta['before_infraction']} just before an infraction -> {args.out}; describe them with "
+                  f"pd-describe {meta['eval']} --tasks 1,2,3 --errors {args.out}")
+            return 0
+        if args.data is None:
+            raise BadValue("--data CORPUS is needed (or --closed-loop)")
         from .mine import driver_predictor, mine
 
         predict, source, lidar_input = driver_predictor(args.ckpt, args.device)

@@ -68,7 +68,7 @@ def _eval_one(job: tuple) -> dict:
     from promptdrive.collector.collect import crash_row
     from promptdrive.collector.runner import run_route
 
-    route, seed, spec, out, sensors, agent_hz, agent_timeout, scenarios = job
+    route, seed, spec, out, sensors, agent_hz, agent_timeout, scenarios, dagger_beta = job
     started = time.perf_counter()
     log = Path(out) / LOGS_DIR / f"{route_id(route, seed)}.mcap"
     config = CollectConfig(routes=1, simulator=route.simulator, towns=[route.town], seed=seed, sensors=sensors,
@@ -82,8 +82,10 @@ def _eval_one(job: tuple) -> dict:
             agent = make_agent(spec)
             if spec.name in MODELS:  # a model is loaded once per worker
                 _workers[spec] = agent
-        row = run_route(backend, route, config, Path(out).name, log, agent=agent, agent_hz=agent_hz,
-                        agent_timeout=agent_timeout, traffic_seed=traffic_seed(route, seed))
+        # DAgger logs are described into a corpus: each seed's frames need their own sample ids (run/route/frame).
+        run_name = Path(out).name if dagger_beta is None else f"{Path(out).name}-seed{seed}"
+        row = run_route(backend, route, config, run_name, log, agent=agent, agent_hz=agent_hz,
+                        agent_timeout=agent_timeout, traffic_seed=traffic_seed(route, seed), dagger_beta=dagger_beta)
     except Exception as e:  # noqa: BLE001 - a crash of one route is recorded and the run goes on
         row = crash_row(route, e, started, _workers)
     return record_of(route, seed, spec, row, log if log.is_file() else None)
@@ -206,10 +208,13 @@ def _write_results(out: Path, results: dict) -> None:
 
 def evaluate(bench: Benchmark, spec: AgentSpec, seeds: list[int], out: Path, workers: int = 1,
              sensors: str = "all", agent_hz: float = 10.0, agent_timeout: float | None = 30.0,
-             quiet: bool = False) -> dict:
-    """Run (or resume) the evaluation into `out`; returns the results (also in out/results.json)."""
+             quiet: bool = False, dagger_beta: float | None = None) -> dict:
+    """Run (or resume) the evaluation into `out`; returns the results (also in out/results.json). `dagger_beta`:
+    DAgger mining's mixing (runner.run_route), recorded in the settings."""
     out = claim_output(out, EVALUATION)
     settings = {"sensors": sensors, "agent_hz": agent_hz, "agent_timeout_s": agent_timeout}
+    if dagger_beta is not None:
+        settings["dagger_beta"] = dagger_beta
     done: dict[str, dict] = {}
     previous = read_json_object(out / RESULTS_FILE)
     if previous is not None:
@@ -224,7 +229,7 @@ def evaluate(bench: Benchmark, spec: AgentSpec, seeds: list[int], out: Path, wor
     (out / LOGS_DIR).mkdir(parents=True, exist_ok=True)
     for stale in (out / LOGS_DIR).glob("*.tmp-*"):
         stale.unlink()
-    jobs = [(r, s, spec, str(out), sensors, agent_hz, agent_timeout, bench.scenarios)
+    jobs = [(r, s, spec, str(out), sensors, agent_hz, agent_timeout, bench.scenarios, dagger_beta)
             for s in seeds for r in bench.routes if route_id(r, s) not in done]
     if done and not quiet:
         print(f"resuming {out}: {len(done)} of {len(done) + len(jobs)} routes already evaluated", file=sys.stderr)

@@ -136,7 +136,8 @@ def test_error_frames_become_task_2_or_3_and_info_counts_them(tasks_corpus):
     assert info.task_counts == dict(counts)
     assert info.error_data["error_frames"] == len(errors) == info.error_data["error_rows"]
     assert info.error_data["sources"][0]["checkpoint_sha256"] == FAKE_CHECKPOINT["checkpoint_sha256"]
-    assert info.error_data["rule"] == {"pedal": 0.2, "steer": 0.1, "waypoint_m": 1.0, "target_share": None}
+    assert info.error_data["rule"] == {"pedal": 0.2, "steer": 0.1, "waypoint_m": 1.0, "target_share": None,
+                                       "infraction": True}
     card = (tasks_corpus / "README.md").read_text()
     assert "## Tasks 2 and 3" in card and "probability 0.2" in card and "shares of all error rows" in card
 

@@ -1,0 +1,110 @@
+"""Closed-loop (DAgger) error data (docs/mining.md): the base driver drives benchmark routes in the simulator, the
+expert's control replacing its own at a share `beta` of its calls, while every frame is labelled with what the
+expert would have done there (its control, and the waypoints of its rollout from that state: labels.expert_rollout).
+The error data then holds the states the driver gets itself into, which offline mining over the expert's own
+routes never sees.
+
+    <out>/eval/          the evaluation (pd-eval's layout: results.json, logs/*.mcap, ordinary route logs that
+                         `pd-describe <out>/eval` reads; each seed's frames are a run of their own, eval-seedN)
+    <out>/mined.parquet  per frame: the driver's output and its deviations from the expert's labels, as offline
+                         mining writes them, plus `before_infraction` (the frame lies within BEFORE_INFRACTION_S
+                         of an infraction the driver went on to commit)
+    <out>/mined.json     what it was mined from: the checkpoint and its hash, the benchmark, seeds and beta
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from promptdrive.collector.errors import BadValue
+from promptdrive.collector.outputs import claim_output
+
+from .mine import MINED, MINED_FILE, MINED_FORMAT, MINED_INFO, MINED_VERSION, deviations, pid_controls
+
+BEFORE_INFRACTION_S = 2.0  # [s] frames this close before an infraction are marked
+EVAL_DIR = "eval"
+
+
+def mine_closed_loop(bench, ckpt: str, out: Path, seeds: list[int], beta: float = 0.5, workers: int = 1,
+                     agent_hz: float = 10.0, device: str = "cpu", quiet: bool = False) -> dict:
+    """Drive `bench` with the driver checkpoint under DAgger mixing `beta`, then mine the logs; returns mined.json.
+    Resumes: the evaluation resumes route by route, and the table is made again from the logs."""
+    from promptdrive.datasets.format import sha256_of
+
+    from .agents import AgentSpec, trained_checkpoint
+    from .run import LOGS_DIR, evaluate
+
+    if not 0.0 <= beta < 1.0:
+        raise BadValue(f"--beta {beta}: must be in [0, 1) (the share of agent calls the expert takes over)")
+    out = claim_output(out, MINED)
+    path, _ = trained_checkpoint(ckpt, "driver")
+    results = evaluate(bench, AgentSpec("driver", ckpt, device), seeds, out / EVAL_DIR, workers,
+                       agent_hz=agent_hz, quiet=quiet, dagger_beta=beta)
+    table = mined_table(sorted((out / EVAL_DIR / LOGS_DIR).glob("*.mcap")))
+    tmp = out / f".{MINED_FILE}.tmp-{os.getpid()}"
+    pq.write_table(table, tmp)
+    os.replace(tmp, out / MINED_FILE)
+    g = results["_checkpoint"]["global_record"]
+    meta = {"format": MINED_FORMAT, "version": MINED_VERSION, "kind": "closed-loop", "benchmark": bench.name,
+            "benchmark_checksum": bench.checksum, "seeds": seeds, "beta": beta, "agent_hz": agent_hz,
+            "rows": table.num_rows, "before_infraction": int(np.sum(table.column("before_infraction"))),
+            "driving_score": g.get("scores_mean", {}).get("score_composed"), "split": "closed-loop",
+            "checkpoint": str(path), "checkpoint_sha256": sha256_of(Path(path) / "model.safetensors"),
+            "corpus": None, "corpus_info_sha256": None, "eval": str(out / EVAL_DIR)}
+    tmp = out / f".{MINED_INFO}.tmp-{os.getpid()}"
+    tmp.write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
+    os.replace(tmp, out / MINED_INFO)
+    return meta
+
+
+def mined_table(logs: list[Path]) -> pa.Table:
+    """The mined rows of DAgger logs: per frame, the driver's answer in force (its waypoints, its control head's
+    control, its uncertainty), the PID's controls of its waypoints, the deviations from the frame's expert labels,
+    and whether an infraction follows within BEFORE_INFRACTION_S."""
+    from mcap.reader import make_reader
+
+    from promptdrive.collector.logformat import TOPIC_AGENT
+    from promptdrive.collector.reader import RouteLog
+
+    columns: dict[str, list] = {k: [] for k in ("sample_id", "waypoints", "own", "uncertainty", "speed", "truth_wp",
+                                                "truth_ctl", "before_infraction")}
+    for path in logs:
+        log = RouteLog(path)
+        if json.loads(log.metadata.get("labels", "{}")).get("kind") != "dagger":
+            raise BadValue(f"{path}: not a DAgger log (its labels are the driven path, not the expert's rollout)")
+        with open(path, "rb") as f:
+            answers = {m.log_time: json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=[TOPIC_AGENT])}
+        frames = list(log.frames(sensors=False))
+        infractions = sorted(float(i["time"]) for fr in frames for i in fr.infractions)
+        for frame in frames:
+            answer = answers.get(frame.log_time_ns, {})
+            if len(answer.get("waypoints", [])) != 4 or len(answer.get("own_control", [])) != 3:
+                continue  # before the driver's first answer
+            ahead = [t for t in infractions if 0.0 <= t - frame.time <= BEFORE_INFRACTION_S]
+            columns["sample_id"].append(f"{frame.run}/{frame.route:05d}/{frame.index:05d}")  # facts.sample_id's
+            columns["waypoints"].append(answer["waypoints"])
+            columns["own"].append(answer["own_control"])
+            columns["uncertainty"].append(answer.get("uncertainty") or 0.0)
+            columns["speed"].append(frame.ego.speed)
+            columns["truth_wp"].append(frame.waypoints)
+            columns["truth_ctl"].append([frame.ego.steer, frame.ego.throttle, frame.ego.brake])
+            columns["before_infraction"].append(bool(ahead))
+    waypoints = np.asarray(columns["waypoints"], np.float32).reshape(-1, 4, 2)
+    own = np.asarray(columns["own"], np.float32).reshape(-1, 3)
+    pid = pid_controls(waypoints, np.asarray(columns["speed"], np.float32))
+    dev = deviations(waypoints, own, pid, np.asarray(columns["truth_wp"], np.float32).reshape(-1, 4, 2),
+                     np.asarray(columns["truth_ctl"], np.float32).reshape(-1, 3))
+    return pa.table({
+        "sample_id": columns["sample_id"],
+        "waypoints": pa.array(waypoints.tolist(), type=pa.list_(pa.list_(pa.float32(), 2), 4)),
+        "steer": own[:, 0], "throttle": own[:, 1], "brake": own[:, 2],
+        "pid_steer": pid[:, 0], "pid_throttle": pid[:, 1], "pid_brake": pid[:, 2],
+        "uncertainty": np.asarray(columns["uncertainty"], np.float32), **dev,
+        "before_infraction": pa.array(columns["before_infraction"], pa.bool_()),
+    })

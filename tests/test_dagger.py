@@ -1,0 +1,117 @@
+"""Closed-loop (DAgger) mining on real routes: frames labelled with what the expert would do where another agent
+drives, the expert's rollout against its own driving, the mixing, the mined table and its corpus."""
+
+import json
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from promptdrive.collector.backends.sumo import SumoBackend
+from promptdrive.collector.config import CollectConfig, RouteSpec
+from promptdrive.collector.logformat import TOPIC_AGENT, TOPIC_EXPERT
+from promptdrive.collector.reader import RouteLog
+from promptdrive.collector.runner import run_route
+
+from eval_agents import StopsForever
+
+SPEC = RouteSpec(index=0, simulator="sumo", town="grid-v1", seed=5, length_m=150.0, density="low",
+                 weather="clear_noon")
+CONFIG = CollectConfig(routes=1, towns=["grid-v1"], seed=5, sensors="none", scenarios="none")
+
+
+def messages(path, topic):
+    with open(path, "rb") as f:
+        return [json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=[topic])]
+
+
+@pytest.fixture(scope="module")
+def backend():
+    b = SumoBackend()
+    yield b
+    b.close()
+
+
+class Expertish(StopsForever):
+    """An agent that stands still; DAgger's expert is what drives the route wherever beta lets it."""
+
+
+def test_where_the_agent_drives_the_frames_hold_the_experts_control(backend, tmp_path):
+    log = tmp_path / "a.mcap"
+    run_route(backend, SPEC, CONFIG, "dagger", log, agent=Expertish(), agent_hz=10, dagger_beta=0.0)
+    frames = list(RouteLog(log).frames(sensors=False))
+    expert = messages(log, TOPIC_EXPERT)
+    agent = messages(log, TOPIC_AGENT)
+    assert json.loads(RouteLog(log).metadata["labels"]) == {"kind": "dagger", "beta": 0.0,
+                                                            "waypoints": "expert_rollout"}
+    moving = 0
+    for frame, decision, answer in zip(frames, expert, agent):
+        assert [frame.ego.steer, frame.ego.throttle, frame.ego.brake] == pytest.approx(decision["control"], abs=1e-5)
+        assert answer["brake"] == 1.0  # the agent braked and drove: the car never moved
+        assert frame.ego.speed < 0.1
+        moving += frame.ego.throttle > 0 and frame.waypoints[3][0] > 1.0  # the expert would drive off
+    assert moving >= len(frames) - 2  # every frame teaches driving off, not the agent's standing still
+
+
+def test_the_experts_rollout_follows_where_the_expert_drives(backend, tmp_path):
+    """beta near 1: the expert drives, so its rollout from each frame should be the path the car then took."""
+    log = tmp_path / "b.mcap"
+    run_route(backend, SPEC, CONFIG, "dagger", log, agent=Expertish(), agent_hz=10, dagger_beta=0.999999)
+    from promptdrive.collector.labels import future_waypoints
+
+    frames = list(RouteLog(log).frames(sensors=False))
+    trajectory = [(f.ego.x, f.ego.y, f.ego.yaw) for f in frames]  # at 2 Hz; the waypoints are 0.5 s apart
+    errors = []
+    for k, frame in enumerate(frames[:-4]):
+        driven, _ = future_waypoints(trajectory, k, 1)
+        errors.append(np.abs(np.array(frame.waypoints) - np.array(driven)).max())
+    assert len(errors) > 20 and np.median(errors) < 0.3 and np.mean(np.array(errors) < 1.0) > 0.9
+
+
+def test_the_mixing_is_the_share_beta_of_the_calls_and_the_same_every_run(backend, tmp_path):
+    from promptdrive.collector.runner import _draw
+
+    share = np.mean([_draw(5, 0, t) < 0.3 for t in range(4000)])
+    assert abs(share - 0.3) < 0.03
+    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    for log in (a, b):
+        run_route(backend, SPEC, CONFIG, "dagger", log, agent=Expertish(), agent_hz=10, dagger_beta=0.5)
+    runs = [[(f.ego.x, f.ego.y, f.ego.speed, f.ego.throttle, f.waypoints) for f in RouteLog(p).frames(sensors=False)]
+            for p in (a, b)]
+    assert runs[0] == runs[1]  # the same draws, the same drive (the logs differ only in the agent's latency)
+    speeds = [f.ego.speed for f in RouteLog(a).frames(sensors=False)]
+    assert max(speeds) > 1.0  # the expert's half of the calls moves the car the agent would keep standing
+
+
+@pytest.mark.slow
+def test_closed_loop_mining_writes_error_data_that_describes_into_tasks(tmp_path, capsys):
+    torch = pytest.importorskip("torch")  # noqa: F841
+    from dataclasses import replace
+
+    from promptdrive.collector.collect import collect
+    from promptdrive.datasets.format import open_corpus
+    from promptdrive.descriptor.pd_describe import main as describe
+    from promptdrive.evaluator.benchmarks import BENCHMARKS
+    from promptdrive.evaluator.dagger import mine_closed_loop
+    from promptdrive.evaluator.mine import read_mined
+    from promptdrive.evaluator.pd_mine import main as pd_mine
+    from promptdrive.trainer.pd_train import main as train
+
+    collect(CollectConfig(routes=2, towns=["grid-small-v1"], route_length=100.0, seed=3), tmp_path / "run", 1,
+            quiet=True)
+    assert describe([str(tmp_path / "run"), "--out", str(tmp_path / "c"), "--quiet", "--workers", "1"]) == 0
+    assert train(["driver", "--data", str(tmp_path / "c"), "--out", str(tmp_path / "ck"), "--steps", "2",
+                  "--quiet", "--workers", "0"]) == 0
+    bench = BENCHMARKS["smoke"]
+    bench = replace(bench, routes=bench.routes[:1])
+    meta = mine_closed_loop(bench, str(tmp_path / "ck"), tmp_path / "m", [0], beta=0.5, agent_hz=5, quiet=True)
+    info, table = read_mined(tmp_path / "m")
+    assert info["kind"] == "closed-loop" and table.num_rows == meta["rows"] > 10
+    assert meta["before_infraction"] == int(np.sum(table.column("before_infraction")))
+    assert describe([str(tmp_path / "m" / "eval"), "--out", str(tmp_path / "c3"), "--tasks", "1,2,3", "--errors",
+                     str(tmp_path / "m"), "--quiet", "--workers", "1"]) == 0
+    c3 = open_corpus(tmp_path / "c3")
+    assert c3.error_data["frames"] == table.num_rows and int(c3.task_counts["1"]) >= table.num_rows
+    assert pd_mine(["--closed-loop", "--ckpt", str(tmp_path / "ck"), "--out", str(tmp_path / "x"),
+                    "--beta", "1.5"]) == 2
+    assert "--beta 1.5: must be in [0, 1)" in capsys.readouterr().err
