@@ -29,6 +29,7 @@ CLASS_COLOURS = {  # RGBA of each object class's cube
 }
 CUBE_LIFETIME_NS = 600_000_000  # how long Foxglove shows a cube (frames are 0.5 s apart at 2 Hz)
 ROUTE_LINE_EVERY = 2  # every other dense route point (1 m apart) draws the route's line
+PRIMITIVES = ("arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts", "models")  # a SceneEntity's
 CAMERA_IMAGE_FRAME = "camera_front"  # /camera/front's frame: the centre camera's optical frame
 
 
@@ -58,25 +59,28 @@ def frame_views(t: float, ego: EgoState, latitude: float, longitude: float, acto
 
 def _cube(a: Actor, t: float) -> dict:
     r, g, b, alpha = CLASS_COLOURS[a.cls]
-    return {
-        "timestamp": stamp(t), "frame_id": WORLD_FRAME, "id": a.id, "lifetime": {"sec": 0, "nsec": CUBE_LIFETIME_NS},
-        "frame_locked": False, "metadata": [{"key": "class", "value": a.cls}],
-        "cubes": [{"pose": {"position": {"x": rounded(a.x), "y": rounded(a.y), "z": rounded(a.height / 2)},
-                            "orientation": yaw_quaternion(a.yaw)},
-                   "size": {"x": rounded(a.length, 2), "y": rounded(a.width, 2), "z": rounded(a.height, 2)},
-                   "color": {"r": r, "g": g, "b": b, "a": alpha}}],
-    }
+    return _entity(t, a.id, CUBE_LIFETIME_NS, False, [{"key": "class", "value": a.cls}], cubes=[{
+        "pose": {"position": {"x": rounded(a.x), "y": rounded(a.y), "z": rounded(a.height / 2)},
+                 "orientation": yaw_quaternion(a.yaw)},
+        "size": {"x": rounded(a.length, 2), "y": rounded(a.width, 2), "z": rounded(a.height, 2)},
+        "color": {"r": r, "g": g, "b": b, "a": alpha}}])
 
 
 def route_line(route: Route) -> dict:
     """/map/route at t = 0: the dense route as a green line in the map frame."""
     line = [{"x": rounded(p[0]), "y": rounded(p[1]), "z": 0.0} for p in route.dense[::ROUTE_LINE_EVERY]]
-    return {"deletions": [], "entities": [{
-        "timestamp": stamp(0.0), "frame_id": WORLD_FRAME, "id": "route", "lifetime": {"sec": 0, "nsec": 0},
-        "frame_locked": True, "metadata": [], "cubes": [],
-        "lines": [{"type": 0, "pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": yaw_quaternion(0.0)},
-                   "thickness": 0.3, "scale_invariant": False, "points": line,
-                   "color": {"r": 0.1, "g": 0.9, "b": 0.2, "a": 0.8}}]}]}
+    return {"deletions": [], "entities": [_entity(0.0, "route", 0, True, [], lines=[{
+        "type": 0, "pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": yaw_quaternion(0.0)},
+        "thickness": 0.3, "scale_invariant": False, "points": line, "color": {"r": 0.1, "g": 0.9, "b": 0.2, "a": 0.8},
+        "colors": [], "indices": []}])]}
+
+
+def _entity(t: float, entity_id: str, lifetime_ns: int, frame_locked: bool, metadata: list, **primitives) -> dict:
+    """A SceneEntity as Foxglove's schema has it: every primitive list written (its schema requires them all),
+    empty where the entity draws none."""
+    return {"timestamp": stamp(t), "frame_id": WORLD_FRAME, "id": entity_id,
+            "lifetime": {"sec": 0, "nsec": lifetime_ns}, "frame_locked": frame_locked, "metadata": metadata,
+            **{k: primitives.get(k, []) for k in PRIMITIVES}}
 
 
 # --- sensors (protobuf) ----------------------------------------------------------------------------------------------

@@ -348,10 +348,15 @@ SCHEMAS: dict[str, dict] = {
         "entities": {"type": "array", "items": _obj({
             "timestamp": _TIME, "frame_id": _STR, "id": _STR, "lifetime": _TIME, "frame_locked": _BOOL,
             "metadata": {"type": "array", "items": _obj({"key": _STR, "value": _STR})},
+            "arrows": {"type": "array"},  # Foxglove's schema requires every primitive list; the log's stay empty
             "cubes": {"type": "array", "items": _obj({"pose": _POSE, "size": _VEC3, "color": _COLOR})},
+            "spheres": {"type": "array"}, "cylinders": {"type": "array"},
             "lines": {"type": "array", "items": _obj({
                 "type": _INT, "pose": _POSE, "thickness": _NUM, "scale_invariant": _BOOL,
-                "points": {"type": "array", "items": _VEC3}, "color": _COLOR}, required=False)},
+                "points": {"type": "array", "items": _VEC3}, "color": _COLOR,
+                "colors": {"type": "array", "items": _COLOR}, "indices": {"type": "array", "items": _INT}},
+                required=False)},
+            "triangles": {"type": "array"}, "texts": {"type": "array"}, "models": {"type": "array"},
         }, required=False)},
     }),
     **{name: record.schema() for name, record in RECORDS.items()},

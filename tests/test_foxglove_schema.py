@@ -88,13 +88,6 @@ OFFICIAL = {
         optional={"heading": _NUM, "velocity": VECTOR3, "color": COLOR, "metadata": array(KEY_VALUE)}),
 }
 
-# /perception/scene and /map/route leave out the primitives they do not draw and a line's colors and indices; the
-# log registers Foxglove's SceneUpdate as the subset it writes (collector/logformat.py), and test_log.py checks every
-# message against that subset, so both change together (see docs/log-format.md, Foxglove views).
-SCENE_PENDING = pytest.mark.xfail(strict=True, reason="the SceneUpdate messages and the schema logformat.py "
-                                  "registers for them are the subset the log writes")
-
-
 @pytest.fixture(scope="module")
 def log(tmp_path_factory):
     out = tmp_path_factory.mktemp("fox") / "run"
@@ -133,7 +126,7 @@ def test_the_official_schemas_here_are_valid_json_schemas():
 
 @pytest.mark.parametrize("name", [
     "foxglove.FrameTransform", "foxglove.PoseInFrame", "foxglove.LocationFix",
-    pytest.param("foxglove.SceneUpdate", marks=SCENE_PENDING),
+    "foxglove.SceneUpdate",
 ])
 def test_every_message_of_a_foxglove_json_topic_matches_foxglove_s_own_schema(log, name):
     seen = 0

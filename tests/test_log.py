@@ -242,7 +242,7 @@ def test_the_schemas_derived_from_the_records_are_the_ones_version_2_registers()
         "foxglove.FrameTransform": "730bb4b2ac30cab2",
         "foxglove.LocationFix": "6225a05e19c4043f",
         "foxglove.PoseInFrame": "7a3a29566982e46e",
-        "foxglove.SceneUpdate": "3e0314d27c196a78",
+        "foxglove.SceneUpdate": "5db77fa0c86f2ae1",  # + the primitive lists and line colors (appended)
         "promptdrive.Affordances": "42e60a8556494a60",
         "promptdrive.AgentOutput": "eb9565677170f194",  # + uncertainty_triggered, own_control (appended)
         "promptdrive.EgoState": "d520387e96c116c0",
