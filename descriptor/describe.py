@@ -33,7 +33,8 @@ import numpy as np
 import pyarrow as pa
 from tqdm import tqdm
 
-from promptdrive.collector.errors import BadValue, PromptDriveError, worker_pool
+from promptdrive.collector.engine import map_jobs
+from promptdrive.collector.errors import BadValue, PromptDriveError
 from promptdrive.collector.logformat import Frame
 from promptdrive.collector.outputs import OutputKind, claim_output
 from promptdrive.collector.reader import LogError, RouteLog
@@ -122,8 +123,11 @@ def describe_run(run: Path, out: Path, templates: Path | None = None, test_towns
 
 
 def build_corpus(run: Path, out: Path, templates: Path | None = None, test_towns: tuple[str, ...] = (),
-                 quiet: bool = False, workers: int = 1, sampling: Sampling = Sampling()) -> Build:
+                 quiet: bool = False, workers: int = 1, sampling: Sampling = Sampling(), engine: str = "pool",
+                 ray_address: str | None = None) -> Build:
     """Build the corpus of `run` into `out`, resuming an interrupted build of the same `out` (module docstring).
+    Logs are described by `workers` processes of `engine` (collector/engine.py: the local pool or Ray tasks); the
+    corpus does not depend on either.
 
     A log that cannot be read is skipped whole and listed in info.json."""
     run = Path(run)
@@ -145,7 +149,7 @@ def build_corpus(run: Path, out: Path, templates: Path | None = None, test_towns
             raise BuildBusy(f"{out}: another pd-describe is building it ({work} is locked)") from None
         try:
             build = _build(run, out, logs, renderer, templates, test_towns, key, work, quiet, workers, sampling,
-                           errors)
+                           errors, engine, ray_address)
         except BaseException:
             if not any(parts.glob("*.json")):  # nothing finished to resume from: leave no litter
                 shutil.rmtree(work, ignore_errors=True)
@@ -170,7 +174,8 @@ WORK = OutputKind("describe work folder", f"one holds only {', '.join(sorted(_WO
                   lambda folder: {p.name for p in folder.iterdir()} <= _WORK_ENTRIES)
 
 
-def _build(run, out, logs, renderer, templates, test_towns, key, work, quiet, workers, sampling, errors) -> Build:
+def _build(run, out, logs, renderer, templates, test_towns, key, work, quiet, workers, sampling, errors, engine,
+           ray_address) -> Build:
     calibration = run_calibration(run, logs)  # before any work: a run of two geometries is refused
     parts = work / "parts"
     for stale in parts.glob("*.tmp-*"):  # left by a killed worker
@@ -193,10 +198,9 @@ def _build(run, out, logs, renderer, templates, test_towns, key, work, quiet, wo
     task_rows = {str(t): 0 for t in sampling.mix.tasks}
     build = Build(info)
     jobs = [(path, parts / f"{path.stem}.arrow", key, templates, test_towns, sampling) for path in logs]
-    pool = worker_pool(workers) if workers > 1 and len(logs) > 1 else None
     bar = tqdm(total=len(jobs), unit="log", desc="describe", disable=quiet, file=sys.stderr)
     try:
-        for part in (pool.imap(describe_log, jobs) if pool is not None else map(describe_log, jobs)):
+        for part in map_jobs(describe_log, jobs, engine, workers, ray_address):
             if part["reused"]:
                 build.reused += 1
             else:
@@ -234,9 +238,6 @@ def _build(run, out, logs, renderer, templates, test_towns, key, work, quiet, wo
             w.abort()
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    finally:
-        if pool is not None:
-            pool.terminate()
     return build
 
 

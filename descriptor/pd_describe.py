@@ -28,6 +28,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--test-towns", default="", help="comma-separated towns held out as the test split")
     p.add_argument("--workers", type=int, default=2,
                    help="processes describing logs (the output does not depend on it)")
+    p.add_argument("--engine", default="pool", help="where logs are described: pool (local processes) | ray (Ray "
+                   "tasks; pip install 'promptdrive[ray]'); the corpus is the same")
+    p.add_argument("--ray-address", default=None, help="with --engine ray: the cluster (host:port or auto; "
+                   "default: a local Ray of --workers CPUs)")
     p.add_argument("--bev", action="store_true", help="fill the lidar_bev column (TransFuser's 2×256×256 BEV, "
                    "made from the range image, which the trainer decodes itself; large)")
     p.add_argument("--cruise-keep", type=float, default=1.0, help="share of repetitive cruising frames kept, "
@@ -98,8 +102,11 @@ def main(argv: list[str] | None = None) -> int:
         mix = TaskMix(tasks, parse_mix(args.mix), args.error_share, args.keep_share, args.task_seed)
         sampling = Sampling(args.bev, args.cruise_keep, args.cruise_seed, mix, tuple(args.errors),
                             parse_rule(args.error_rule))
+        from promptdrive.collector.engine import check_engine
+
+        check_engine(args.engine, args.ray_address)
         build = build_corpus(args.source, out, args.templates, tests, quiet=args.quiet, workers=args.workers,
-                             sampling=sampling)
+                             sampling=sampling, engine=args.engine, ray_address=args.ray_address)
     except PromptDriveError as e:
         print(f"pd-describe: error: {e}", file=sys.stderr)
         return 2

@@ -68,6 +68,18 @@ def test_ray_writes_the_logs_and_index_of_the_pool_byte_for_byte(runs):
     assert [r["status"] for r in _index(on_ray)] == ["ok", "ok"]
 
 
+def test_pd_describe_on_ray_writes_the_shards_of_the_pool_byte_for_byte(runs, tmp_path):
+    from promptdrive.datasets.format import open_corpus
+    from promptdrive.descriptor.pd_describe import main as describe
+
+    pool, _ = runs
+    for engine in ("pool", "ray"):
+        assert describe([str(pool), "--out", str(tmp_path / engine), "--workers", "2", "--engine", engine,
+                         "--quiet"]) == 0
+    shards = [[s["sha256"] for s in open_corpus(tmp_path / e).shards] for e in ("pool", "ray")]
+    assert shards[0] == shards[1] and shards[0]
+
+
 def test_a_rerun_on_ray_skips_finished_routes_and_redoes_a_missing_one(runs):
     _, on_ray = runs
     kept = on_ray / "routes" / "route-00000.mcap"
