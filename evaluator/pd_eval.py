@@ -39,6 +39,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seeds", type=int, default=3, help="evaluation seeds (the traffic changes, the routes do not)")
     r.add_argument("--out", type=Path, required=True, help="results.json and the logs of the evaluated routes")
     r.add_argument("--workers", type=int, default=1, help="worker processes, one simulator (and agent) each")
+    r.add_argument("--engine", default="pool", help="where routes run: pool (local processes) | ray (Ray tasks; "
+                   "pip install 'promptdrive[ray]'); the results are the same")
+    r.add_argument("--ray-address", default=None, help="with --engine ray: the cluster (host:port or auto; "
+                   "default: a local Ray of --workers CPUs)")
     r.add_argument("--agent-hz", type=float, default=10.0, help="agent calls per simulated second (controls held "
                    "in between; the simulation ticks at 20 Hz)")
     r.add_argument("--agent-timeout", type=float, default=30.0, help="seconds an agent call may take before its "
@@ -136,8 +140,12 @@ def _run(args) -> int:
         raise BadValue(f"--limit must be ≥ 0, got {args.limit}")
     if args.limit:
         bench = replace(bench, name=f"{bench.name}[:{args.limit}]", routes=bench.routes[:args.limit])
+    from promptdrive.collector.engine import check_engine
+
+    check_engine(args.engine, args.ray_address)
     results = evaluate(bench, spec, list(range(args.seeds)), args.out, args.workers,
-                       args.sensors, args.agent_hz, args.agent_timeout or None, args.quiet)
+                       args.sensors, args.agent_hz, args.agent_timeout or None, args.quiet,
+                       engine=args.engine, ray_address=args.ray_address)
     g = results["_checkpoint"]["global_record"]
     m, s = g["scores_mean"], g["scores_std_dev"]
     print(f"{args.agent} on {args.bench} ({args.seeds} seeds): DS {m['score_composed']:.1f} ± "

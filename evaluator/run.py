@@ -22,7 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from promptdrive.collector.config import CollectConfig, RouteSpec
-from promptdrive.collector.errors import worker_pool
+from promptdrive.collector.engine import map_jobs
 from promptdrive.collector.infractions import INFRACTION_KINDS
 from promptdrive.collector.outputs import OutputKind, OutputRefused, claim_output, read_json_object
 from promptdrive.collector.reader import LogError, RouteLog
@@ -208,7 +208,8 @@ def _write_results(out: Path, results: dict) -> None:
 
 def evaluate(bench: Benchmark, spec: AgentSpec, seeds: list[int], out: Path, workers: int = 1,
              sensors: str = "all", agent_hz: float = 10.0, agent_timeout: float | None = 30.0,
-             quiet: bool = False, dagger_beta: float | None = None) -> dict:
+             quiet: bool = False, dagger_beta: float | None = None, engine: str = "pool",
+             ray_address: str | None = None) -> dict:
     """Run (or resume) the evaluation into `out`; returns the results (also in out/results.json). `dagger_beta`:
     DAgger mining's mixing (runner.run_route), recorded in the settings."""
     out = claim_output(out, EVALUATION)
@@ -239,21 +240,14 @@ def evaluate(bench: Benchmark, spec: AgentSpec, seeds: list[int], out: Path, wor
     bar = tqdm(total=len(records) + len(jobs), initial=len(records), unit="route", desc=f"pd-eval {spec.name}",
                disable=quiet, file=sys.stderr, dynamic_ncols=True)
     workers = max(1, min(workers, len(jobs) or 1))
-    pool = worker_pool(workers, _worker_init) if workers > 1 else None
     try:
-        results_iter = pool.imap_unordered(_eval_one, jobs) if pool is not None else map(_eval_one, jobs)
-        for record in results_iter:
+        for record in map_jobs(_eval_one, jobs, engine, workers, ray_address, _worker_init, ordered=False):
             records.append(record)
             _write_results(out, results_of(bench, spec, seeds, records, settings,
                                            wall_before + time.perf_counter() - started))
             bar.set_postfix_str(f"last {record['route_id']} DS {record['scores']['score_composed']:.1f}")
             bar.update(1)
-        if pool is not None:
-            pool.close()
-            pool.join()
     finally:
-        if pool is not None:
-            pool.terminate()
         bar.close()
     results = results_of(bench, spec, seeds, records, settings, wall_before + time.perf_counter() - started)
     _write_results(out, results)
