@@ -14,7 +14,7 @@ from .run import RESULTS_FILE
 
 COLLISIONS = ("collisions_vehicle", "collisions_pedestrian", "collisions_layout")
 COLUMNS = ("method", "benchmark", "seeds", "DS", "RC", "IS", "collisions/km", "red lights/km", "off-road/km",
-           "success %", "routes", "latency p50 / p95 [ms]", "wall [min]")
+           "success %", "routes", "LM re-queries / corrections / calls", "latency p50 / p95 [ms]", "wall [min]")
 PLOTTED_INFRACTIONS = {"collisions_vehicle": "vehicle", "collisions_pedestrian": "pedestrian",
                        "collisions_layout": "static", "red_light": "red light", "stop_infraction": "stop sign",
                        "outside_route_lanes": "off-road", "route_dev": "deviation", "vehicle_blocked": "blocked",
@@ -56,6 +56,10 @@ def rows_of(evals: list[Path]) -> list[dict]:
             "red lights/km": f"{inf['red_light']:.3f}", "off-road/km": f"{inf['outside_route_lanes']:.3f}",
             "success %": f"{100 * g['success_rate']:.1f}",
             "routes": f"{data['_checkpoint']['progress'][0]}/{data['_checkpoint']['progress'][1]}",
+            # Table II's modes: how often the LM was asked again, and how often it corrected the driver.
+            "LM re-queries / corrections / calls": (
+                f"{g.get('requeries', 0)} / {g.get('uncertainty_triggers', 0)} / "
+                f"{sum(r.get('agent_calls', 0) for r in data['_checkpoint']['records'])}"),
             "latency p50 / p95 [ms]": (f"{g['agent_latency_p50_ms']:.1f} / {g.get('agent_latency_p95_ms') or 0:.1f}"
                                        if g.get("agent_latency_p50_ms") is not None else "—"),
             "wall [min]": f"{meta.get('wall_time_s', 0.0) / 60:.1f}",
