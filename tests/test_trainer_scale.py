@@ -119,7 +119,7 @@ def test_lora_trains_only_the_adapters_the_projection_and_the_encoder(small, lla
     args.remove("--quiet")  # the memory estimate is printed
     assert main(args) == 0
     err = capsys.readouterr().err
-    assert "pd-train: estimated " in err and "GB per GPU" in err or "MB per GPU" in err
+    assert "pd-train: estimated " in err and ("GB per GPU" in err or "MB per GPU" in err)
     assert "LoRA rank 4" in err and "weights " in err and "optimizer states" in err and "activations ~" in err
     model, before = built["model"], built["before"]
     trained = {n for n, p in model.named_parameters() if p.requires_grad}
@@ -404,10 +404,9 @@ def tasks_corpus(corpus, tmp_path_factory):
 
 def test_the_driver_streams_task_1_rows_and_the_lm_every_row(corpus, tasks_corpus, tmp_path):
     ids = [r["sample_id"] for r in train_rows(corpus)]
-    driver = [(i, t) for b in CorpusStream(tasks_corpus, "train", DRIVER_COLUMNS, 7, infinite=False, workers=0,
-                                           tasks=loop.stream_tasks("driver")) for i, t in zip(b["sample_id"],
-                                                                                             b["uncertainty"])]
-    assert [i for i, _ in driver] == ids[:40]
+    driver = CorpusStream(tasks_corpus, "train", DRIVER_COLUMNS, 7, infinite=False, workers=0,
+                          tasks=loop.stream_tasks("driver"))
+    assert [i for b in driver for i in b["sample_id"]] == ids[:40]
     every = CorpusStream(tasks_corpus, "train", LM_COLUMNS, 7, infinite=False, workers=0,
                          tasks=loop.stream_tasks("lm"))
     assert every.rows() == 40 * 3 + 32

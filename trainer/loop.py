@@ -140,6 +140,15 @@ def train(spec: RunSpec) -> dict:
     metrics."""
     cfg = spec.preset.train
     rank, world, local = _dist(cfg.fsdp)
+    try:
+        return _train(spec, rank, world, local)
+    finally:
+        if dist.is_initialized():  # also after an error: a later run in this process starts its own group
+            dist.destroy_process_group()
+
+
+def _train(spec: RunSpec, rank: int, world: int, local: int) -> dict:
+    cfg = spec.preset.train
     device = torch.device(spec.device or (f"cuda:{local}" if torch.cuda.is_available() else "cpu"))
     if device.type == "cuda":
         torch.cuda.set_device(device)
@@ -277,8 +286,6 @@ def train(spec: RunSpec) -> dict:
     bar.close()
     if rank == 0:
         plot_metrics(metrics_path, spec.out / PLOT_FILE)
-    if dist.is_initialized():
-        dist.destroy_process_group()
     return last
 
 
