@@ -116,7 +116,7 @@ def mine(data: Path, out: Path, predict, split: str = "train", batch_size: int =
     import torch
 
     from promptdrive.datasets.format import sha256_of
-    from promptdrive.trainer.data import DRIVER_COLUMNS, CorpusStream, require_corpus
+    from promptdrive.trainer.data import DRIVER_COLUMNS, DRIVER_TASKS, CorpusStream, require_corpus
 
     corpus = require_corpus(data)
     out = claim_output(out, MINED, {"corpus (--data)": data})
@@ -131,7 +131,7 @@ def mine(data: Path, out: Path, predict, split: str = "train", batch_size: int =
     done = sorted(parts.glob("part-*.parquet"))
     start = len(done) * PART_BATCHES
     stream = CorpusStream(data, split, DRIVER_COLUMNS, batch_size, 0, 0.0, lidar_input, infinite=False,
-                          start_batch=start, workers=0)
+                          start_batch=start, workers=0, tasks=DRIVER_TASKS)  # a frame once, by its task-1 row
     total = stream.rows()
     rows, buffer, seen = sum(pq.ParquetFile(p).metadata.num_rows for p in done), [], 0
     started = time.perf_counter()

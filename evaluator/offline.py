@@ -16,7 +16,7 @@ def offline_metrics(ckpt: str, data: Path, split: str = "validation", max_rows: 
                     batch_size: int = 16) -> dict:
     import torch
 
-    from promptdrive.trainer.data import DRIVER_COLUMNS, CorpusStream, require_corpus
+    from promptdrive.trainer.data import DRIVER_COLUMNS, DRIVER_TASKS, CorpusStream, require_corpus
 
     from .agents import DriverAgent
 
@@ -24,7 +24,7 @@ def offline_metrics(ckpt: str, data: Path, split: str = "validation", max_rows: 
 
     agent = DriverAgent(ckpt, device)
     stream = CorpusStream(data, split, DRIVER_COLUMNS, batch_size, 0, 0.0, agent.preset.encoder.lidar_input,
-                          infinite=False, workers=0)
+                          infinite=False, workers=0, tasks=DRIVER_TASKS)  # a frame once, by its task-1 row
     preds: dict[str, list[np.ndarray]] = {}
     labels, controls, true_controls = [], [], []
     rows = 0

@@ -239,3 +239,8 @@ def test_a_template_folder_without_the_task_templates_builds_task_1_only(mined, 
     assert "tasks 2 and 3 need requery.j2, correction.j2, correction_target.j2" in capsys.readouterr().err
     assert pd_describe([str(mined / "run"), "--out", str(out), "--templates", str(folder), "--quiet"]) == 0
     assert set(open_corpus(out).task_counts) == {"1"}
+
+
+def test_mining_a_tasks_corpus_sees_each_frame_once(tasks_corpus, tmp_path):
+    meta = mine(tasks_corpus, tmp_path / "m", perfect, quiet=True)
+    assert meta["rows"] == int(open_corpus(tasks_corpus).task_counts["1"])
