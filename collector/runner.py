@@ -114,7 +114,7 @@ def run_route(backend: Backend, spec: RouteSpec, config: CollectConfig, run_name
             if driver.failure:
                 break
             if dagger and driver.due(tick):
-                expert_turn = _draw(spec.seed, spec.index, tick) < dagger_beta
+                expert_turn = _draw(spec.seed if traffic_seed is None else traffic_seed, spec.index, tick) < dagger_beta
             if expert_turn:
                 applied = decision.control
             lap("agent")

@@ -59,8 +59,8 @@ WORK_SUFFIX = ".partial"  # the work folder: <out>.partial/
 _PART_COMPRESSION = "lz4"  # parts are scratch: fast to write and read back; the shards are zstd
 # Modules whose source decides a row's content: a part made by other code is not reused.
 _ROW_MODULES = ("descriptor.facts", "descriptor.render", "descriptor.codec", "descriptor.describe", "datasets.format",
-                "descriptor.language", "descriptor.tasks", "collector.reader", "collector.logformat",
-                "collector.sensors.codecs")
+                "descriptor.language", "descriptor.tasks", "evaluator.mine", "collector.reader",
+                "collector.logformat", "collector.sensors.codecs")
 BEV_GRID = BevGrid()  # TransFuser's: the grid of lidar_bev, recorded in info.json
 
 
@@ -130,7 +130,7 @@ def build_corpus(run: Path, out: Path, templates: Path | None = None, test_towns
     corpus does not depend on either.
 
     A log that cannot be read is skipped whole and listed in info.json."""
-    run = Path(run)
+    run = Path(os.path.abspath(run))  # workers elsewhere (Ray) read the same paths
     out = claim_output(out, CORPUS, {"run being described": run})
     work = work_dir(out)
     claim_output(work, WORK, {"run being described": run}, flag=f"--out {out}: the work folder")
@@ -159,9 +159,21 @@ def build_corpus(run: Path, out: Path, templates: Path | None = None, test_towns
 
 
 def run_logs(run: Path) -> list[Path]:
-    """The route logs of a pd-collect run (routes/) or of a pd-eval evaluation (logs/: DAgger mining's)."""
-    folder = run / "routes" if (run / "routes").is_dir() else run / "logs"
-    return sorted(folder.glob("*.mcap"))
+    """The route logs of a pd-collect run (routes/) or of DAgger mining's evaluation (logs/). An evaluation's logs
+    of another agent are refused: their controls and waypoints are the agent's, which a corpus would teach as the
+    expert's."""
+    if (run / "routes").is_dir():
+        return sorted((run / "routes").glob("*.mcap"))
+    logs = sorted((run / "logs").glob("*.mcap"))
+    for path in logs:
+        try:
+            labels = json.loads(RouteLog(path).metadata.get("labels", "{}"))
+        except (LogError, ValueError):
+            continue  # unreadable: describe_log skips it and says why
+        if labels.get("kind") != "dagger":
+            raise BadValue(f"{path}: an evaluation log whose labels are the agent's own driving, not the expert's; "
+                           "only the logs of pd-mine --closed-loop (DAgger) describe into a corpus")
+    return logs
 
 
 def work_dir(out: Path) -> Path:
@@ -226,6 +238,9 @@ def _build(run, out, logs, renderer, templates, test_towns, key, work, quiet, wo
             info.shards += w.close()
             info.counts[s] = sum(sh["rows"] for sh in w.shards)
         info.task_counts = task_rows
+        if info.error_data is not None and info.error_data["frames"] == 0 and build.frames:
+            raise BadValue(f"--errors {', '.join(str(p) for p in sampling.errors)}: none of its sample ids is a frame "
+                           f"of {run} (mined from another run?)")
         write_atomic(tmp / INFO_FILE, info.to_json())
         write_card(tmp, info, out.name)  # its statistics and plots read back from the closed shards
         if out.exists():

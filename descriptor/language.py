@@ -138,7 +138,9 @@ def reason_lead(reason: str) -> str | None:
 # --- tasks 2 and 3: what a driving model's proposal does, and what is wrong with it -----------------------------
 # What a proposal's controls do (an ACTIONS key, facts.action_of), said of the proposal.
 PROPOSAL_VERBS = {"hold": "stays stopped", "brake": "brakes", "coast": "rolls on without throttle",
-                  "accelerate": "accelerates", "keep": "keeps its speed"}
+                  "accelerate": "accelerates", "keep": "keeps its speed",
+                  "mixed": "presses the throttle and the brake at once"}
+INFRACTION_AHEAD = "what it does leads into an infraction within 2 s"  # closed-loop data (evaluator/dagger.py)
 STEER_STRAIGHT = 0.02  # |steer| below this steers straight on
 WAYPOINT_HORIZON = 3  # the 2 s waypoint: the one the error rule measures
 
@@ -150,6 +152,8 @@ def proposal_action(f: Facts, p, codec: NumberCodec) -> str:
     from .facts import STOPPED_SPEED
 
     throttle, brake = (codec.rounded("control", v) for v in (p.throttle, p.brake))
+    if brake > 0 and throttle > 0:  # a regression head does this; the expert never does
+        return "mixed"
     if brake > 0:
         return "hold" if f.speed < STOPPED_SPEED else "brake"
     return "accelerate" if throttle > 0 else "coast"
@@ -161,24 +165,25 @@ def steer_direction(steer: float) -> str:
 
 def proposal_faults(f: Facts, p, fired: str, codec: NumberCodec) -> list[str]:
     """What is wrong with a driving model's proposal `p` (waypoints, steer, throttle, brake), one clause per part of
-    the error rule that fired ("pedal", "steer", "waypoint"; "infraction", one ahead in closed-loop data, is no
-    fault of this frame's and says nothing), each said from the frame's facts: the proposal's own action against
-    the expert's (with its reason), its steer direction against the expert's, its 2 s waypoint against the
-    expert's. No clause puts a number right after a control's name, so the codec reads the target's
-    action and nothing else."""
+    the error rule that fired ("pedal", "steer", "waypoint"; "infraction" in closed-loop data), each said from the
+    frame's facts: the proposal's own action against the expert's (with its reason; the pedal further off when
+    both act alike), its steer direction against the expert's, its 2 s waypoint against the expert's, and that an
+    infraction followed within 2 s (what the log shows happened). No clause puts a number right after a control's
+    name, so the codec reads the target's action and nothing else."""
     parts = set(filter(None, fired.split(",")))
     out = []
     steer, throttle, brake = (codec.rounded("control", v) for v in (p.steer, p.throttle, p.brake))  # as the prompt says
     if "pedal" in parts:
         mine = proposal_action(f, p, codec)
+        right_throttle, right_brake = codec.rounded("control", f.throttle), codec.rounded("control", f.brake)
         same = {mine, f.action} <= {"hold", "brake"} or {mine, f.action} <= {"accelerate", "keep"}
         if not same:
             out.append(f"it {PROPOSAL_VERBS[mine]} where I should be {reason_text(f, codec)}")
-        elif brake > 0 or f.brake > 0:
-            how = "too hard" if brake > f.brake else "too softly"
+        elif abs(brake - right_brake) >= abs(throttle - right_throttle):  # the pedal that is further off
+            how = "too hard" if brake > right_brake else "too softly"
             out.append(f"it brakes {how}: I should be {reason_text(f, codec)}")
         else:
-            how = "too hard" if throttle > f.throttle else "too gently"
+            how = "too hard" if throttle > right_throttle else "too gently"
             out.append(f"it accelerates {how}: I should be {reason_text(f, codec)}")
     if "steer" in parts:
         mine, right = steer_direction(steer), steer_direction(f.steer)
@@ -197,4 +202,6 @@ def proposal_faults(f: Facts, p, fired: str, codec: NumberCodec) -> list[str]:
         else:
             side = "left" if py > ey else "right"
             out.append(f"its path ends {d(abs(py - ey))} too far to the {side}")
+    if "infraction" in parts:
+        out.append(INFRACTION_AHEAD)
     return out

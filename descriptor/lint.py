@@ -25,7 +25,8 @@ from promptdrive.collector.reader import RouteLog
 from .codec import NUMBER, NumberCodec
 from .facts import Facts, Proposal, action_of, facts_of
 from .language import (
-    ACTION_CONTROLS, BEARING_TEXT, PROPOSAL_VERBS, REASON_LEADS, STEER_STRAIGHT, WAYPOINT_HORIZON, WEATHER_TEXT,
+    ACTION_CONTROLS, BEARING_TEXT, INFRACTION_AHEAD, PROPOSAL_VERBS, REASON_LEADS, STEER_STRAIGHT, WAYPOINT_HORIZON,
+    WEATHER_TEXT,
 )
 from .render import DEFAULT_DIR, MM_TOKENS, TASK_TEMPLATE_NAMES, Rendered, Renderer
 
@@ -205,19 +206,18 @@ def correction_checks(facts: Facts, target: str, proposal: Proposal, fired: str,
     directions and path lengths are the proposal's and the expert's."""
     out = []
     corrects = bool(_FAULT_ACTION.search(target) or _FAULT_PEDAL.search(target) or _FAULT_STEER.search(target)
-                    or _FAULT_PATH.search(target) or _FAULT_SIDE.search(target))
-    said = set(filter(None, fired.split(","))) - {"infraction"}  # an infraction ahead is no fault of this frame's
-    out.append(("correction", "" if corrects == bool(said) else
+                    or _FAULT_PATH.search(target) or _FAULT_SIDE.search(target) or INFRACTION_AHEAD in target)
+    out.append(("correction", "" if corrects == bool(fired) else
                 f"{'corrects' if corrects else 'keeps'} a proposal where the rule fired {fired!r}"))
     steer, throttle, brake = (codec.rounded("control", v) for v in (proposal.steer, proposal.throttle, proposal.brake))
     for verb in _FAULT_ACTION.findall(target):
         action = _FAULT_VERBS[verb]
-        throttle_on, brake_on = ACTION_CONTROLS[action]
-        ok = (throttle > 0, brake > 0) == (throttle_on, brake_on) or (action == "coast" and throttle == 0
-                                                                       and brake == 0)
+        throttle_on, brake_on = ACTION_CONTROLS.get(action, (True, True))  # mixed: both pedals
+        ok = (throttle > 0, brake > 0) == (throttle_on, brake_on)
         out.append(("correction", "" if ok else f"says the proposal {verb}, its throttle {throttle}, brake {brake}"))
     for pedal, how in _FAULT_PEDAL.findall(target):
         mine, right = (brake, facts.brake) if pedal == "brakes" else (throttle, facts.throttle)
+        right = codec.rounded("control", right)
         ok = (mine > right) == (how == "too hard")
         out.append(("correction", "" if ok else f"says it {pedal} {how}: {mine} against the expert's {right}"))
     for direction, how, side in _FAULT_STEER.findall(target):

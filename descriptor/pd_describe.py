@@ -100,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError:
             raise BadValue(f"--tasks {args.tasks}: expected task numbers like 1,2,3") from None
         mix = TaskMix(tasks, parse_mix(args.mix), args.error_share, args.keep_share, args.task_seed)
-        sampling = Sampling(args.bev, args.cruise_keep, args.cruise_seed, mix, tuple(args.errors),
+        sampling = Sampling(args.bev, args.cruise_keep, args.cruise_seed, mix, tuple(p.resolve() for p in args.errors),
                             parse_rule(args.error_rule))
         from promptdrive.collector.engine import check_engine
 

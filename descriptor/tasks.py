@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -66,8 +67,11 @@ class TaskMix:
         if error:
             if draw("error", self.seed, sample_id) >= self.error_share:
                 return []
-            task = TASK_REQUERY if draw("task", self.seed, sample_id) < self.task2 else TASK_CORRECTION
-            return [task] if task in self.tasks else []
+            if TASK_CORRECTION not in self.tasks:  # one error task built: every error row is of it
+                return [TASK_REQUERY]
+            if TASK_REQUERY not in self.tasks:
+                return [TASK_CORRECTION]
+            return [TASK_REQUERY if draw("task", self.seed, sample_id) < self.task2 else TASK_CORRECTION]
         if TASK_CORRECTION in self.tasks and draw("keep", self.seed, sample_id) < self.keep_share:
             return [TASK_CORRECTION]
         return []
@@ -115,7 +119,7 @@ def parse_rule(text: str) -> ErrorRule:
             values[key] = float(value)
         except ValueError:
             raise BadValue(f"--error-rule {text}: {key} must be a number, got {value!r}") from None
-        if values[key] < 0 or (key == "target_share" and values[key] > 1):
+        if not math.isfinite(values[key]) or values[key] < 0 or (key == "target_share" and values[key] > 1):
             raise BadValue(f"--error-rule {text}: {key} must be non-negative" + (" and at most 1"
                                                                                  if key == "target_share" else ""))
     return ErrorRule(**values)

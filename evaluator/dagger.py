@@ -25,9 +25,12 @@ import pyarrow.parquet as pq
 from promptdrive.collector.errors import BadValue
 from promptdrive.collector.outputs import claim_output
 
-from .mine import MINED, MINED_FILE, MINED_FORMAT, MINED_INFO, MINED_VERSION, deviations, pid_controls
+from .mine import CLOSED_LOOP_KEY, MINED, MINED_FILE, MINED_FORMAT, MINED_INFO, MINED_VERSION, deviations, pid_controls
 
 BEFORE_INFRACTION_S = 2.0  # [s] frames this close before an infraction are marked
+# The infractions a driver's action causes within seconds (a timeout or being blocked is no fault of one frame).
+FAULTS = frozenset({"collisions_vehicle", "collisions_pedestrian", "collisions_layout", "red_light",
+                    "stop_infraction", "outside_route_lanes", "route_dev"})
 EVAL_DIR = "eval"
 
 
@@ -44,6 +47,9 @@ def mine_closed_loop(bench, ckpt: str, out: Path, seeds: list[int], beta: float 
         raise BadValue(f"--beta {beta}: must be in [0, 1) (the share of agent calls the expert takes over)")
     out = claim_output(out, MINED)
     path, _ = trained_checkpoint(ckpt, "driver")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / CLOSED_LOOP_KEY).write_text(json.dumps({"checkpoint": str(path), "benchmark": bench.name, "seeds": seeds,
+                                                   "beta": beta, "agent_hz": agent_hz}, sort_keys=True))
     results = evaluate(bench, AgentSpec("driver", ckpt, device), seeds, out / EVAL_DIR, workers,
                        agent_hz=agent_hz, quiet=quiet, dagger_beta=beta)
     table = mined_table(sorted((out / EVAL_DIR / LOGS_DIR).glob("*.mcap")))
@@ -81,7 +87,7 @@ def mined_table(logs: list[Path]) -> pa.Table:
         with open(path, "rb") as f:
             answers = {m.log_time: json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=[TOPIC_AGENT])}
         frames = list(log.frames(sensors=False))
-        infractions = sorted(float(i["time"]) for fr in frames for i in fr.infractions)
+        infractions = sorted(float(i["time"]) for fr in frames for i in fr.infractions if i["kind"] in FAULTS)
         for frame in frames:
             answer = answers.get(frame.log_time_ns, {})
             if len(answer.get("waypoints", [])) != 4 or len(answer.get("own_control", [])) != 3:

@@ -81,11 +81,9 @@ class LMAgent:
         self.geometry = agent_geometry(state)
         self.requery = requery
         self.checkpoint = str(path)
-        self.controller = WaypointController()
 
     def setup(self, plan: SparsePlan) -> None:
         self.geometry = agent_geometry(self.state, plan.calibration)
-        self.controller = WaypointController()
 
     def _answer(self, joint, system: str, prompt: str) -> str:
         ids = self.model.context_ids(system, prompt)
@@ -102,7 +100,8 @@ class LMAgent:
         if parsed.missing or parsed.problems:
             return None
         own = Control(parsed.steer, parsed.throttle, parsed.brake).clipped()
-        return own, self.controller.control(parsed.waypoints, speed), parsed.waypoints
+        # The waypoints' controls from a fresh PID, as pd-mine computes the corpus's (a frame alone, no history).
+        return own, WaypointController().control(parsed.waypoints, speed), parsed.waypoints
 
     def act(self, obs: Observation) -> AgentOutput:
         import torch
@@ -154,12 +153,13 @@ class DriverLMAgent:
         import torch
 
         waypoints, own, uncertainty = self.driver.predict(obs)
-        control = self.driver.controller.control(waypoints, obs.speed)
+        control = self.driver.controller.control(waypoints, obs.speed)  # the driver's own, with its history
         if uncertainty < self.threshold:
             return AgentOutput(control, waypoints=waypoints, uncertainty=uncertainty)
         lm = self.lm
         context = context_of(obs)
-        system, prompt = lm.renderer.render_task_context(context, 3, proposal_of(waypoints, own, control))
+        pid = WaypointController().control(waypoints, obs.speed)  # as the corpus's proposals have it (pd-mine)
+        system, prompt = lm.renderer.render_task_context(context, 3, proposal_of(waypoints, own, pid))
         with torch.no_grad():
             joint = lm.model.encoder(observation_batch(obs, lm.preset, lm.geometry, lm.device))
             text = lm._answer(joint, system, prompt)

@@ -36,9 +36,13 @@ HORIZONS = (0.5, 1.0, 1.5, 2.0)  # [s] of the 4 waypoints
 PARTS_KEY = "key.json"  # in parts/: what the parts were mined from; it also marks parts/ as pd-mine's own
 
 
+CLOSED_LOOP_KEY = "closed-loop.json"  # what a closed-loop mining runs with; it also marks the folder as pd-mine's
+
+
 def _is_mined(folder: Path) -> bool:
     info = read_json_object(folder / MINED_INFO)
-    return (info or {}).get("format") == MINED_FORMAT or (folder / "parts" / PARTS_KEY).is_file()
+    return ((info or {}).get("format") == MINED_FORMAT or (folder / "parts" / PARTS_KEY).is_file()
+            or (folder / CLOSED_LOOP_KEY).is_file())
 
 
 MINED = OutputKind("mined folder", f"one holds the {MINED_INFO} of pd-mine", _is_mined)
@@ -81,7 +85,9 @@ class ErrorRule:
             error[np.argsort(-total, kind="stable")[:k]] = True
         else:
             error = np.any([v > 1.0 for v in s.values()], axis=0)
-        fired = [",".join(name for name, v in s.items() if v[i] > 1.0) if error[i] else "" for i in range(len(error))]
+        # An error names the parts over their thresholds; one the share mode flagged with none over, its largest.
+        fired = [(",".join(name for name, v in s.items() if v[i] > 1.0) or max(s, key=lambda n: s[n][i]))
+                 if error[i] else "" for i in range(len(error))]
         return error, fired
 
 

@@ -54,6 +54,8 @@ def main(argv: list[str] | None = None) -> int:
                 raise BadValue(f"--bench {args.bench!r}: expected one of {', '.join(BENCHMARKS)}")
             if args.seeds < 1 or args.workers < 1:
                 raise BadValue("--seeds and --workers must be at least 1")
+            if not 0 < args.agent_hz <= 20:
+                raise BadValue(f"--agent-hz must be in (0, 20] (the simulation's rate), got {args.agent_hz}")
             meta = mine_closed_loop(BENCHMARKS[args.bench], args.ckpt, args.out, list(range(args.seeds)), args.beta,
                                     args.workers, args.agent_hz, args.device, args.quiet)
             print(f"pd-mine: {meta['rows']} closed-loop frames of {args.bench} (beta {args.beta}), "

@@ -241,7 +241,9 @@ def evaluate(bench: Benchmark, spec: AgentSpec, seeds: list[int], out: Path, wor
                disable=quiet, file=sys.stderr, dynamic_ncols=True)
     workers = max(1, min(workers, len(jobs) or 1))
     try:
-        for record in map_jobs(_eval_one, jobs, engine, workers, ray_address, _worker_init, ordered=False):
+        # One worker runs in this process, with torch's threads as they are (the workers' init is for many).
+        init = _worker_init if workers > 1 else None
+        for record in map_jobs(_eval_one, jobs, engine, workers, ray_address, init, ordered=False):
             records.append(record)
             _write_results(out, results_of(bench, spec, seeds, records, settings,
                                            wall_before + time.perf_counter() - started))

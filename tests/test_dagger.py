@@ -53,6 +53,15 @@ def test_where_the_agent_drives_the_frames_hold_the_experts_control(backend, tmp
     assert moving >= len(frames) - 2  # every frame teaches driving off, not the agent's standing still
 
 
+def test_an_evaluation_of_another_agent_is_not_described_into_a_corpus(backend, tmp_path, capsys):
+    from promptdrive.descriptor.pd_describe import main as describe
+
+    (tmp_path / "eval" / "logs").mkdir(parents=True)
+    run_route(backend, SPEC, CONFIG, "eval", tmp_path / "eval" / "logs" / "a.mcap", agent=Expertish(), agent_hz=10)
+    assert describe([str(tmp_path / "eval"), "--out", str(tmp_path / "c"), "--quiet"]) == 2
+    assert "only the logs of pd-mine --closed-loop (DAgger)" in capsys.readouterr().err
+
+
 def test_the_experts_rollout_follows_where_the_expert_drives(backend, tmp_path):
     """beta near 1: the expert drives, so its rollout from each frame should be the path the car then took."""
     log = tmp_path / "b.mcap"
@@ -112,6 +121,8 @@ def test_closed_loop_mining_writes_error_data_that_describes_into_tasks(tmp_path
                      str(tmp_path / "m"), "--quiet", "--workers", "1"]) == 0
     c3 = open_corpus(tmp_path / "c3")
     assert c3.error_data["frames"] == table.num_rows and int(c3.task_counts["1"]) >= table.num_rows
+    again = mine_closed_loop(bench, str(tmp_path / "ck"), tmp_path / "m", [0], beta=0.5, agent_hz=5, quiet=True)
+    assert again["rows"] == meta["rows"]  # the same command resumes (here: nothing left to drive)
     assert pd_mine(["--closed-loop", "--ckpt", str(tmp_path / "ck"), "--out", str(tmp_path / "x"),
                     "--beta", "1.5"]) == 2
     assert "--beta 1.5: must be in [0, 1)" in capsys.readouterr().err

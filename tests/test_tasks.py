@@ -244,3 +244,38 @@ def test_a_template_folder_without_the_task_templates_builds_task_1_only(mined, 
 def test_mining_a_tasks_corpus_sees_each_frame_once(tasks_corpus, tmp_path):
     meta = mine(tasks_corpus, tmp_path / "m", perfect, quiet=True)
     assert meta["rows"] == int(open_corpus(tasks_corpus).task_counts["1"])
+
+
+def test_with_one_error_task_every_error_frame_gets_its_row(mined, tmp_path):
+    out = tmp_path / "c13"
+    assert pd_describe([str(mined / "run"), "--out", str(out), "--tasks", "1,3", "--errors",
+                        str(mined / "mined-faulty"), "--keep-share", "0", "--quiet"]) == 0
+    info = open_corpus(out)
+    assert info.error_data["error_rows"] == info.error_data["error_frames"] == int(info.task_counts["3"]) > 100
+
+
+def test_error_data_of_another_run_is_refused(mined, tmp_path, capsys):
+    other = tmp_path / "other"
+    collect(CollectConfig(routes=1, towns=["grid-small-v1"], route_length=100.0, seed=9), other / "elsewhere", 1,
+            quiet=True)
+    assert pd_describe([str(other / "elsewhere"), "--out", str(tmp_path / "c"), "--tasks", "1,2,3", "--errors",
+                        str(mined / "mined-faulty"), "--quiet"]) == 2
+    assert "none of its sample ids is a frame of" in capsys.readouterr().err
+    assert not (tmp_path / "c").exists()
+
+
+def test_a_proposal_pressing_both_pedals_is_said_so_and_the_pedal_further_off_is_named(facts_by_id):
+    from promptdrive.descriptor.language import proposal_faults
+    from promptdrive.descriptor.lint import correction_checks
+
+    driving = next(f for f in facts_by_id.values() if f.action == "accelerate" and f.throttle > 0.3)
+    braking = next(f for f in facts_by_id.values() if f.action == "brake" and f.brake > 0.1)
+    cases = [(driving, Proposal.of(driving.waypoints, driving.steer, 0.30, 0.01, 0, 0, 0), "presses the throttle"),
+             (braking, Proposal.of(braking.waypoints, braking.steer, 0.0, min(1.0, braking.brake + 0.4), 0, 0, 0),
+              "it brakes too hard")]
+    for facts, proposal, said in cases:
+        faults = proposal_faults(facts, proposal, "pedal", codec)
+        assert len(faults) == 1 and said in faults[0], faults
+        target = "Correction: " + "; ".join(faults) + ".\nAction: " + codec.waypoints(facts.waypoints) + "; " + \
+            codec.controls(facts.steer, facts.throttle, facts.brake) + "."
+        assert not [p for _, p in correction_checks(facts, target, proposal, "pedal", codec) if p]
