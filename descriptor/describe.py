@@ -42,7 +42,7 @@ from promptdrive.collector.routes import COMMAND_NAMES
 from promptdrive.collector.sensors.codecs import (
     BevGrid, CalibrationError, CameraLayout, LidarSpec, bev_from_range_cm,
 )
-from promptdrive.evaluator.mine import ErrorRule
+from promptdrive.datasets.mined import ErrorRule
 from promptdrive.datasets.card import write_card
 from promptdrive.datasets.format import (
     CORPUS_FORMAT, CORPUS_VERSION, INFO_FILE, SCHEMA, SPLITS, CorpusInfo, ShardWriter, is_corpus, sha256_of, split_of,
@@ -59,7 +59,7 @@ WORK_SUFFIX = ".partial"  # the work folder: <out>.partial/
 _PART_COMPRESSION = "lz4"  # parts are scratch: fast to write and read back; the shards are zstd
 # Modules whose source decides a row's content: a part made by other code is not reused.
 _ROW_MODULES = ("descriptor.facts", "descriptor.render", "descriptor.codec", "descriptor.describe", "datasets.format",
-                "descriptor.language", "descriptor.tasks", "evaluator.mine", "collector.reader",
+                "descriptor.language", "descriptor.tasks", "datasets.mined", "collector.reader",
                 "collector.logformat", "collector.sensors.codecs")
 BEV_GRID = BevGrid()  # TransFuser's: the grid of lidar_bev, recorded in info.json
 

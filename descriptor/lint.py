@@ -180,8 +180,8 @@ def _check(report: LintReport, facts: Facts, text: Rendered, codec: NumberCodec,
 def lint_proposal(facts: Facts) -> tuple[Proposal, str]:
     """A stand-in for a driving model's proposal, to lint the task-2/3 templates without one: the previous control,
     waypoints straight ahead at the current speed, the PID's controls a fixed gentle throttle; and the parts of the
-    default error rule (evaluator/mine.py ErrorRule) it fires."""
-    from promptdrive.evaluator.mine import ErrorRule
+    default error rule (datasets/mined.py ErrorRule) it fires."""
+    from promptdrive.datasets.mined import ErrorRule
 
     from .tasks import rule_parts
 

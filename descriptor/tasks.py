@@ -1,7 +1,7 @@
 """Tasks 2 and 3 from the base driving model's error data (docs/corpus.md, "Tasks 2 and 3").
 
 `pd-mine` writes, per sample id, what the base driver proposed and how far it was from the expert; an ErrorRule
-(evaluator/mine.py) flags its error frames. A corpus build with `--tasks 1,2,3 --errors mined/X` then gives every
+(datasets/mined.py) flags its error frames. A corpus build with `--tasks 1,2,3 --errors mined/X` then gives every
 mined frame its labels (`error`, `error_rule`, `proposal`, `deviations` on all of its rows) and renders extra rows:
 
 - an error frame becomes a task-2 row (re-query) with probability `task2` and a task-3 row (correction) otherwise,
@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from promptdrive.collector.errors import BadValue, PromptDriveError
-from promptdrive.evaluator.mine import HORIZONS, ErrorRule, read_mined
+from promptdrive.datasets.mined import HORIZONS, ErrorRule, read_mined
 
 from .facts import Proposal
 
@@ -129,7 +129,7 @@ def rule_parts(rule: ErrorRule, facts, proposal: Proposal) -> str:
     """The parts of `rule` that a proposal fires at a frame, computed as pd-mine's deviations are ("" for none)."""
     import pyarrow as pa
 
-    from promptdrive.evaluator.mine import deviations
+    from promptdrive.datasets.mined import deviations
 
     own = np.array([[proposal.steer, proposal.throttle, proposal.brake]], np.float32)
     pid = np.array([[proposal.pid_steer, proposal.pid_throttle, proposal.pid_brake]], np.float32)
@@ -191,7 +191,7 @@ class ErrorData:
     def content_hash(self) -> str:
         """What the rows made from this data depend on: the mined tables' bytes and the rule."""
         from promptdrive.datasets.format import sha256_of
-        from promptdrive.evaluator.mine import MINED_FILE
+        from promptdrive.datasets.mined import MINED_FILE
 
         h = {str(f): sha256_of(f / MINED_FILE) for f in self.folders}
         return hashlib.sha256(json.dumps({"mined": sorted(h.values()), "rule": self.rule.to_dict()},

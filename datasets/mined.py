@@ -1,0 +1,94 @@
+"""The mined folder's format and the error rule, in one place (docs/mining.md): what pd-mine writes and what a
+corpus build reads to make tasks 2 and 3. Nothing here imports a simulator, torch or the descriptor.
+
+A mined folder holds `mined.parquet` (one row per frame: the driver's waypoints, its own controls, the controls
+TransFuser's PID makes of its waypoints, its uncertainty, and the deviations from the expert) and `mined.json`
+(what it was mined from).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from promptdrive.collector.errors import PromptDriveError
+
+MINED_FILE = "mined.parquet"
+MINED_INFO = "mined.json"
+MINED_FORMAT = "promptdrive-mined"
+MINED_VERSION = 1
+HORIZONS = (0.5, 1.0, 1.5, 2.0)  # [s] of the 4 waypoints
+
+
+@dataclass(frozen=True)
+class ErrorRule:
+    """Which frames are the base model's errors. Default after Roach's expert-disagreement rule: the pedals differ by
+    more than `pedal` in |Δthrottle| + |Δbrake|, or the steer by more than `steer`, or the 2 s waypoint by more than
+    `waypoint_m`; in closed-loop data (evaluator/dagger.py), also a frame just before an infraction. With
+    `target_share`, the thresholds are ignored and the frames with the largest deviations (the sum of each deviation
+    over its threshold) are flagged until that share is reached."""
+
+    pedal: float = 0.2
+    steer: float = 0.1
+    waypoint_m: float = 1.0  # [m] L2 of the 2 s waypoint
+    target_share: float | None = None
+    infraction: bool = True  # closed-loop data: a frame shortly before an infraction is an error (its column)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def scores(self, table: pa.Table) -> dict[str, np.ndarray]:
+        """Each deviation over its threshold (> 1: that part of the rule fires)."""
+        d = {c: table.column(c).to_numpy(zero_copy_only=False) for c in
+             ("d_throttle", "d_brake", "d_steer", "waypoint_l2_2.0s")}
+        out = {"pedal": (d["d_throttle"] + d["d_brake"]) / self.pedal, "steer": d["d_steer"] / self.steer,
+               "waypoint": d["waypoint_l2_2.0s"] / self.waypoint_m}
+        if self.infraction and "before_infraction" in table.column_names:
+            out["infraction"] = 2.0 * table.column("before_infraction").to_numpy(zero_copy_only=False)
+        return out
+
+    def flag(self, table: pa.Table) -> tuple[np.ndarray, list[str]]:
+        """(error per row, the parts of the rule that fired, comma-separated, "" for none)."""
+        s = self.scores(table)
+        if self.target_share is not None:
+            total = sum(s.values())
+            k = int(round(self.target_share * len(total)))
+            error = np.zeros(len(total), dtype=bool)
+            error[np.argsort(-total, kind="stable")[:k]] = True
+        else:
+            error = np.any([v > 1.0 for v in s.values()], axis=0)
+        # An error names the parts over their thresholds; one the share mode flagged with none over, its largest.
+        fired = [(",".join(name for name, v in s.items() if v[i] > 1.0) or max(s, key=lambda n: s[n][i]))
+                 if error[i] else "" for i in range(len(error))]
+        return error, fired
+
+
+def deviations(waypoints: np.ndarray, controls: np.ndarray, pid: np.ndarray, truth_waypoints: np.ndarray,
+               truth_controls: np.ndarray) -> dict[str, np.ndarray]:
+    """Per row: the waypoint L1 and the L2 per horizon against the expert's, |Δsteer|, |Δthrottle|, |Δbrake| of
+    the driver's own controls against the expert's, and how far its controls are from the PID's of its waypoints."""
+    l2 = np.linalg.norm(waypoints - truth_waypoints, axis=-1)  # (B, 4)
+    d = np.abs(controls - truth_controls)
+    out = {"waypoint_l1": np.abs(waypoints - truth_waypoints).mean((1, 2))}
+    out.update({f"waypoint_l2_{h:.1f}s": l2[:, k] for k, h in enumerate(HORIZONS)})
+    out.update(d_steer=d[:, 0], d_throttle=d[:, 1], d_brake=d[:, 2],
+               pid_disagreement=np.abs(controls - pid).sum(1))
+    return out
+
+
+def read_mined(folder: Path) -> tuple[dict, pa.Table]:
+    """mined.json and mined.parquet of a pd-mine --out folder; PromptDriveError naming what is wrong."""
+    try:
+        meta = json.loads((Path(folder) / MINED_INFO).read_text())
+    except (OSError, ValueError):
+        meta = None
+    if not isinstance(meta, dict) or meta.get("format") != MINED_FORMAT:
+        raise PromptDriveError(f"{folder}: not a pd-mine folder (no {MINED_INFO} of format {MINED_FORMAT})")
+    if int(meta.get("version", -1)) != MINED_VERSION:
+        raise PromptDriveError(f"{folder}: mined format version {meta.get('version')}, this code reads "
+                               f"{MINED_VERSION}")
+    return meta, pq.read_table(Path(folder) / MINED_FILE)
