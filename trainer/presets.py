@@ -161,7 +161,7 @@ class Preset:
 
 _TINY_ENCODER = EncoderConfig(pillar_channels=8, c1=16, c2=32, fusion_width=64, fusion_heads=4, fusion_layers=1,
                               token_dim=64, token_pool=4, encoder_layers=2, encoder_heads=4, residual_prior=True)
-_TINY_LM = LMConfig(vocab_size=600, width=128, layers=2, heads=4, max_len=512)
+_TINY_LM = LMConfig(vocab_size=600, width=128, layers=2, heads=4, max_len=768)  # tasks 2/3 rows reach ~540
 
 PRESETS = {
     "paper": Preset(),
