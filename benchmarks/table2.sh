@@ -85,7 +85,7 @@ step "eval driver+lm" "$OUT/evals/driver+lm/done" sh -c "pd-eval run --agent dri
 step "eval lm" "$OUT/evals/lm/done" sh -c "pd-eval run --agent lm --ckpt '$OUT/ck/lm' --bench $BENCH \
   --seeds $SEEDS --workers $WORKERS --agent-hz $LM_HZ --device $DEVICE --out '$OUT/evals/lm' --quiet \
   && touch '$OUT/evals/lm/done'"
-pd-eval table "$OUT/evals/driver" "$OUT/evals/driver+lm" "$OUT/evals/lm" --csv "$OUT/table2.csv" --plots \
+pd-eval table "$OUT/evals/driver" "$OUT/evals/driver+lm" "$OUT/evals/lm" --csv "$OUT/table2.csv" --plots "$OUT/plots" \
   | tee "$OUT/table2.md"
 python - "$OUT" <<'PY'
 import json, sys
