@@ -116,6 +116,13 @@ class RouteSpec:
         return f"route-{self.index:05d}"
 
 
+def uniform_of(*parts) -> float:
+    """A uniform number in [0, 1) drawn from `parts` (a kind, a seed, ids): the same in every process, run and
+    build, whatever the order things are done in (DAgger's mixing, the corpus's task and cruise draws)."""
+    digest = hashlib.sha256(":".join(map(str, parts)).encode()).digest()
+    return int.from_bytes(digest[:8], "big") / 2**64
+
+
 def plan_routes(config: CollectConfig) -> list[RouteSpec]:
     specs = []
     for k in range(config.routes):

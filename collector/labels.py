@@ -33,11 +33,12 @@ def waypoint_labels(trajectory: list[tuple[float, float, float]], tick: int, dt:
     return WaypointsFrame(dt=WAYPOINT_DT, points=points, valid=valid)
 
 
-def expert_rollout(expert, model, ego, control, actors: list, states: dict, dt: float) -> WaypointsFrame:
+def expert_rollout(expert, model, ego, control, actors: list, states: dict) -> WaypointsFrame:
     """/labels/waypoints where the car is not the expert's (DAgger mining): the positions the expert would reach
     from `ego` if it drove from now, having decided `control` this tick. A twin of the expert (Expert.twin) drives
     the bicycle `model` ahead; the other actors move on at constant velocity and the lights stay as they are (the
     world does not react to the rollout). Points after the twin has reached the route's end are not real."""
+    dt = model.dt
     twin, ticks = expert.twin(), int(round(WAYPOINT_DT / dt))
     x, y, yaw = ego.x, ego.y, ego.yaw
     end = expert.route.length - 1.0  # [m] within a metre of the goal: arrived

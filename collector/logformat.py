@@ -31,6 +31,9 @@ PROFILE = "promptdrive"
 METADATA_ROUTE = "promptdrive.route"  # simulator, town, seed, config and its hash, versions
 METADATA_PLAN = "promptdrive.plan"  # the route itself (Route.to_json)
 METADATA_SENSORS = "promptdrive.sensors"  # calibration of every sensor and the weather preset, as JSON
+# The route metadata's `labels` (JSON) of DAgger logs, whose labels are the expert's where an agent drove:
+# {"kind": DAGGER_LABELS, "beta", "waypoints": "expert_rollout"}; absent in logs whose labels are the driven ones.
+DAGGER_LABELS = "dagger"
 WORLD_FRAME = "map"
 EGO_FRAME = "ego"
 

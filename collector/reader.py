@@ -79,6 +79,9 @@ class RouteLog:
         self.has_sensors = self.config.get("sensors", "none") != "none"
         # Calibration of the sensors the route was recorded with ({} without sensors).
         self.sensors = json.loads(meta.get(METADATA_SENSORS, {}).get("calibration", "{}"))
+        # Whose labels the frames hold: {} the driven car's (the expert drove), {"kind": DAGGER_LABELS, ...} the
+        # expert's where an agent drove (logformat.DAGGER_LABELS).
+        self.labels = json.loads(self.metadata.get("labels", "{}"))
         self.route = Route.from_dict(json.loads(meta[METADATA_PLAN]["route"]))
 
     def frames(self, sensors: bool = True) -> Iterator[Frame]:

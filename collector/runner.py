@@ -17,16 +17,16 @@ from . import __version__, foxglove
 from .agent import Agent, AgentOutput, Observation, SparsePlan, as_output
 from .errors import TimeLimitExceeded, time_limit
 from .backends.base import Backend
-from .config import CollectConfig, RouteSpec
+from .config import CollectConfig, RouteSpec, uniform_of
 from .expert import EXPERT_PRESETS, Expert, ExpertDecision
 from .geometry import gps_of, world_to_ego
 from .index import AgentStats, RouteRow
 from .infractions import Infraction, InfractionMonitor
 from .labels import expert_rollout, waypoint_labels
 from .logformat import (
-    LOG_FORMAT_VERSION, METADATA_PLAN, METADATA_ROUTE, METADATA_SENSORS, TOPIC_AFFORDANCES, TOPIC_AGENT, TOPIC_EGO,
-    TOPIC_EXPERT, TOPIC_INFRACTION, TOPIC_OBJECTS, TOPIC_ROUTE, TOPIC_ROUTE_MAP, TOPIC_SUMMARY, TOPIC_WAYPOINTS,
-    AgentFrame, EgoFrame, ExpertFrame, ObjectsFrame, RouteFrame, RouteSummary, rounded, to_message,
+    DAGGER_LABELS, LOG_FORMAT_VERSION, METADATA_PLAN, METADATA_ROUTE, METADATA_SENSORS, TOPIC_AFFORDANCES, TOPIC_AGENT,
+    TOPIC_EGO, TOPIC_EXPERT, TOPIC_INFRACTION, TOPIC_OBJECTS, TOPIC_ROUTE, TOPIC_ROUTE_MAP, TOPIC_SUMMARY,
+    TOPIC_WAYPOINTS, AgentFrame, EgoFrame, ExpertFrame, ObjectsFrame, RouteFrame, RouteSummary, rounded, to_message,
 )
 from .perception import OBJECT_RADIUS, affordances, object_record
 from .roadmap import RoadMap
@@ -114,7 +114,8 @@ def run_route(backend: Backend, spec: RouteSpec, config: CollectConfig, run_name
             if driver.failure:
                 break
             if dagger and driver.due(tick):
-                expert_turn = _draw(spec.seed if traffic_seed is None else traffic_seed, spec.index, tick) < dagger_beta
+                seed = spec.seed if traffic_seed is None else traffic_seed
+                expert_turn = uniform_of("dagger", seed, spec.index, tick) < dagger_beta
             if expert_turn:
                 applied = decision.control
             lap("agent")
@@ -124,7 +125,7 @@ def run_route(backend: Backend, spec: RouteSpec, config: CollectConfig, run_name
                                    previous, route, roadmap, expert, actors, states)
             if dagger:
                 msgs[TOPIC_WAYPOINTS] = to_message(TOPIC_WAYPOINTS, expert_rollout(
-                    expert, model, ego, decision.control, actors, states, backend.dt), frame=len(frames))
+                    expert, model, ego, decision.control, actors, states), frame=len(frames))
             if driver is not None:
                 msgs[TOPIC_AGENT] = driver.message(len(frames))
             lap("frame")
@@ -159,7 +160,7 @@ def run_route(backend: Backend, spec: RouteSpec, config: CollectConfig, run_name
         "expert_events": json.dumps(expert.events, sort_keys=True),
     }
     if dagger:
-        meta["labels"] = json.dumps({"kind": "dagger", "beta": dagger_beta, "waypoints": "expert_rollout"})
+        meta["labels"] = json.dumps({"kind": DAGGER_LABELS, "beta": dagger_beta, "waypoints": "expert_rollout"})
     sensors = {"calibration": json.dumps(rig.calibration(), sort_keys=True),
                "weather": json.dumps(weather.to_dict(), sort_keys=True)}
     _write_log(log_path, meta, sensors, route, frames, events, trajectory, backend.dt, score, tick)
@@ -171,14 +172,6 @@ def run_route(backend: Backend, spec: RouteSpec, config: CollectConfig, run_name
                            frames=len(frames), ticks=tick, sim_time_s=round(tick * backend.dt, 3),
                            wall_time_s=round(wallclock.perf_counter() - started, 3), score=score,
                            agent=driver.stats() if driver is not None else None)
-
-
-def _draw(seed: int, route: int, tick: int) -> float:
-    """A uniform number in [0, 1) of the route and tick: DAgger's mixing, the same on every run."""
-    import hashlib
-
-    digest = hashlib.sha256(f"dagger:{seed}:{route}:{tick}".encode()).digest()
-    return int.from_bytes(digest[:8], "big") / 2**64
 
 
 def _with_scripted(actors: list[Actor], scripted: list[Actor], ego: EgoState) -> list[Actor]:

@@ -33,9 +33,10 @@ import numpy as np
 import pyarrow as pa
 from tqdm import tqdm
 
+from promptdrive.collector.config import uniform_of
 from promptdrive.collector.engine import map_jobs
 from promptdrive.collector.errors import BadValue, PromptDriveError
-from promptdrive.collector.logformat import Frame
+from promptdrive.collector.logformat import DAGGER_LABELS, Frame
 from promptdrive.collector.outputs import OutputKind, claim_output
 from promptdrive.collector.reader import LogError, RouteLog
 from promptdrive.collector.routes import COMMAND_NAMES
@@ -112,8 +113,7 @@ class Sampling:
     def keeps(self, facts: Facts) -> bool:
         if self.cruise_keep >= 1.0 or not is_cruising(facts):
             return True
-        digest = hashlib.sha256(f"cruise:{self.cruise_seed}:{facts.sample_id}".encode()).digest()
-        return int.from_bytes(digest[:8], "big") / 2**64 < self.cruise_keep
+        return uniform_of("cruise", self.cruise_seed, facts.sample_id) < self.cruise_keep
 
 
 def describe_run(run: Path, out: Path, templates: Path | None = None, test_towns: tuple[str, ...] = (),
@@ -149,7 +149,7 @@ def build_corpus(run: Path, out: Path, templates: Path | None = None, test_towns
             raise BuildBusy(f"{out}: another pd-describe is building it ({work} is locked)") from None
         try:
             build = _build(run, out, logs, renderer, templates, test_towns, key, work, quiet, workers, sampling,
-                           errors, engine, ray_address)
+                           engine, ray_address)
         except BaseException:
             if not any(parts.glob("*.json")):  # nothing finished to resume from: leave no litter
                 shutil.rmtree(work, ignore_errors=True)
@@ -167,10 +167,10 @@ def run_logs(run: Path) -> list[Path]:
     logs = sorted((run / "logs").glob("*.mcap"))
     for path in logs:
         try:
-            labels = json.loads(RouteLog(path).metadata.get("labels", "{}"))
+            labels = RouteLog(path).labels
         except (LogError, ValueError):
             continue  # unreadable: describe_log skips it and says why
-        if labels.get("kind") != "dagger":
+        if labels.get("kind") != DAGGER_LABELS:
             raise BadValue(f"{path}: an evaluation log whose labels are the agent's own driving, not the expert's; "
                            "only the logs of pd-mine --closed-loop (DAgger) describe into a corpus")
     return logs
@@ -186,8 +186,9 @@ WORK = OutputKind("describe work folder", f"one holds only {', '.join(sorted(_WO
                   lambda folder: {p.name for p in folder.iterdir()} <= _WORK_ENTRIES)
 
 
-def _build(run, out, logs, renderer, templates, test_towns, key, work, quiet, workers, sampling, errors, engine,
+def _build(run, out, logs, renderer, templates, test_towns, key, work, quiet, workers, sampling, engine,
            ray_address) -> Build:
+    errors = error_data(sampling)  # loaded once per process (build_corpus loaded it)
     calibration = run_calibration(run, logs)  # before any work: a run of two geometries is refused
     parts = work / "parts"
     for stale in parts.glob("*.tmp-*"):  # left by a killed worker

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from promptdrive.collector.config import uniform_of
 from promptdrive.collector.errors import BadValue, PromptDriveError
 from promptdrive.datasets.mined import HORIZONS, ErrorRule, read_mined
 
@@ -32,12 +33,6 @@ from .facts import Proposal
 
 TASK_DRIVE, TASK_REQUERY, TASK_CORRECTION = 1, 2, 3
 _DEVIATIONS = ("waypoint_l1", "d_steer", "d_throttle", "d_brake", "pid_disagreement")
-
-
-def draw(kind: str, seed: int, sample_id: str) -> float:
-    """A uniform number in [0, 1) from the seed and the sample id (the same in every process and build)."""
-    digest = hashlib.sha256(f"{kind}:{seed}:{sample_id}".encode()).digest()
-    return int.from_bytes(digest[:8], "big") / 2**64
 
 
 @dataclass(frozen=True)
@@ -65,14 +60,14 @@ class TaskMix:
     def tasks_of(self, sample_id: str, error: bool) -> list[int]:
         """The extra tasks (2, 3) a mined frame gets besides its task-1 row."""
         if error:
-            if draw("error", self.seed, sample_id) >= self.error_share:
+            if uniform_of("error", self.seed, sample_id) >= self.error_share:
                 return []
             if TASK_CORRECTION not in self.tasks:  # one error task built: every error row is of it
                 return [TASK_REQUERY]
             if TASK_REQUERY not in self.tasks:
                 return [TASK_CORRECTION]
-            return [TASK_REQUERY if draw("task", self.seed, sample_id) < self.task2 else TASK_CORRECTION]
-        if TASK_CORRECTION in self.tasks and draw("keep", self.seed, sample_id) < self.keep_share:
+            return [TASK_REQUERY if uniform_of("task", self.seed, sample_id) < self.task2 else TASK_CORRECTION]
+        if TASK_CORRECTION in self.tasks and uniform_of("keep", self.seed, sample_id) < self.keep_share:
             return [TASK_CORRECTION]
         return []
 

@@ -23,9 +23,11 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from promptdrive.collector.errors import BadValue
+from promptdrive.collector.logformat import DAGGER_LABELS
 from promptdrive.collector.outputs import claim_output
+from promptdrive.datasets.mined import MINED_FILE, MINED_FORMAT, MINED_INFO, MINED_VERSION, deviations
 
-from .mine import CLOSED_LOOP_KEY, MINED, MINED_FILE, MINED_FORMAT, MINED_INFO, MINED_VERSION, deviations, pid_controls
+from .mine import CLOSED_LOOP_KEY, MINED, pid_controls
 
 BEFORE_INFRACTION_S = 2.0  # [s] frames this close before an infraction are marked
 # The infractions a driver's action causes within seconds (a timeout or being blocked is no fault of one frame).
@@ -82,7 +84,7 @@ def mined_table(logs: list[Path]) -> pa.Table:
                                                 "truth_ctl", "before_infraction")}
     for path in logs:
         log = RouteLog(path)
-        if json.loads(log.metadata.get("labels", "{}")).get("kind") != "dagger":
+        if log.labels.get("kind") != DAGGER_LABELS:
             raise BadValue(f"{path}: not a DAgger log (its labels are the driven path, not the expert's rollout)")
         with open(path, "rb") as f:
             answers = {m.log_time: json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=[TOPIC_AGENT])}

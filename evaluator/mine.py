@@ -22,9 +22,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from promptdrive.collector.outputs import OutputKind, claim_output, read_json_object
-from promptdrive.datasets.mined import (  # noqa: F401 - the format's names, as pd-mine's users import them
-    HORIZONS, MINED_FILE, MINED_FORMAT, MINED_INFO, MINED_VERSION, ErrorRule, deviations, read_mined,
-)
+from promptdrive.datasets.mined import MINED_FILE, MINED_FORMAT, MINED_INFO, MINED_VERSION, deviations
 
 PART_BATCHES = 16  # batches per resumable part
 

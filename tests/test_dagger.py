@@ -32,19 +32,14 @@ def backend():
     b.close()
 
 
-class Expertish(StopsForever):
-    """An agent that stands still; DAgger's expert is what drives the route wherever beta lets it."""
-
-
 def test_where_the_agent_drives_the_frames_hold_the_experts_control(backend, tmp_path):
     log = tmp_path / "a.mcap"
-    run_route(backend, SPEC, CONFIG, "dagger", log, agent=Expertish(), agent_hz=10, dagger_beta=0.0)
+    run_route(backend, SPEC, CONFIG, "dagger", log, agent=StopsForever(), agent_hz=10, dagger_beta=0.0)
     frames = list(RouteLog(log).frames(sensors=False))
     expert = messages(log, TOPIC_EXPERT)
     agent = messages(log, TOPIC_AGENT)
-    assert json.loads(RouteLog(log).metadata["labels"]) == {"kind": "dagger", "beta": 0.0,
-                                                            "waypoints": "expert_rollout"}
-    moving = 0
+    assert RouteLog(log).labels == {"kind": "dagger", "beta": 0.0, "waypoints": "expert_rollout"}
+    moving = 0  # StopsForever brakes at every call: only the labels can say "drive off"
     for frame, decision, answer in zip(frames, expert, agent):
         assert [frame.ego.steer, frame.ego.throttle, frame.ego.brake] == pytest.approx(decision["control"], abs=1e-5)
         assert answer["brake"] == 1.0  # the agent braked and drove: the car never moved
@@ -57,7 +52,7 @@ def test_an_evaluation_of_another_agent_is_not_described_into_a_corpus(backend, 
     from promptdrive.descriptor.pd_describe import main as describe
 
     (tmp_path / "eval" / "logs").mkdir(parents=True)
-    run_route(backend, SPEC, CONFIG, "eval", tmp_path / "eval" / "logs" / "a.mcap", agent=Expertish(), agent_hz=10)
+    run_route(backend, SPEC, CONFIG, "eval", tmp_path / "eval" / "logs" / "a.mcap", agent=StopsForever(), agent_hz=10)
     assert describe([str(tmp_path / "eval"), "--out", str(tmp_path / "c"), "--quiet"]) == 2
     assert "only the logs of pd-mine --closed-loop (DAgger)" in capsys.readouterr().err
 
@@ -65,7 +60,7 @@ def test_an_evaluation_of_another_agent_is_not_described_into_a_corpus(backend, 
 def test_the_experts_rollout_follows_where_the_expert_drives(backend, tmp_path):
     """beta near 1: the expert drives, so its rollout from each frame should be the path the car then took."""
     log = tmp_path / "b.mcap"
-    run_route(backend, SPEC, CONFIG, "dagger", log, agent=Expertish(), agent_hz=10, dagger_beta=0.999999)
+    run_route(backend, SPEC, CONFIG, "dagger", log, agent=StopsForever(), agent_hz=10, dagger_beta=0.999999)
     from promptdrive.collector.labels import future_waypoints
 
     frames = list(RouteLog(log).frames(sensors=False))
@@ -78,13 +73,13 @@ def test_the_experts_rollout_follows_where_the_expert_drives(backend, tmp_path):
 
 
 def test_the_mixing_is_the_share_beta_of_the_calls_and_the_same_every_run(backend, tmp_path):
-    from promptdrive.collector.runner import _draw
+    from promptdrive.collector.config import uniform_of
 
-    share = np.mean([_draw(5, 0, t) < 0.3 for t in range(4000)])
+    share = np.mean([uniform_of("dagger", 5, 0, t) < 0.3 for t in range(4000)])
     assert abs(share - 0.3) < 0.03
     a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
     for log in (a, b):
-        run_route(backend, SPEC, CONFIG, "dagger", log, agent=Expertish(), agent_hz=10, dagger_beta=0.5)
+        run_route(backend, SPEC, CONFIG, "dagger", log, agent=StopsForever(), agent_hz=10, dagger_beta=0.5)
     runs = [[(f.ego.x, f.ego.y, f.ego.speed, f.ego.throttle, f.waypoints) for f in RouteLog(p).frames(sensors=False)]
             for p in (a, b)]
     assert runs[0] == runs[1]  # the same draws, the same drive (the logs differ only in the agent's latency)
@@ -102,7 +97,7 @@ def test_closed_loop_mining_writes_error_data_that_describes_into_tasks(tmp_path
     from promptdrive.descriptor.pd_describe import main as describe
     from promptdrive.evaluator.benchmarks import BENCHMARKS
     from promptdrive.evaluator.dagger import mine_closed_loop
-    from promptdrive.evaluator.mine import read_mined
+    from promptdrive.datasets.mined import read_mined
     from promptdrive.evaluator.pd_mine import main as pd_mine
     from promptdrive.trainer.pd_train import main as train
 

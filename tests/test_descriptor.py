@@ -50,7 +50,7 @@ def golden_task_text(log_path: Path, renderer: Renderer) -> str:
     pushed right, the path at 40 % (the rule fires where that is far enough off)."""
     from promptdrive.descriptor.facts import Proposal
     from promptdrive.descriptor.tasks import rule_parts
-    from promptdrive.evaluator.mine import ErrorRule
+    from promptdrive.datasets.mined import ErrorRule
 
     parts = []
     for frame in RouteLog(log_path).frames():

@@ -12,7 +12,8 @@ torch = pytest.importorskip("torch", reason="mining needs torch: pip install 'pr
 from promptdrive.collector.collect import collect  # noqa: E402
 from promptdrive.collector.config import CollectConfig  # noqa: E402
 from promptdrive.descriptor.describe import describe_run  # noqa: E402
-from promptdrive.evaluator.mine import ErrorRule, mine, read_mined  # noqa: E402
+from promptdrive.datasets.mined import ErrorRule, read_mined  # noqa: E402
+from promptdrive.evaluator.mine import mine  # noqa: E402
 from promptdrive.evaluator.pd_mine import main as pd_mine  # noqa: E402
 from promptdrive.trainer.pd_train import main as pd_train  # noqa: E402
 

@@ -172,7 +172,7 @@ def test_a_task_prompt_holds_the_proposal_and_never_the_expert_action(tasks_corp
         if codec.waypoints(r["waypoints"]) in r["prompt"]:
             assert codec.waypoints(r["waypoints"]) == codec.waypoints(p.waypoints)
         if r["task"] == 2:
-            assert f"{p.disagreement:.2f}" in r["prompt"]
+            assert codec.number(p.disagreement, codec.control_decimals) in r["prompt"]
 
 
 def test_a_correction_says_what_is_wrong_from_the_frames_facts(tasks_corpus, facts_by_id):
