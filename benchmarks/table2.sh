@@ -37,12 +37,13 @@ else
 fi
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 
-step() {  # step NAME DONE_FILE COMMAND...: run COMMAND unless DONE_FILE exists
+step() {  # step NAME DONE_FILE COMMAND...: run COMMAND unless DONE_FILE exists, then create it
   local name=$1 done_file=$2; shift 2
   if [ -e "$done_file" ]; then echo "== $name: done ($done_file)"; return; fi
   echo "== $name: $*"
   local started=$SECONDS
   "$@"
+  touch "$done_file"
   echo "== $name: $((SECONDS - started)) s"
   if [ "${STOP_AFTER:-}" = "$name" ]; then echo "== stopping after $name (STOP_AFTER)"; exit 0; fi
 }
@@ -54,7 +55,7 @@ step collect "$OUT/run/summary.json" \
 step describe "$OUT/c1/info.json" \
   pd-describe "$OUT/run" --out "$OUT/c1" --workers "$WORKERS" --quiet
 # shellcheck disable=SC2046
-step "train base driver" "$OUT/ck/driver0/latest" \
+step "train base driver" "$OUT/ck/driver0/trained" \
   pd-train driver --data "$OUT/c1" --out "$OUT/ck/driver0" --preset "$PRESET" $(steps "$DRIVER_STEPS") \
   --device "$DEVICE" --quiet
 step "mine train" "$OUT/mined/train/mined.json" \
@@ -67,24 +68,23 @@ step "describe tasks 1-3" "$OUT/c3/info.json" \
   --errors "$OUT/mined/validation" --workers "$WORKERS" --quiet
 # The driver again, now with the error labels for its uncertainty head (it reads task-1 rows only).
 # shellcheck disable=SC2046
-step "train driver" "$OUT/ck/driver/latest" \
+step "train driver" "$OUT/ck/driver/trained" \
   pd-train driver --data "$OUT/c3" --out "$OUT/ck/driver" --preset "$PRESET" $(steps "$DRIVER_STEPS") \
   --device "$DEVICE" --quiet
 # shellcheck disable=SC2046,SC2086
-step "train lm" "$OUT/ck/lm/latest" \
+step "train lm" "$OUT/ck/lm/trained" \
   pd-train lm --data "$OUT/c3" --out "$OUT/ck/lm" --preset "$PRESET" $(steps "$LM_STEPS") \
   ${LM_PATH:+--lm "$LM_PATH"} $LM_FLAGS --device "$DEVICE" --quiet
 step "offline" "$OUT/offline-driver.json" \
   pd-eval offline --data "$OUT/c3" --ckpt "$OUT/ck/driver" --split validation --json "$OUT/offline-driver.json"
 step "eval driver" "$OUT/evals/driver/done" sh -c "pd-eval run --agent driver --ckpt '$OUT/ck/driver' \
   --bench $BENCH --seeds $SEEDS --workers $WORKERS --agent-hz $AGENT_HZ --device $DEVICE --out '$OUT/evals/driver' \
-  --quiet && touch '$OUT/evals/driver/done'"
+  --quiet"
 step "eval driver+lm" "$OUT/evals/driver+lm/done" sh -c "pd-eval run --agent driver+lm --ckpt '$OUT/ck/driver' \
   --lm-ckpt '$OUT/ck/lm' --bench $BENCH --seeds $SEEDS --workers $WORKERS --agent-hz $AGENT_HZ --device $DEVICE \
-  --out '$OUT/evals/driver+lm' --quiet && touch '$OUT/evals/driver+lm/done'"
+  --out '$OUT/evals/driver+lm' --quiet"
 step "eval lm" "$OUT/evals/lm/done" sh -c "pd-eval run --agent lm --ckpt '$OUT/ck/lm' --bench $BENCH \
-  --seeds $SEEDS --workers $WORKERS --agent-hz $LM_HZ --device $DEVICE --out '$OUT/evals/lm' --quiet \
-  && touch '$OUT/evals/lm/done'"
+  --seeds $SEEDS --workers $WORKERS --agent-hz $LM_HZ --device $DEVICE --out '$OUT/evals/lm' --quiet"
 pd-eval table "$OUT/evals/driver" "$OUT/evals/driver+lm" "$OUT/evals/lm" --csv "$OUT/table2.csv" --plots "$OUT/plots" \
   | tee "$OUT/table2.md"
 python - "$OUT" <<'PY'

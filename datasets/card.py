@@ -31,10 +31,11 @@ from promptdrive.datasets.format import (
 
 # What the statistics read of a shard: never the sensor columns (nearly all of its bytes).
 STAT_COLUMNS = ("town", "weather", "command", "task", "split", "route", "run", "speed", "steer", "throttle", "brake",
-                "x", "y")
+                "prev_brake", "x", "y")
 GROUPS = ("town", "weather", "command", "task")  # rows per value of each, per split
 PLOTS = {"speed": "card/speed.png", "controls": "card/controls.png", "route_map": "card/route_map.png"}
 STOP_SPEED = 0.3  # [m/s] below it a frame counts as stopped (the text's "stopped" too)
+HELD_BRAKE = 0.5  # a stopped frame whose last control braked harder than this is a held stop
 SPEED_BIN = 0.5  # [m/s] the speed histogram's bin
 CONTROL_RANGES = {"steer": (-1.0, 1.0), "throttle": (0.0, 1.0), "brake": (0.0, 1.0)}
 CONTROL_BINS = 40
@@ -54,6 +55,8 @@ class CardStats:
     routes: dict = field(default_factory=lambda: defaultdict(set))  # split -> {(run, town, route)}
     braking: Counter = field(default_factory=Counter)  # frames with brake > 0
     stopped: Counter = field(default_factory=Counter)  # frames with speed < STOP_SPEED
+    held: Counter = field(default_factory=Counter)  # stopped frames with prev_brake > HELD_BRAKE
+    drive_offs: Counter = field(default_factory=Counter)  # held stops whose label has throttle > 0
     speed_sum: Counter = field(default_factory=Counter)  # [m/s] summed in shard order (the same in every rebuild)
     groups: dict = field(default_factory=lambda: {g: Counter() for g in GROUPS})  # column -> {(value, split): rows}
     speed_hist: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # frames per SPEED_BIN from 0
@@ -70,14 +73,18 @@ class CardStats:
         for run, town, route, s in zip(col["run"], col["town"], col["route"], split):
             self.routes[s].add((run, town, route))
         drive = np.asarray(col["task"]) == 1
-        num = {c: t.column(c).to_numpy(zero_copy_only=False)[drive] for c in ("speed", "steer", "throttle", "brake",
-                                                                              "x", "y")}
+        num = {c: t.column(c).to_numpy(zero_copy_only=False)[drive]
+               for c in ("speed", "steer", "throttle", "brake", "prev_brake", "x", "y")}
         frame_split = np.asarray(split, dtype=object)[drive]
         for s in sorted(set(frame_split)):
             m = frame_split == s
             self.frames[s] += int(m.sum())
             self.braking[s] += int((num["brake"][m] > 0).sum())
-            self.stopped[s] += int((num["speed"][m] < STOP_SPEED).sum())
+            stopped = m & (num["speed"] < STOP_SPEED)
+            held = stopped & (num["prev_brake"] > HELD_BRAKE)
+            self.stopped[s] += int(stopped.sum())
+            self.held[s] += int(held.sum())
+            self.drive_offs[s] += int((held & (num["throttle"] > 0)).sum())
             self.speed_sum[s] += float(num["speed"][m].astype(np.float64).sum())
         speed = num["speed"][np.isfinite(num["speed"])]
         bins = np.bincount(np.floor(np.maximum(speed, 0.0) / SPEED_BIN).astype(np.int64))
@@ -124,7 +131,11 @@ def statistics_text(stats: CardStats, plots: dict | None) -> list[str]:
     lines = ["## Statistics", "",
              "Counted from the shards. A frame has one task-1 row (tasks 2 and 3 add rows of the same frame): the "
              "frame statistics count task-1 rows. Brake share: frames with brake > 0; stop share: frames with speed "
-             f"< {STOP_SPEED:g} m/s.", "",
+             f"< {STOP_SPEED:g} m/s; held stops: stopped frames whose last control (`prev_brake`, in every prompt) "
+             f"braked harder than {HELD_BRAKE:g}, and the share of them whose label drives off (throttle > 0). "
+             "That share is small (a stop lasts many frames and ends in one), so a model that reads the last control "
+             "can learn that a held stop goes on, and never drive off (the inertia problem of behaviour cloning, "
+             "Codevilla et al. 2019): weigh or resample those frames, or hide the last control, if that is seen.", "",
              f"| | {head} |", rule,
              row("rows", [str(stats.rows[s]) for s in splits], str(sum(stats.rows.values()))),
              row("frames", [str(stats.frames[s]) for s in splits], str(frames)),
@@ -133,6 +144,10 @@ def statistics_text(stats: CardStats, plots: dict | None) -> list[str]:
                  _share(sum(stats.braking.values()), frames)),
              row("stop share", [_share(stats.stopped[s], stats.frames[s]) for s in splits],
                  _share(sum(stats.stopped.values()), frames)),
+             row("held stops", [_share(stats.held[s], stats.frames[s]) for s in splits],
+                 _share(sum(stats.held.values()), frames)),
+             row("drive-offs of held stops", [_share(stats.drive_offs[s], stats.held[s]) for s in splits],
+                 _share(sum(stats.drive_offs.values()), sum(stats.held.values()))),
              row("mean speed [m/s]", [f"{stats.speed_sum[s] / stats.frames[s]:.2f}" if stats.frames[s] else "—"
                                       for s in splits],
                  f"{sum(stats.speed_sum.values()) / frames:.2f}" if frames else "—")]

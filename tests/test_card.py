@@ -81,6 +81,9 @@ def expected_tables(shard_paths: list[Path]) -> dict[str, dict[str, dict[str, st
     def share(mask_of):
         return lambda f: f"{pc.sum(mask_of(f)).as_py() / f.num_rows:.3f}" if f.num_rows else "—"
 
+    def held_stop(f):
+        return pc.and_(pc.less(f["speed"], 0.3), pc.greater(f["prev_brake"], 0.5))
+
     def routes(table):
         return str(table.group_by(["run", "town", "route"]).aggregate([]).num_rows)
 
@@ -90,6 +93,9 @@ def expected_tables(shard_paths: list[Path]) -> dict[str, dict[str, dict[str, st
         "routes": per(t, routes),
         "brake share": per(frames, share(lambda f: pc.greater(f["brake"], 0))),
         "stop share": per(frames, share(lambda f: pc.less(f["speed"], 0.3))),
+        "held stops": per(frames, share(held_stop)),
+        "drive-offs of held stops": per(frames, lambda f: share(lambda h: pc.greater(h["throttle"], 0))(
+            f.filter(held_stop(f)))),
         "mean speed [m/s]": per(frames, lambda f: f"{pc.mean(f['speed'].cast(pa.float64())).as_py():.2f}"
                                 if f.num_rows else "—"),
     }
@@ -125,6 +131,7 @@ def synthetic_rows(n: int) -> pa.Table:
         "steer": pa.array([((i * 0.13) % 2.4) - 1.2 for i in range(n)], pa.float32()),  # beyond ±1: clipped
         "throttle": pa.array([(i % 3) / 2 for i in range(n)], pa.float32()),
         "brake": pa.array([(i % 5 == 0) * 0.5 for i in range(n)], pa.float32()),
+        "prev_brake": pa.array([(i % 2 == 0) * 0.8 for i in range(n)], pa.float32()),  # held where stopped
         "x": pa.array([i * 0.7 for i in range(n)], pa.float32()),
         "y": pa.array([(i % 13) * 1.1 for i in range(n)], pa.float32()),
     })
