@@ -31,6 +31,7 @@ class AgentSpec:
     device: str = "cpu"
     lm_ckpt: str | None = None  # driver+lm: the LM that corrects the driver
     uncertainty_threshold: float = 0.5  # driver+lm: the LM is asked when the driver's uncertainty reaches this
+    templates: str | None = None  # lm, driver+lm: the template folder the LM's corpus was described with
 
     @property
     def mode(self) -> str:
@@ -44,6 +45,8 @@ def check_spec(spec: AgentSpec) -> None:
         raise AgentProblem(f"--agent {spec.name} needs --ckpt (a pd-train {kind} --out folder)")
     if spec.name == "driver+lm" and not spec.lm_ckpt:
         raise AgentProblem("--agent driver+lm needs --lm-ckpt (a pd-train lm --out folder, trained with task 3)")
+    if spec.templates and spec.name not in ("lm", "driver+lm"):
+        raise AgentProblem(f"--templates {spec.templates}: only the lm and driver+lm agents render prompts")
     if spec.name not in BUILTIN and ":" not in spec.name:
         raise AgentProblem(f"--agent {spec.name!r}: expected expert, driver, lm, driver+lm or module:Class")
     make_agent(spec)
@@ -58,11 +61,11 @@ def make_agent(spec: AgentSpec) -> Agent | None:
     if spec.name == "lm":
         from .lm_agent import LMAgent
 
-        return LMAgent(spec.ckpt, spec.device)
+        return LMAgent(spec.ckpt, spec.device, templates=spec.templates)
     if spec.name == "driver+lm":
         from .lm_agent import DriverLMAgent
 
-        return DriverLMAgent(spec.ckpt, spec.lm_ckpt, spec.device, spec.uncertainty_threshold)
+        return DriverLMAgent(spec.ckpt, spec.lm_ckpt, spec.device, spec.uncertainty_threshold, spec.templates)
     module_name, _, class_name = spec.name.partition(":")
     try:
         cls = getattr(importlib.import_module(module_name), class_name)

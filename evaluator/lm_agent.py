@@ -22,7 +22,7 @@ from types import SimpleNamespace
 from promptdrive.collector.agent import AgentOutput, Observation, SparsePlan
 from promptdrive.collector.world import Control
 
-from .agents import agent_geometry, observation_batch, trained_checkpoint
+from .agents import AgentProblem, agent_geometry, observation_batch, trained_checkpoint
 from .controller import WaypointController
 
 MAX_NEW_TOKENS = 256  # a target is about 120-200 tokens of the corpus's BPE
@@ -54,8 +54,29 @@ def context_of(obs: Observation):
         target_x=f32(obs.target_point[0]), target_y=f32(obs.target_point[1]), command=obs.command)
 
 
+# The templates whose text the agent renders (the targets are the LM's to write): the ones it was trained on.
+PROMPT_TEMPLATES = ("system", "prompt", "requery", "correction")
+
+
+def check_templates(renderer, trained: dict | None, templates: str | Path | None) -> None:
+    """AgentProblem naming --templates where the renderer's prompt templates are not the ones the checkpoint's corpus
+    was described with (its state.json's `templates`, from the corpus's info.json; None: not recorded, unchecked)."""
+    folder = templates or "the shipped prompts/"
+    for name in PROMPT_TEMPLATES:
+        want = (trained or {}).get(name, {}).get("sha256")
+        have = renderer.templates.get(name)
+        if want and (have is None or have.sha256 != want):
+            raise AgentProblem(
+                f"--templates {folder}: {name}.j2 is not the template the LM was trained on (its corpus recorded "
+                f"sha256 {want[:12]}…, {'this folder has none' if have is None else f'this one is {have.sha256[:12]}…'}"
+                "); pass the folder the corpus was described with (pd-describe --templates)")
+
+
 class LMAgent:
-    def __init__(self, ckpt: str, device: str = "cpu", requery: bool = True):
+    def __init__(self, ckpt: str, device: str = "cpu", requery: bool = True, templates: str | Path | None = None,
+                 renders: bool = True):
+        """`renders` False: it answers prompts given to it (pd-eval offline's corpus rows), so its templates go
+        unchecked."""
         import torch
 
         from promptdrive.descriptor.render import Renderer
@@ -74,8 +95,10 @@ class LMAgent:
         self.device = torch.device(device)
         self.model.to(self.device).eval()
         self.tokenizer = tokenizer
-        self.renderer = Renderer()
+        self.renderer = Renderer(templates)
         self.renderer.require_tasks()  # re-queries speak task 2
+        if renders:
+            check_templates(self.renderer, state.get("templates"), templates)
         self.codec = self.renderer.codec
         self.state = state
         self.geometry = agent_geometry(state)
@@ -138,11 +161,12 @@ class LMAgent:
 class DriverLMAgent:
     """driver+lm (module docstring): the driver drives, the LM corrects it where the driver is uncertain."""
 
-    def __init__(self, driver_ckpt: str, lm_ckpt: str, device: str = "cpu", threshold: float = 0.5):
+    def __init__(self, driver_ckpt: str, lm_ckpt: str, device: str = "cpu", threshold: float = 0.5,
+                 templates: str | Path | None = None):
         from .agents import DriverAgent
 
         self.driver = DriverAgent(driver_ckpt, device)
-        self.lm = LMAgent(lm_ckpt, device)
+        self.lm = LMAgent(lm_ckpt, device, templates=templates)
         self.threshold = threshold
 
     def setup(self, plan: SparsePlan) -> None:

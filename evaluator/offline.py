@@ -98,7 +98,7 @@ def lm_offline_metrics(ckpt: str, data: Path, split: str = "validation", max_row
     from .lm_agent import MAX_NEW_TOKENS, LMAgent
 
     require_corpus(data)
-    agent = LMAgent(ckpt, device)
+    agent = LMAgent(ckpt, device, renders=False)  # the split's own prompts
     codec = NumberCodec()
     stream = CorpusStream(data, split, LM_COLUMNS, batch_size, 0, 0.0, agent.preset.encoder.lidar_input,
                           infinite=False, workers=0)

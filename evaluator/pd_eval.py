@@ -51,6 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--limit", type=int, default=0, help="evaluate only the benchmark's first N routes (a quick "
                    "check; recorded in the results)")
     r.add_argument("--device", default="cpu", help="driver: torch device")
+    r.add_argument("--templates", default=None, help="lm, driver+lm: the template folder the LM's corpus was "
+                   "described with (default: the shipped prompts/; a checkpoint trained on others is refused)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     t = sub.add_parser("table", help="Table I / II shaped Markdown and CSV of evaluations")
     t.add_argument("evals", type=Path, nargs="+", help="pd-eval run --out folders")
@@ -133,7 +135,7 @@ def _run(args) -> int:
     if not 0.0 <= args.uncertainty_threshold <= 1.0:
         raise BadValue(f"--uncertainty-threshold {args.uncertainty_threshold}: must be in [0, 1]")
     spec = AgentSpec(args.agent, args.ckpt, args.device, args.lm_ckpt if args.agent == "driver+lm" else None,
-                     args.uncertainty_threshold if args.agent == "driver+lm" else 0.5)
+                     args.uncertainty_threshold if args.agent == "driver+lm" else 0.5, args.templates)
     check_spec(spec)
     bench = BENCHMARKS[args.bench]
     if args.limit < 0:

@@ -321,6 +321,36 @@ def test_the_requery_rule(tiny_lm, monkeypatch):
     assert unreadable.parse_failed and unreadable.control == Control(0.0, 0.0, 1.0)
 
 
+def test_the_lm_agent_renders_the_templates_it_was_trained_on(tiny_lm, tmp_path, capsys):
+    """The checkpoint records its corpus's templates; an agent rendering another prompt.j2 is refused, naming the
+    flag and the file; a copy of the same folder is accepted; the flag is refused for an agent that renders none."""
+    import shutil
+
+    from promptdrive.descriptor.render import DEFAULT_DIR
+    from promptdrive.evaluator.agents import AgentProblem
+    from promptdrive.evaluator.lm_agent import LMAgent
+    from promptdrive.trainer import checkpoint
+
+    state = checkpoint.read_state(checkpoint.latest(tiny_lm / "ck"))
+    corpus = json.loads((tiny_lm / "corpus" / "info.json").read_text())
+    assert state["templates"] == corpus["templates"] and state["templates"]["prompt"]["sha256"]
+    same = tmp_path / "same"
+    shutil.copytree(DEFAULT_DIR, same)
+    assert LMAgent(str(tiny_lm / "ck"), templates=same).renderer.templates["prompt"].path.parent == same
+    edited = tmp_path / "edited"
+    shutil.copytree(DEFAULT_DIR, edited)
+    prompt = edited / "prompt.j2"
+    prompt.write_text(prompt.read_text().replace("Command:", "Order:"))
+    with pytest.raises(AgentProblem, match=r"--templates .*edited: prompt\.j2 is not the template the LM was trained"):
+        LMAgent(str(tiny_lm / "ck"), templates=edited)
+    assert main(["run", "--agent", "lm", "--ckpt", str(tiny_lm / "ck"), "--templates", str(edited), "--bench",
+                 "smoke", "--limit", "1", "--seeds", "1", "--out", str(tmp_path / "e"), "--quiet"]) == 2
+    assert "prompt.j2 is not the template" in capsys.readouterr().err and not (tmp_path / "e").exists()
+    assert main(["run", "--agent", "expert", "--templates", str(same), "--bench", "smoke", "--limit", "1",
+                 "--out", str(tmp_path / "x"), "--quiet"]) == 2
+    assert "only the lm and driver+lm agents render prompts" in capsys.readouterr().err
+
+
 @pytest.fixture(scope="module")
 def tiny_driver(tiny_lm):
     """A pd-train driver checkpoint trained a few steps on the tiny LM's corpus."""

@@ -216,7 +216,9 @@ def _train(spec: RunSpec, rank: int, world: int, local: int) -> dict:
                  "lm_path": spec.lm_path, **position, "corpus_version": info.version, "lora": lora,
                  "corpus_source": info.source_run,
                  # The geometry the model was trained on: agents decode by it and map live commands by its vocabulary.
-                 "geometry": {"sensors": info.sensors, "bev_grid": info.bev_grid, "commands": info.commands}}
+                 "geometry": {"sensors": info.sensors, "bev_grid": info.bev_grid, "commands": info.commands},
+                 # The templates its prompts were rendered from: an agent that renders others is refused.
+                 "templates": info.templates}
     last: dict = {"step": step}
     bar = tqdm(total=cfg.steps, initial=step, unit="step", desc=f"pd-train {spec.kind}", file=sys.stderr,
                disable=spec.quiet or rank != 0, dynamic_ncols=True)
