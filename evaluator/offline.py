@@ -1,6 +1,11 @@
 """Open-loop metrics of a driver checkpoint on a corpus split, beside the trivial baselines on the same rows:
 waypoint L2 per horizon (0.5, 1, 1.5, 2 s), ADE and FDE, waypoint L1 (the trainer's measure), control L1 and
-brake accuracy. Rows whose waypoints all lie past the route's end are left out."""
+brake accuracy. Rows whose waypoints all lie past the route's end are left out.
+
+For drivers and LMs alike, the stops: on the split's stopped frames (speed < 0.3 m/s), how often the model's
+action drives off (throttle > brake) where the expert's does and where it holds. A stop lasts many frames and ends
+in one, so a model can be accurate on nearly every stopped frame and never drive off, which the closed loop then
+shows as a car that stays stopped until the route's blocked or timeout ends it."""
 
 from __future__ import annotations
 
@@ -10,6 +15,39 @@ from pathlib import Path
 import numpy as np
 
 HORIZONS = (0.5, 1.0, 1.5, 2.0)  # [s]
+STOPPED_SPEED = 0.3  # [m/s] the descriptor's "stopped" (descriptor/facts.py)
+STOP_ROWS = 32  # an LM answers this many stopped frames of each kind at most (the driver: all of them)
+
+
+class StopCounts:
+    """Stopped frames by what the expert does (drives off, holds) and how many of each the model drives off in."""
+
+    def __init__(self):
+        self.frames = {"drive_off": 0, "hold": 0}
+        self.model_drives = {"drive_off": 0, "hold": 0}
+
+    @staticmethod
+    def kind(expert_throttle: float, expert_brake: float) -> str:
+        return "drive_off" if expert_throttle > expert_brake else "hold"
+
+    def full(self, kind: str, limit: int) -> bool:
+        return bool(limit) and self.frames[kind] >= limit
+
+    def add(self, kind: str, throttle: float, brake: float) -> None:
+        self.frames[kind] += 1
+        self.model_drives[kind] += int(throttle > brake)
+
+    def to_dict(self) -> dict:
+        return {k: {"frames": n, "model_drives_off": self.model_drives[k],
+                    "share": round(self.model_drives[k] / n, 4) if n else None} for k, n in self.frames.items()}
+
+
+def format_stops(stops: dict) -> str:
+    def part(kind: str, what: str) -> str:
+        d = stops[kind]
+        share = "" if d["share"] is None else f" ({100 * d['share']:.1f}%)"
+        return f"where the expert {what} ({d['frames']} frames) it drives off in {d['model_drives_off']}{share}"
+    return f"stopped frames: {part('drive_off', 'drives off')}; {part('hold', 'holds')}"
 
 
 def offline_metrics(ckpt: str, data: Path, split: str = "validation", max_rows: int = 0, device: str = "cpu",
@@ -22,7 +60,10 @@ def offline_metrics(ckpt: str, data: Path, split: str = "validation", max_rows: 
 
     require_corpus(data)  # a missing or foreign corpus is refused here, with a message
 
+    from .controller import WaypointController
+
     agent = DriverAgent(ckpt, device)
+    stops = StopCounts()
     stream = CorpusStream(data, split, DRIVER_COLUMNS, batch_size, 0, 0.0, agent.preset.encoder.lidar_input,
                           infinite=False, workers=0, tasks=DRIVER_TASKS)  # a frame once, by its task-1 row
     preds: dict[str, list[np.ndarray]] = {}
@@ -40,6 +81,11 @@ def offline_metrics(ckpt: str, data: Path, split: str = "validation", max_rows: 
                             ("cv_target", batch["prior"].numpy()), ("cv_route", batch["route_prior"].numpy()),
                             ("stop", np.zeros((len(speed), 4, 2)))):
                 preds.setdefault(name, []).append(p[valid])
+            driver_waypoints, true_c = out["waypoints"].cpu().numpy(), batch["controls"].numpy()
+            for k in np.flatnonzero(speed[:, 0] < STOPPED_SPEED):
+                # Its waypoints through a fresh PID, as pd-mine reads its action (closed loop adds the history).
+                act = WaypointController().control(driver_waypoints[k], float(speed[k, 0]))
+                stops.add(StopCounts.kind(true_c[k, 1], true_c[k, 2]), act.throttle, act.brake)
             labels.append(batch["waypoints"].numpy()[valid])
             controls.append(out["controls"].cpu().numpy()[valid])
             true_controls.append(batch["controls"].numpy()[valid])
@@ -63,6 +109,7 @@ def offline_metrics(ckpt: str, data: Path, split: str = "validation", max_rows: 
     best = min((m for m in result["methods"] if m not in ("driver", "stop")),
                key=lambda m: result["methods"][m]["waypoint_l1"])
     result["best_trivial"] = best
+    result["stops"] = stops.to_dict()
     result["driver_over_best_trivial"] = round(result["methods"]["driver"]["waypoint_l1"]
                                                / result["methods"][best]["waypoint_l1"], 4)
     return result
@@ -78,6 +125,7 @@ def format_offline(result: dict) -> str:
     lines.append(f"driver: control L1 {d['control_l1']:.3f}, brake accuracy {100 * d['brake_accuracy']:.1f}%; "
                  f"waypoint L1 {result['driver_over_best_trivial']:.2f}× the best trivial baseline "
                  f"({result['best_trivial']})")
+    lines.append(f"driver (its waypoints through the PID) on the {format_stops(result['stops'])}")
     return "\n".join(lines)
 
 
@@ -86,14 +134,15 @@ def write_offline(result: dict, path: Path) -> None:
 
 
 def lm_offline_metrics(ckpt: str, data: Path, split: str = "validation", max_rows: int = 64, device: str = "cpu",
-                       batch_size: int = 8) -> dict:
+                       batch_size: int = 8, stop_rows: int = STOP_ROWS) -> dict:
     """An lm checkpoint's answers to the split's own prompts (greedy, the first `max_rows` rows in corpus order):
     the share the codec reads whole (4 waypoints, steer, throttle, brake), the mean |error| of each field that was
-    read, and the waypoint L1 of the readable answers against the expert's."""
+    read, and the waypoint L1 of the readable answers against the expert's; then the stops (the module's
+    docstring) on up to `stop_rows` stopped frames of each kind."""
     import torch
 
     from promptdrive.descriptor.codec import NumberCodec
-    from promptdrive.trainer.data import LM_COLUMNS, CorpusStream, require_corpus
+    from promptdrive.trainer.data import DRIVER_TASKS, LM_COLUMNS, CorpusStream, require_corpus
 
     from .lm_agent import MAX_NEW_TOKENS, LMAgent
 
@@ -104,12 +153,15 @@ def lm_offline_metrics(ckpt: str, data: Path, split: str = "validation", max_row
                           infinite=False, workers=0)
     rows, whole, errors, wp_l1 = 0, 0, {"steer": [], "throttle": [], "brake": [], "waypoints": []}, []
     examples = []
+    def answers(batch) -> list[str]:
+        dev = {k: v.to(agent.device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+        joint = agent.model.encoder(dev)
+        contexts = [agent.model.context_ids(s, p) for s, p in zip(batch["system"], batch["prompt"])]
+        return [agent.tokenizer.decode(ids) for ids in agent.model.generate(contexts, joint, MAX_NEW_TOKENS)]
+
     with torch.no_grad():
         for batch in stream:
-            dev = {k: v.to(agent.device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
-            joint = agent.model.encoder(dev)
-            contexts = [agent.model.context_ids(s, p) for s, p in zip(batch["system"], batch["prompt"])]
-            texts = [agent.tokenizer.decode(ids) for ids in agent.model.generate(contexts, joint, MAX_NEW_TOKENS)]
+            texts = answers(batch)
             truth_wp, truth_c = batch["waypoints"].numpy(), batch["controls"].numpy()
             for k, text in enumerate(texts):
                 parsed = codec.parse(text)
@@ -129,11 +181,34 @@ def lm_offline_metrics(ckpt: str, data: Path, split: str = "validation", max_row
             rows += len(texts)
             if rows >= max_rows:
                 break
-    return {"checkpoint": agent.checkpoint, "data": str(data), "split": split, "rows": rows,
+        # The stops: the split's stopped frames (task-1 rows), up to stop_rows of each kind in corpus order.
+        stops = StopCounts()
+        for batch in CorpusStream(data, split, LM_COLUMNS, batch_size, 0, 0.0, agent.preset.encoder.lidar_input,
+                                  infinite=False, workers=0, tasks=DRIVER_TASKS):
+            speed, truth_c = batch["speed"].numpy(), batch["controls"].numpy()
+            kinds = [StopCounts.kind(truth_c[k, 1], truth_c[k, 2]) for k in range(len(speed))]
+            picked = [k for k in np.flatnonzero(speed < STOPPED_SPEED) if not stops.full(kinds[k], stop_rows)]
+            if picked:
+                for k, text in zip(picked, answers(_rows_of(batch, picked))):
+                    parsed = codec.parse(text)
+                    readable = not parsed.missing and not parsed.problems
+                    # An unreadable answer brakes, as the lm agent does.
+                    stops.add(kinds[k], parsed.throttle if readable else 0.0, parsed.brake if readable else 1.0)
+            if all(stops.full(kind, stop_rows) for kind in stops.frames):
+                break
+    return {"checkpoint": agent.checkpoint, "data": str(data), "split": split, "rows": rows, "stops": stops.to_dict(),
             "parse_rate": round(whole / max(rows, 1), 4),
             "field_error": {k: round(float(np.mean(v)), 4) if v else None for k, v in errors.items()},
             "field_read_rate": {k: round(len(v) / max(rows, 1), 4) for k, v in errors.items()},
             "waypoint_l1_readable": round(float(np.mean(wp_l1)), 4) if wp_l1 else None, "examples": examples}
+
+
+def _rows_of(batch: dict, picked: list[int]) -> dict:
+    """The batch's rows `picked` (tensors indexed, lists picked)."""
+    import torch
+
+    index = torch.as_tensor(picked)
+    return {k: v[index] if isinstance(v, torch.Tensor) else [v[i] for i in picked] for k, v in batch.items()}
 
 
 def format_lm_offline(result: dict) -> str:
@@ -145,4 +220,5 @@ def format_lm_offline(result: dict) -> str:
         lines.append(f"  {name:<10} read {100 * r[name]:5.1f}%  mean |error| {err}")
     if result["waypoint_l1_readable"] is not None:
         lines.append(f"waypoint L1 of the readable answers: {result['waypoint_l1_readable']:.3f} m")
+    lines.append(f"its own controls on the {format_stops(result['stops'])}")
     return "\n".join(lines)

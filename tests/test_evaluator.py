@@ -240,6 +240,18 @@ def test_a_trained_driver_drives_from_the_sensors(tmp_path):
     assert {"driver", "cv_straight", "cv_route", "cv_target", "stop"} == set(metrics["methods"])
     assert metrics["rows"] > 50 and metrics["methods"]["stop"]["fde"] > metrics["methods"]["cv_route"]["fde"]
     assert set(metrics["methods"]["driver"]["l2_per_horizon"]) == {"0.5s", "1.0s", "1.5s", "2.0s"}
+    # The stops: every stopped frame of the split, by what the expert does there.
+    import pyarrow.compute as pc
+    import pyarrow.dataset as ds
+
+    frames = ds.dataset(tmp_path / "corpus" / "data").to_table(columns=["split", "task", "speed", "throttle", "brake"])
+    stopped = frames.filter(pc.and_(pc.and_(pc.equal(frames["split"], "train"), pc.equal(frames["task"], 1)),
+                                    pc.less(frames["speed"], 0.3)))
+    drive_off = pc.sum(pc.greater(stopped["throttle"], stopped["brake"])).as_py()
+    stops = metrics["stops"]
+    assert (stops["drive_off"]["frames"], stops["hold"]["frames"]) == (drive_off, stopped.num_rows - drive_off)
+    assert drive_off >= 1  # a route's first frame at least
+    assert all(0 <= d["model_drives_off"] <= d["frames"] for d in stops.values())
     assert main(["offline", "--data", str(tmp_path / "nowhere"), "--ckpt", str(tmp_path / "ck")]) == 2
 
 
@@ -284,6 +296,29 @@ def test_the_lm_agent_drives_from_the_corpus_prompt_and_brakes_on_an_unreadable_
     assert m["rows"] == 8 and 0.0 <= m["parse_rate"] <= 1.0 and len(m["examples"]) == 3
     assert set(m["field_read_rate"]) == {"waypoints", "steer", "throttle", "brake"}
     assert all(e["target"].count("waypoints") >= 1 for e in m["examples"])  # the targets they are compared with
+    assert m["stops"]["drive_off"]["frames"] >= 1
+
+
+def test_lm_offline_counts_where_the_lm_drives_off_from_a_stop(tiny_lm, monkeypatch):
+    """Its own controls decide: an LM that always accelerates drives off at every stop, one that always brakes
+    (or answers unreadably, which brakes) at none; each kind is capped at stop_rows frames."""
+    from promptdrive.descriptor.codec import NumberCodec
+    from promptdrive.evaluator.offline import lm_offline_metrics
+    from promptdrive.trainer.lm import TextTokenizer
+
+    codec = NumberCodec()
+    go = f"Action: {codec.waypoints([(1.0, 0.0), (2.0, 0.0), (3.0, 0.0), (4.0, 0.0)])}; {codec.controls(0, 0.7, 0)}."
+    stay = f"Action: {codec.waypoints([(0.0, 0.0)] * 4)}; {codec.controls(0, 0, 1)}."
+    counts = {}
+    for name, text in (("go", go), ("stay", stay), ("unreadable", "I see a car.")):
+        monkeypatch.setattr(TextTokenizer, "decode", lambda self, ids, text=text: text)
+        counts[name] = lm_offline_metrics(str(tiny_lm / "ck"), tiny_lm / "corpus", "train", max_rows=1,
+                                          stop_rows=2)["stops"]
+    for kind, d in counts["go"].items():
+        assert d["frames"] <= 2 and d["model_drives_off"] == d["frames"]
+        assert counts["stay"][kind] == counts["unreadable"][kind] == {**d, "model_drives_off": 0,
+                                                                      "share": 0.0 if d["frames"] else None}
+    assert counts["go"]["drive_off"]["frames"] >= 1
 
 
 def test_the_requery_rule(tiny_lm, monkeypatch):
