@@ -22,7 +22,8 @@ from .world import Actor, Control, EgoState
 
 # Bumped when the expert drives differently for the same inputs (recorded with its preset in every log).
 # 2: scenario handling (pedestrians never followed, cut-ins followed, oncoming traffic before left turns, overtakes).
-EXPERT_VERSION = 2
+# 3: a short queue behind a vehicle that stands with nothing ahead of it (a cyclist behind a parked car) is passed.
+EXPERT_VERSION = 3
 TURN_SPEED = 4.0  # [m/s] through junction turns
 CRUISE_SPEED = 6.5  # [m/s] elsewhere, capped by the lane's limit
 COMFORT_DECEL = 2.5  # [m/s^2] planned deceleration towards a stop point
@@ -41,6 +42,9 @@ STOP_CREEP_DECEL = 2.0  # [m/s^2] the last 0.3 m/s of a stop (then the brake hol
 RED_STATES = frozenset("rRu")  # SUMO link states that forbid entry ('u' red-yellow)
 YELLOW_STATES = frozenset("yY")
 DEADLOCK_WAIT = 5.0  # [s] standing behind a vehicle that stands too, with nothing ahead of it, is a deadlock
+QUEUE_WAIT = 20.0  # [s] the head of a queue standing this long with nothing ahead of it (no light, no one) is stuck
+QUEUE_PASS = 3  # vehicles passed at most in one overtake (a longer queue is traffic: waited in)
+QUEUE_GAP = 15.0  # [m] centre to centre: closer in line ahead than this, a vehicle queues behind the other
 OVERTAKE_RAMP = 8.0  # [m] of travel over which the ego moves into the next lane (and as much to return)
 OVERTAKE_CLEAR = 6.0  # [m] past the blocker's front before the ego returns to its lane
 OVERTAKE_LOOK_BACK = 35.0  # [m] of the next lane behind the ego that must be free of traffic to pull out
@@ -468,22 +472,27 @@ class Expert:
     def _resolve_deadlock(self, i: int, ego: EgoState, actors: list[Actor], binding: _Constraint,
                           constraints: list[_Constraint]) -> None:
         """Standing behind a vehicle that has stood for DEADLOCK_WAIT with nothing ahead of it that it waits for
-        (a queue at a light, a crossing): pull out into the next lane when it is free, else keep waiting."""
+        (a queue at a light, a crossing): pull out into the next lane when it is free, else keep waiting. A queue
+        of up to QUEUE_PASS standing vehicles whose head has stood QUEUE_WAIT with nothing ahead of it (a cyclist
+        behind a parked car, which SUMO's cyclists never pass) is passed whole, the same way."""
         blocker = next((a for a in actors if a.id == binding.actor), None)
-        if blocker is None or self.time - self.standing_since.get(blocker.id, self.time) < DEADLOCK_WAIT:
+        if blocker is None or self._stood(blocker) < DEADLOCK_WAIT:
             return
         route = self.route
         gap = binding.distance or 0.0  # [m] front bumper to the blocker's rear
         blocker_s = i * DENSE_SPACING + gap + EGO_LENGTH / 2 + blocker.length / 2
-        if any(c.kind in ("red_light", "stop_sign") and c.distance is not None and c.distance < gap + 30.0
-               for c in constraints):
+        queue = self._queue(blocker, actors)
+        if queue is None:
+            return  # a queue that moves, or is too long to pass
+        head = queue[-1]
+        head_s = blocker_s + (np.array([head.x - blocker.x, head.y - blocker.y])
+                              @ (math.cos(blocker.yaw), math.sin(blocker.yaw)))
+        if len(queue) > 1 and self._stood(head) < QUEUE_WAIT:
+            return  # the queue's head may yet go on
+        if any(c.kind in ("red_light", "stop_sign") and c.distance is not None
+               and c.distance < gap + (head_s - blocker_s) + 30.0 for c in constraints):
             return  # a queue at a light or a sign
-        ahead = np.array([math.cos(blocker.yaw), math.sin(blocker.yaw)])
-        for a in actors:
-            rel = np.array([a.x - blocker.x, a.y - blocker.y])
-            if a.id != blocker.id and 0.0 < rel @ ahead < 15.0 and abs(rel @ (-ahead[1], ahead[0])) < 2.0:
-                return  # the blocker queues behind someone
-        end = blocker_s + blocker.length / 2 + OVERTAKE_CLEAR + EGO_LENGTH
+        end = head_s + head.length / 2 + OVERTAKE_CLEAR + EGO_LENGTH
         stretch = range(i, min(len(route.dense), int(end + OVERTAKE_RAMP) + 1))
         if route.in_junction[list(stretch)].any() or int(end + OVERTAKE_RAMP) >= len(route.dense):
             self._note("deadlock", blocker, "waiting: a junction or the goal is too close to pass")
@@ -493,17 +502,44 @@ class Expert:
             self._note("deadlock", blocker, "waiting: no lane to pass in")
             return
         width = float(route.width[i])
-        plan = _Overtake(blocker.id, _noun(blocker), i * DENSE_SPACING, end, side * width)
+        plan = _Overtake(blocker.id, _noun(blocker) if len(queue) == 1 else f"a queue of {len(queue)} behind "
+                         f"{_noun(head)}", i * DENSE_SPACING, end, side * width)
         lo, hi = max(0, i - int(OVERTAKE_LOOK_BACK)), min(len(route.dense) - 1, int(end + OVERTAKE_RAMP))
         lane = route.dense[lo : hi + 1] + self.normals[lo : hi + 1] * (side * width)
+        passed = {a.id for a in queue}
         for a in actors:
-            if a.id == blocker.id:
+            if a.id in passed:
                 continue
             if (((lane - (a.x, a.y)) ** 2).sum(axis=1) < (width / 2 + a.width / 2 + 0.5) ** 2).any():
                 self._note("deadlock", blocker, "waiting: the next lane is not free")
                 return
         self.overtake = plan
         self._note("deadlock", blocker, f"overtaking on the {'left' if side > 0 else 'right'}", force=True)
+
+    def _stood(self, actor: Actor) -> float:
+        """[s] how long `actor` has stood still (0 while it moves)."""
+        return self.time - self.standing_since.get(actor.id, self.time)
+
+    def _queue(self, blocker: Actor, actors: list[Actor]) -> list[Actor] | None:
+        """The blocker and the standing vehicles in line ahead of it, nearest first, up to the first with no one
+        ahead (the head); None when one in line moves or has not stood DEADLOCK_WAIT, or the line is longer than
+        QUEUE_PASS."""
+        queue = [blocker]
+        while True:
+            last = queue[-1]
+            ahead = np.array([math.cos(last.yaw), math.sin(last.yaw)])
+            in_line = []
+            for a in actors:
+                rel = np.array([a.x - last.x, a.y - last.y])
+                if all(a.id != q.id for q in queue) and 0.0 < rel @ ahead < QUEUE_GAP and abs(
+                        rel @ (-ahead[1], ahead[0])) < 2.0:
+                    in_line.append((float(rel @ ahead), a))
+            if not in_line:
+                return queue
+            nxt = min(in_line, key=lambda t: t[0])[1]
+            if nxt.cls in ("pedestrian", "static") or self._stood(nxt) < DEADLOCK_WAIT or len(queue) == QUEUE_PASS:
+                return None
+            queue.append(nxt)
 
     def _note(self, kind: str, blocker: Actor, resolution: str, force: bool = False) -> None:
         last = self.events[-1] if self.events else None

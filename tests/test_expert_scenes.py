@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from promptdrive.collector.expert import Expert, HARSH_DECEL
+from promptdrive.collector.expert import HARSH_DECEL, QUEUE_PASS, QUEUE_WAIT, Expert
 from promptdrive.collector.infractions import InfractionMonitor
 from promptdrive.collector.roadmap import Lane, RoadMap
 from promptdrive.collector.routes import COMMANDS, Route, RoutePiece, Signal
@@ -177,13 +177,31 @@ def test_a_deadlock_behind_a_standing_car_is_resolved_by_overtaking_when_a_lane_
         assert expert.events and expert.events[-1]["resolution"] == "waiting: no lane to pass in"
 
 
-def test_a_queue_is_not_a_deadlock():
-    """Standing behind a car that stands behind another (a queue) is waiting, not a reason to pull out."""
+def test_a_queue_is_waited_in_until_its_head_is_stuck_then_passed_whole():
+    """Standing behind a cyclist that stands behind a parked car (a queue) is waiting while the queue's head may yet
+    go on; once the head has stood QUEUE_WAIT with nothing ahead of it, the ego passes both in the free lane (SUMO's
+    cyclists never pass a parked car: the expert waited behind one until the route was blocked)."""
     route, roadmap = straight_road()
-    queue = [Actor("car1", "car", 80.0, 0.0, 0.0, 4.5, 1.8, 1.5, 0.0), Actor("car2", "car", 87.0, 0.0, 0.0, 4.5, 1.8,
-                                                                             1.5, 0.0)]
-    expert, monitor, decisions, egos = drive(route, roadmap, lambda t: queue, seconds=30.0)
-    assert not collisions(monitor) and not expert.events and max(e.y for e in egos) < 0.3
+    queue = [Actor("bike1", "bicycle", 82.0, 0.0, 0.0, 1.8, 0.6, 1.7, 0.0),
+             Actor("car1", "car", 87.0, 0.0, 0.0, 4.5, 1.8, 1.5, 0.0)]
+    expert, monitor, decisions, egos = drive(route, roadmap, lambda t: queue, seconds=70.0)
+    assert not collisions(monitor) and monitor.status == "completed"
+    pulled_out = next(k for k, e in enumerate(egos) if e.y > 0.3) * DT
+    assert pulled_out > QUEUE_WAIT  # the head stands from t = 0
+    assert [e["resolution"] for e in expert.events if e["resolution"].startswith("overtaking")] == [
+        "overtaking on the left"]
+    assert max(e.y for e in egos) == pytest.approx(LANE, abs=0.5) and abs(egos[-1].y) < 0.3
+    passing = [d for d, _ in decisions if d.cause == "overtake"]
+    assert passing and passing[0].blocker_id == "bike1"
+
+
+def test_a_long_queue_is_traffic_not_a_deadlock():
+    """More than QUEUE_PASS standing vehicles in line: waited in, however long they stand."""
+    route, roadmap = straight_road()
+    queue = [Actor(f"car{k}", "car", 80.0 + 7.0 * k, 0.0, 0.0, 4.5, 1.8, 1.5, 0.0) for k in range(QUEUE_PASS + 1)]
+    expert, monitor, decisions, egos = drive(route, roadmap, lambda t: queue, seconds=60.0)
+    assert not collisions(monitor) and max(e.y for e in egos) < 0.3 and egos[-1].speed < 0.05
+    assert not [e for e in expert.events if e["resolution"].startswith("overtaking")]
 
 
 def test_a_car_cutting_in_close_ahead_is_followed_without_contact():
