@@ -48,6 +48,7 @@ QUEUE_GAP = 15.0  # [m] centre to centre: closer in line ahead than this, a vehi
 OVERTAKE_RAMP = 8.0  # [m] of travel over which the ego moves into the next lane (and as much to return)
 OVERTAKE_CLEAR = 6.0  # [m] past the blocker's front before the ego returns to its lane
 OVERTAKE_LOOK_BACK = 35.0  # [m] of the next lane behind the ego that must be free of traffic to pull out
+COMING_SPEED = 0.5  # [m/s] slower than this, a vehicle behind the ego is not coming up the next lane
 OVERTAKE_SPEED = 6.0  # [m/s] at most while passing
 ONCOMING_REACH = 45.0  # [m] oncoming vehicles this close make a left turn wait at the junction's entry
 
@@ -507,9 +508,12 @@ class Expert:
         lo, hi = max(0, i - int(OVERTAKE_LOOK_BACK)), min(len(route.dense) - 1, int(end + OVERTAKE_RAMP))
         lane = route.dense[lo : hi + 1] + self.normals[lo : hi + 1] * (side * width)
         passed = {a.id for a in queue}
+        heading = (math.cos(ego.yaw), math.sin(ego.yaw))
         for a in actors:
             if a.id in passed:
                 continue
+            if a.speed < COMING_SPEED and (a.x - ego.x) * heading[0] + (a.y - ego.y) * heading[1] < -EGO_LENGTH / 2:
+                continue  # standing behind (queued behind the ego, waiting at the junction): not coming
             if (((lane - (a.x, a.y)) ** 2).sum(axis=1) < (width / 2 + a.width / 2 + 0.5) ** 2).any():
                 self._note("deadlock", blocker, "waiting: the next lane is not free")
                 return
