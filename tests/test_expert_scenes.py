@@ -180,10 +180,12 @@ def test_a_deadlock_behind_a_standing_car_is_resolved_by_overtaking_when_a_lane_
 def test_a_queue_is_waited_in_until_its_head_is_stuck_then_passed_whole():
     """Standing behind a cyclist that stands behind a parked car (a queue) is waiting while the queue's head may yet
     go on; once the head has stood QUEUE_WAIT with nothing ahead of it, the ego passes both in the free lane (SUMO's
-    cyclists never pass a parked car: the expert waited behind one until the route was blocked)."""
+    cyclists never pass a parked car: the expert waited behind one until the route was blocked). A car standing in
+    the next lane behind the ego is not traffic coming up that lane."""
     route, roadmap = straight_road()
     queue = [Actor("bike1", "bicycle", 82.0, 0.0, 0.0, 1.8, 0.6, 1.7, 0.0),
-             Actor("car1", "car", 87.0, 0.0, 0.0, 4.5, 1.8, 1.5, 0.0)]
+             Actor("car1", "car", 87.0, 0.0, 0.0, 4.5, 1.8, 1.5, 0.0),
+             Actor("behind", "car", 55.0, LANE, 0.0, 4.5, 1.8, 1.5, 0.0)]
     expert, monitor, decisions, egos = drive(route, roadmap, lambda t: queue, seconds=70.0)
     assert not collisions(monitor) and monitor.status == "completed"
     pulled_out = next(k for k, e in enumerate(egos) if e.y > 0.3) * DT
