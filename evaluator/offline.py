@@ -187,7 +187,12 @@ def lm_offline_metrics(ckpt: str, data: Path, split: str = "validation", max_row
                                   infinite=False, workers=0, tasks=DRIVER_TASKS):
             speed, truth_c = batch["speed"].numpy(), batch["controls"].numpy()
             kinds = [StopCounts.kind(truth_c[k, 1], truth_c[k, 2]) for k in range(len(speed))]
-            picked = [k for k in np.flatnonzero(speed < STOPPED_SPEED) if not stops.full(kinds[k], stop_rows)]
+            room = {kind: stop_rows - n if stop_rows else len(speed) for kind, n in stops.frames.items()}
+            picked = []
+            for k in np.flatnonzero(speed < STOPPED_SPEED):
+                if room[kinds[k]] > 0:
+                    picked.append(int(k))
+                    room[kinds[k]] -= 1
             if picked:
                 for k, text in zip(picked, answers(_rows_of(batch, picked))):
                     parsed = codec.parse(text)

@@ -306,6 +306,14 @@ def test_lm_offline_counts_where_the_lm_drives_off_from_a_stop(tiny_lm, monkeypa
     from promptdrive.evaluator.offline import lm_offline_metrics
     from promptdrive.trainer.lm import TextTokenizer
 
+    import pyarrow.compute as pc
+    import pyarrow.dataset as ds
+
+    t = ds.dataset(tiny_lm / "corpus" / "data").to_table(columns=["split", "task", "speed", "throttle", "brake"])
+    t = t.filter(pc.and_(pc.and_(pc.equal(t["split"], "train"), pc.equal(t["task"], 1)), pc.less(t["speed"], 0.3)))
+    drive_off = pc.sum(pc.greater(t["throttle"], t["brake"])).as_py()
+    available = {"drive_off": drive_off, "hold": t.num_rows - drive_off}
+    assert available["hold"] >= 2  # consecutive held frames (the goal's), so one batch holds more than the cap
     codec = NumberCodec()
     go = f"Action: {codec.waypoints([(1.0, 0.0), (2.0, 0.0), (3.0, 0.0), (4.0, 0.0)])}; {codec.controls(0, 0.7, 0)}."
     stay = f"Action: {codec.waypoints([(0.0, 0.0)] * 4)}; {codec.controls(0, 0, 1)}."
@@ -313,9 +321,9 @@ def test_lm_offline_counts_where_the_lm_drives_off_from_a_stop(tiny_lm, monkeypa
     for name, text in (("go", go), ("stay", stay), ("unreadable", "I see a car.")):
         monkeypatch.setattr(TextTokenizer, "decode", lambda self, ids, text=text: text)
         counts[name] = lm_offline_metrics(str(tiny_lm / "ck"), tiny_lm / "corpus", "train", max_rows=1,
-                                          stop_rows=2)["stops"]
+                                          stop_rows=1, batch_size=16)["stops"]
     for kind, d in counts["go"].items():
-        assert d["frames"] <= 2 and d["model_drives_off"] == d["frames"]
+        assert d["frames"] == min(1, available[kind]) and d["model_drives_off"] == d["frames"]
         assert counts["stay"][kind] == counts["unreadable"][kind] == {**d, "model_drives_off": 0,
                                                                       "share": 0.0 if d["frames"] else None}
     assert counts["go"]["drive_off"]["frames"] >= 1
