@@ -131,8 +131,9 @@ def statistics_text(stats: CardStats, plots: dict | None) -> list[str]:
     lines = ["## Statistics", "",
              "Counted from the shards. A frame has one task-1 row (tasks 2 and 3 add rows of the same frame): the "
              "frame statistics count task-1 rows. Brake share: frames with brake > 0; stop share: frames with speed "
-             f"< {STOP_SPEED:g} m/s; held stops: stopped frames whose last control (`prev_brake`, which the shipped prompts give) "
-             f"braked harder than {HELD_BRAKE:g}, and the share of them whose label drives off (throttle > 0). "
+             f"< {STOP_SPEED:g} m/s; held stops: stopped frames whose last control (`prev_brake`, which the shipped "
+             f"prompts give) braked harder than {HELD_BRAKE:g}, and the share of them whose label drives off "
+             "(throttle > 0). "
              "That share is small (a stop lasts many frames and ends in one), so a model that reads the last control "
              "can learn that a held stop goes on, and never drive off (the inertia problem of behaviour cloning, "
              "Codevilla et al. 2019): weigh or resample those frames, or hide the last control, if that is seen.", "",

@@ -95,9 +95,11 @@ def plot(evals: list[Path], folder: Path) -> list[Path]:
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     labels = [_label(d) for d in data]
+    # Two evaluations of one agent on one benchmark (before and after a change) are told apart by their folders.
+    labels = [f"{label} {Path(e).name}" if labels.count(label) > 1 else label for label, e in zip(labels, evals)]
     records = [d["_checkpoint"]["global_record"] for d in data]
 
-    def bars(name: str, groups: list[str], values, ylabel: str, title: str, ylim=None) -> Path:
+    def bars(name: str, groups: list[str], values, ylabel: str, title: str, ylim=None, log=False) -> Path:
         """One bar per evaluation in each group; values(record, group) gives its height."""
         fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(groups) + 2), 4))
         width = 0.8 / max(len(data), 1)
@@ -107,6 +109,8 @@ def plot(evals: list[Path], folder: Path) -> list[Path]:
         ax.set_ylabel(ylabel)
         if ylim:
             ax.set_ylim(*ylim)
+        if log:  # linear to 0.1, logarithmic above: a car that barely drives has hundreds of events per km
+            ax.set_yscale("symlog", linthresh=0.1)
         ax.legend(fontsize=8)
         ax.set_title(title)
         fig.tight_layout()
@@ -119,5 +123,6 @@ def plot(evals: list[Path], folder: Path) -> list[Path]:
         bars("ds_per_town.png", towns, lambda r, t: r["per_town"].get(t, {}).get("score_composed", 0.0),
              "driving score (mean over seeds)", "DS per town", (0, 100)),
         bars("infractions.png", list(_KIND_OF),
-             lambda r, name: r["infractions"].get(_KIND_OF[name], 0.0), "per km", "Infractions per km"),
+             lambda r, name: r["infractions"].get(_KIND_OF[name], 0.0), "per km (log above 0.1)",
+             "Infractions per km", log=True),
     ]
