@@ -34,7 +34,7 @@ REASON_LEADS = {
     "standing still": {"hold"}, "waiting": {"hold"}, "stopped": {"hold"},
     "braking": {"brake"}, "easing off": {"coast"}, "accelerating": {"accelerate"},
     "keeping": {"keep"}, "following": {"keep"}, "approaching": {"keep", "coast"},
-    "moving on": {"keep", "accelerate"},
+    "moving on": {"keep", "accelerate"}, "passing": {"keep"},  # an overtake at its speed (the expert's "overtake")
 }
 # An action and the controls it allows: (throttle > 0, brake > 0).
 ACTION_CONTROLS = {"hold": (False, True), "brake": (False, True), "coast": (False, False),
