@@ -216,6 +216,11 @@ def evaluate(bench: Benchmark, spec: AgentSpec, seeds: list[int], out: Path, wor
     settings = {"sensors": sensors, "agent_hz": agent_hz, "agent_timeout_s": agent_timeout}
     if dagger_beta is not None:
         settings["dagger_beta"] = dagger_beta
+    if spec.name == "expert" or dagger_beta is not None:
+        # Where the expert drives or labels, its version is part of what was measured (and resumed).
+        from promptdrive.collector.expert import EXPERT_VERSION
+
+        settings["expert_version"] = EXPERT_VERSION
     done: dict[str, dict] = {}
     previous = read_json_object(out / RESULTS_FILE)
     if previous is not None:

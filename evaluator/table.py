@@ -36,9 +36,15 @@ def _load(evals: list[Path]) -> list[dict]:
     return out
 
 
+def _method(meta: dict) -> str:
+    """The agent's name, with the expert's version where the results record it."""
+    name = meta["agent"]["name"]
+    return f"{name} v{meta['expert_version']}" if name == "expert" and "expert_version" in meta else name
+
+
 def _label(data: dict) -> str:
     meta = data["promptdrive"]
-    return f"{meta['agent']['name']} ({meta['benchmark']} v{meta['benchmark_version']})"
+    return f"{_method(meta)} ({meta['benchmark']} v{meta['benchmark_version']})"
 
 
 def rows_of(evals: list[Path]) -> list[dict]:
@@ -47,7 +53,7 @@ def rows_of(evals: list[Path]) -> list[dict]:
         g, meta = data["_checkpoint"]["global_record"], data["promptdrive"]
         m, s, inf = g["scores_mean"], g["scores_std_dev"], g["infractions"]
         rows.append({
-            "method": meta["agent"]["name"], "benchmark": f"{meta['benchmark']} v{meta['benchmark_version']}",
+            "method": _method(meta), "benchmark": f"{meta['benchmark']} v{meta['benchmark_version']}",
             "seeds": len(meta["seeds"]),
             "DS": f"{m['score_composed']:.2f} ± {s['score_composed']:.2f}",
             "RC": f"{m['score_route']:.2f} ± {s['score_route']:.2f}",

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from promptdrive.collector.expert import EXPERT_VERSION
 from promptdrive.evaluator.benchmarks import BENCHMARKS, traffic_seed
 from promptdrive.evaluator.pd_eval import main
 
@@ -56,6 +57,7 @@ def test_results_have_the_leaderboard_layout(expert_eval):
     g = cp["global_record"]
     assert {"scores_mean", "scores_std_dev", "infractions", "meta", "per_town", "per_seed"} <= set(g)
     assert data["promptdrive"]["benchmark_checksum"] == SMOKE.checksum
+    assert data["promptdrive"]["expert_version"] == EXPERT_VERSION  # which expert drove
     assert {r["seed"] for r in cp["records"]} == {0, 1}
     # Another seed, other traffic, the same route.
     assert len({r["traffic_seed"] for r in cp["records"]}) == 6
@@ -158,7 +160,7 @@ def test_a_killed_evaluation_resumes_to_the_same_results(expert_eval, tmp_path):
 def test_table_prints_one_row_per_evaluation_and_saves_plots(expert_eval, tmp_path, capsys):
     assert main(["table", str(expert_eval), "--csv", str(tmp_path / "t.csv"), "--plots", str(tmp_path / "plots")]) == 0
     out = capsys.readouterr().out
-    assert "| method | benchmark |" in out and "| expert | smoke v2 | 2 |" in out
+    assert "| method | benchmark |" in out and f"| expert v{EXPERT_VERSION} | smoke v2 | 2 |" in out
     assert "| latency p50 / p95 [ms] | wall [min] |" in out and "| — |" in out  # the expert is not timed as an agent
     assert (tmp_path / "t.csv").read_text().startswith("method,benchmark,seeds,DS")
     for name in ("ds_per_town.png", "infractions.png"):
