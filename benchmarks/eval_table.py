@@ -4,12 +4,14 @@ prints the table and how long each stage took.
 
     python benchmarks/eval_table.py --routes 200 --bench long --seeds 3 --out /tmp/pd-eval-table
 
-Every stage is skipped when its output is complete, so the same command resumes after a kill.
+Every stage that ended is skipped when it is asked for with the same commands, so the same command resumes after a
+kill (each tool resumes its own stage); a stage asked for with other flags than it ran with stops the script.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
 import subprocess
@@ -18,12 +20,18 @@ import time
 from pathlib import Path
 
 
-def stage(name: str, commands: list[list[str]], done: Path, times: dict) -> None:
-    """Runs `commands` side by side unless `done` exists, then creates it; records the stage's wall time. (A
-    checkpoint's `latest` is no marker: it exists from the first saved step.)"""
-    if done.exists():
-        print(f"== {name}: done ({done})", flush=True)
-        return
+def stage(name: str, commands: list[list[str]], out: Path, times: dict) -> None:
+    """Runs `commands` side by side unless this stage already ended with the same commands (its marker in
+    `out`/stages/ holds them), then writes the marker; records the stage's wall time. A marker of other commands
+    stops the script: the folder holds a stage made with other flags. (Outputs are no markers: a checkpoint's
+    `latest` exists from its first saved step, a run's summary.json after a stopped collection.)"""
+    marker = out / "stages" / f"{name.replace(' ', '-').replace('+', 'and')}.json"
+    wanted = json.dumps([[Path(argv[0]).name, *argv[1:]] for argv in commands], indent=1)  # not the venv's path
+    if marker.exists():
+        if marker.read_text() == wanted:
+            print(f"== {name}: done ({marker})", flush=True)
+            return
+        sys.exit(f"eval_table: --out {out}: stage {name} was run with other commands ({marker}); use another --out")
     started = time.perf_counter()
     for argv in commands:
         print(f"$ {' '.join(argv)}", flush=True)
@@ -31,7 +39,8 @@ def stage(name: str, commands: list[list[str]], done: Path, times: dict) -> None
     failed = [p.args for p in procs if p.wait() != 0]
     if failed:
         sys.exit(f"eval_table: stage {name} failed: {' '.join(failed[0])}")
-    done.touch()
+    marker.parent.mkdir(parents=True, exist_ok=True)
+    marker.write_text(wanted)
     times[name] = time.perf_counter() - started
     print(f"== {name}: {times[name]:.0f} s", flush=True)
 
@@ -60,15 +69,15 @@ def main() -> None:
         return [] if n is None else ["--steps", str(n)]
 
     stage("collect", [[tool("pd-collect"), "--routes", str(args.routes), "--out", str(o / "run"), "--workers", w,
-                       "--seed", "0", "--quiet"]], o / "run" / "summary.json", times)
+                       "--seed", "0", "--quiet"]], o, times)
     stage("describe", [[tool("pd-describe"), str(o / "run"), "--out", str(o / "corpus"), "--workers", w,
-                        "--quiet"]], o / "corpus" / "info.json", times)
+                        "--quiet"]], o, times)
     stage("train driver + lm",
           [[tool("pd-train"), "driver", "--data", str(o / "corpus"), "--out", str(o / "ckpt-driver"),
             "--preset", args.preset, *steps(args.driver_steps), "--quiet"],
            [tool("pd-train"), "lm", "--data", str(o / "corpus"), "--out", str(o / "ckpt-lm"),
             "--preset", args.preset, *steps(args.lm_steps), "--quiet"]],
-          o / "trained", times)
+          o, times)
     common = ["--bench", args.bench, "--seeds", str(args.seeds), "--workers", w, "--quiet"]
     evals = {"expert": ["--agent", "expert", "--sensors", "none"],
              "driver": ["--agent", "driver", "--ckpt", str(o / "ckpt-driver")],
@@ -76,7 +85,7 @@ def main() -> None:
     for name, flags in evals.items():
         # pd-eval resumes a killed run itself; the marker says it finished.
         stage(f"eval {name}", [[tool("pd-eval"), "run", *flags, "--out", str(o / f"eval-{name}"), *common]],
-              o / f"eval-{name}" / "done", times)
+              o, times)
     subprocess.run([tool("pd-eval"), "table", *(str(o / f"eval-{n}") for n in evals), "--csv",
                     str(o / "table.csv"), "--plots", str(o / "plots")], check=True)
     print("minutes per stage: " + ", ".join(f"{k} {v / 60:.1f}" for k, v in times.items()))

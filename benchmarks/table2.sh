@@ -50,7 +50,8 @@ step() {  # step NAME DONE_FILE COMMAND...: run COMMAND unless DONE_FILE exists,
 steps() { [ -n "$1" ] && echo "--steps $1" || true; }
 
 mkdir -p "$OUT"
-step collect "$OUT/run/summary.json" \
+# Markers, not outputs, say a stage ended: a stopped pd-collect writes its summary.json too.
+step collect "$OUT/collected" \
   pd-collect --routes "$ROUTES" --out "$OUT/run" --workers "$WORKERS" --seed 0 --quiet
 step describe "$OUT/c1/info.json" \
   pd-describe "$OUT/run" --out "$OUT/c1" --workers "$WORKERS" --quiet

@@ -507,11 +507,10 @@ class Expert:
                          f"{_noun(head)}", i * DENSE_SPACING, end, side * width)
         lo, hi = max(0, i - int(OVERTAKE_LOOK_BACK)), min(len(route.dense) - 1, int(end + OVERTAKE_RAMP))
         lane = route.dense[lo : hi + 1] + self.normals[lo : hi + 1] * (side * width)
-        passed = {a.id for a in queue}
         heading = (math.cos(ego.yaw), math.sin(ego.yaw))
         for a in actors:
-            if a.id in passed:
-                continue
+            if a.id == blocker.id:
+                continue  # the rest of a queue must be clear of the next lane too: its chain may drift towards it
             if a.speed < COMING_SPEED and (a.x - ego.x) * heading[0] + (a.y - ego.y) * heading[1] < -EGO_LENGTH / 2:
                 continue  # standing behind (queued behind the ego, waiting at the junction): not coming
             if (((lane - (a.x, a.y)) ** 2).sum(axis=1) < (width / 2 + a.width / 2 + 0.5) ** 2).any():

@@ -54,20 +54,22 @@ def context_of(obs: Observation):
         target_x=f32(obs.target_point[0]), target_y=f32(obs.target_point[1]), command=obs.command)
 
 
-# The templates whose text the agent renders (the targets are the LM's to write): the ones it was trained on.
-PROMPT_TEMPLATES = ("system", "prompt", "requery", "correction")
+# The templates whose text an agent renders (the targets are the LM's to write): the ones it was trained on.
+LM_TEMPLATES = ("system", "prompt", "requery")  # lm: a drive prompt, and its re-query
+CORRECTION_TEMPLATES = ("correction",)  # driver+lm adds the correction prompt
 
 
-def check_templates(renderer, trained: dict | None, templates: str | Path | None) -> None:
-    """AgentProblem naming --templates where the renderer's prompt templates are not the ones the checkpoint's corpus
-    was described with (its state.json's `templates`, from the corpus's info.json; None: not recorded, unchecked)."""
-    folder = templates or "the shipped prompts/"
-    for name in PROMPT_TEMPLATES:
+def check_templates(renderer, trained: dict | None, templates: str | Path | None, names: tuple[str, ...]) -> None:
+    """AgentProblem naming --templates where the renderer's templates `names` are not the ones the checkpoint's
+    corpus was described with (its state.json's `templates`, from the corpus's info.json; None: not recorded,
+    unchecked)."""
+    folder = f"--templates {templates}" if templates else "the shipped prompts/ (no --templates)"
+    for name in names:
         want = (trained or {}).get(name, {}).get("sha256")
         have = renderer.templates.get(name)
         if want and (have is None or have.sha256 != want):
             raise AgentProblem(
-                f"--templates {folder}: {name}.j2 is not the template the LM was trained on (its corpus recorded "
+                f"{folder}: {name}.j2 is not the template the LM was trained on (its corpus recorded "
                 f"sha256 {want[:12]}…, {'this folder has none' if have is None else f'this one is {have.sha256[:12]}…'}"
                 "); pass the folder the corpus was described with (pd-describe --templates)")
 
@@ -79,7 +81,7 @@ class LMAgent:
         unchecked."""
         import torch
 
-        from promptdrive.descriptor.render import Renderer
+        from promptdrive.descriptor.render import Renderer, TemplateProblem
         from promptdrive.trainer import checkpoint
         from promptdrive.trainer.lm import HFCausalLM, MultiModalLM, TextTokenizer, TinyCausalLM, load_hf_tokenizer
         from promptdrive.trainer.loop import TOKENIZER_FILE
@@ -95,10 +97,13 @@ class LMAgent:
         self.device = torch.device(device)
         self.model.to(self.device).eval()
         self.tokenizer = tokenizer
-        self.renderer = Renderer(templates)
-        self.renderer.require_tasks()  # re-queries speak task 2
+        try:
+            self.renderer = Renderer(templates)
+            self.renderer.require_tasks()  # re-queries speak task 2
+        except TemplateProblem as e:
+            raise AgentProblem(f"--templates {templates or 'default'}: {e}") from None
         if renders:
-            check_templates(self.renderer, state.get("templates"), templates)
+            check_templates(self.renderer, state.get("templates"), templates, LM_TEMPLATES)
         self.codec = self.renderer.codec
         self.state = state
         self.geometry = agent_geometry(state)
@@ -167,6 +172,7 @@ class DriverLMAgent:
 
         self.driver = DriverAgent(driver_ckpt, device)
         self.lm = LMAgent(lm_ckpt, device, templates=templates)
+        check_templates(self.lm.renderer, self.lm.state.get("templates"), templates, CORRECTION_TEMPLATES)
         self.threshold = threshold
 
     def setup(self, plan: SparsePlan) -> None:

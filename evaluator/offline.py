@@ -14,8 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
+from promptdrive.descriptor.facts import STOPPED_SPEED  # the descriptor's "stopped": one threshold
+
 HORIZONS = (0.5, 1.0, 1.5, 2.0)  # [s]
-STOPPED_SPEED = 0.3  # [m/s] the descriptor's "stopped" (descriptor/facts.py)
 STOP_ROWS = 32  # an LM answers this many stopped frames of each kind at most (the driver: all of them)
 
 
@@ -153,10 +154,15 @@ def lm_offline_metrics(ckpt: str, data: Path, split: str = "validation", max_row
                           infinite=False, workers=0)
     rows, whole, errors, wp_l1 = 0, 0, {"steer": [], "throttle": [], "brake": [], "waypoints": []}, []
     examples = []
-    def answers(batch) -> list[str]:
+    def answers(batch, picked: list[int] | None = None) -> list[str]:
+        """Greedy answers to the batch's rows (or its rows `picked`). The whole batch is encoded: its LiDAR pillars
+        are concatenated over the rows, so a row's tokens are only cut out after the encoder."""
         dev = {k: v.to(agent.device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
         joint = agent.model.encoder(dev)
-        contexts = [agent.model.context_ids(s, p) for s, p in zip(batch["system"], batch["prompt"])]
+        rows = range(len(batch["prompt"])) if picked is None else picked
+        if picked is not None:
+            joint = joint[torch.as_tensor(picked, device=joint.device)]
+        contexts = [agent.model.context_ids(batch["system"][k], batch["prompt"][k]) for k in rows]
         return [agent.tokenizer.decode(ids) for ids in agent.model.generate(contexts, joint, MAX_NEW_TOKENS)]
 
     with torch.no_grad():
@@ -194,7 +200,7 @@ def lm_offline_metrics(ckpt: str, data: Path, split: str = "validation", max_row
                     picked.append(int(k))
                     room[kinds[k]] -= 1
             if picked:
-                for k, text in zip(picked, answers(_rows_of(batch, picked))):
+                for k, text in zip(picked, answers(batch, picked)):
                     parsed = codec.parse(text)
                     readable = not parsed.missing and not parsed.problems
                     # An unreadable answer brakes, as the lm agent does.
@@ -206,14 +212,6 @@ def lm_offline_metrics(ckpt: str, data: Path, split: str = "validation", max_row
             "field_error": {k: round(float(np.mean(v)), 4) if v else None for k, v in errors.items()},
             "field_read_rate": {k: round(len(v) / max(rows, 1), 4) for k, v in errors.items()},
             "waypoint_l1_readable": round(float(np.mean(wp_l1)), 4) if wp_l1 else None, "examples": examples}
-
-
-def _rows_of(batch: dict, picked: list[int]) -> dict:
-    """The batch's rows `picked` (tensors indexed, lists picked)."""
-    import torch
-
-    index = torch.as_tensor(picked)
-    return {k: v[index] if isinstance(v, torch.Tensor) else [v[i] for i in picked] for k, v in batch.items()}
 
 
 def format_lm_offline(result: dict) -> str:

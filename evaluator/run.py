@@ -225,7 +225,9 @@ def evaluate(bench: Benchmark, spec: AgentSpec, seeds: list[int], out: Path, wor
     previous = read_json_object(out / RESULTS_FILE)
     if previous is not None:
         mine = {"benchmark_checksum": bench.checksum, "agent": asdict(spec), "seeds": seeds, **settings}
-        theirs = previous.get("promptdrive", {})
+        theirs = dict(previous.get("promptdrive", {}))
+        if isinstance(theirs.get("agent"), dict):  # fields added to AgentSpec since it was written take defaults
+            theirs["agent"] = {**asdict(AgentSpec(spec.name)), **theirs["agent"]}
         diff = sorted(k for k in mine if theirs.get(k) != mine[k])
         if diff:
             raise OutputRefused(f"--out {out} holds an evaluation with other settings ({', '.join(diff)} differ); "

@@ -149,6 +149,10 @@ def test_a_killed_evaluation_resumes_to_the_same_results(expert_eval, tmp_path):
     child.send_signal(signal.SIGKILL)
     child.wait()
     assert results(out)["_checkpoint"]["progress"][0] < 6
+    # Written by a version whose AgentSpec had fewer fields: the missing ones take their defaults.
+    old = results(out)
+    del old["promptdrive"]["agent"]["templates"]
+    (out / "results.json").write_text(json.dumps(old))
     assert main(["run", "--agent", "expert", "--bench", "smoke", "--seeds", "2", "--out", str(out), "--quiet",
                  "--sensors", "none"]) == 0
     assert stable(results(out)) == stable(results(expert_eval))
@@ -301,6 +305,29 @@ def test_the_lm_agent_drives_from_the_corpus_prompt_and_brakes_on_an_unreadable_
     assert m["stops"]["drive_off"]["frames"] >= 1
 
 
+def test_a_rows_joint_tokens_do_not_depend_on_its_batch(tiny_lm):
+    """pd-eval offline encodes a whole batch and keeps the rows it asks about (the LiDAR pillars are concatenated
+    over a batch's rows, so cutting rows out before the encoder would mix them): a row's tokens in a batch are its
+    tokens alone."""
+    import torch
+
+    from promptdrive.evaluator.lm_agent import LMAgent
+    from promptdrive.trainer.data import LM_COLUMNS, CorpusStream
+
+    agent = LMAgent(str(tiny_lm / "ck"), renders=False)
+
+    def batches(size):
+        return CorpusStream(tiny_lm / "corpus", "train", LM_COLUMNS, size, 0, 0.0, agent.preset.encoder.lidar_input,
+                            infinite=False, workers=0)
+
+    with torch.no_grad():
+        together = agent.model.encoder(next(iter(batches(4))))
+        alone = [agent.model.encoder(b) for b, _ in zip(batches(1), range(4))]
+    assert agent.preset.encoder.lidar_input == "pillars"
+    for k in range(4):
+        torch.testing.assert_close(together[k], alone[k][0], rtol=1e-4, atol=1e-5)
+
+
 def test_lm_offline_counts_where_the_lm_drives_off_from_a_stop(tiny_lm, monkeypatch):
     """Its own controls decide: an LM that always accelerates drives off at every stop, one that always brakes
     (or answers unreadably, which brakes) at none; each kind is capped at stop_rows frames."""
@@ -366,7 +393,7 @@ def test_the_requery_rule(tiny_lm, monkeypatch):
     assert unreadable.parse_failed and unreadable.control == Control(0.0, 0.0, 1.0)
 
 
-def test_the_lm_agent_renders_the_templates_it_was_trained_on(tiny_lm, tmp_path, capsys):
+def test_the_lm_agent_renders_the_templates_it_was_trained_on(tiny_lm, tiny_driver, tmp_path, capsys):
     """The checkpoint records its corpus's templates; an agent rendering another prompt.j2 is refused, naming the
     flag and the file; a copy of the same folder is accepted; the flag is refused for an agent that renders none."""
     import shutil
@@ -394,6 +421,18 @@ def test_the_lm_agent_renders_the_templates_it_was_trained_on(tiny_lm, tmp_path,
     assert main(["run", "--agent", "expert", "--templates", str(same), "--bench", "smoke", "--limit", "1",
                  "--out", str(tmp_path / "x"), "--quiet"]) == 2
     assert "only the lm and driver+lm agents render prompts" in capsys.readouterr().err
+    # The correction prompt is driver+lm's alone: the lm agent never renders it.
+    from promptdrive.evaluator.lm_agent import DriverLMAgent
+
+    other_correction = tmp_path / "correction"
+    shutil.copytree(DEFAULT_DIR, other_correction)
+    correction = other_correction / "correction.j2"
+    correction.write_text(correction.read_text() + " ")
+    LMAgent(str(tiny_lm / "ck"), templates=other_correction)
+    with pytest.raises(AgentProblem, match=r"correction\.j2 is not the template"):
+        DriverLMAgent(str(tiny_driver), str(tiny_lm / "ck"), templates=other_correction)
+    with pytest.raises(AgentProblem, match=r"--templates .*nowhere: .*system\.j2: missing"):
+        LMAgent(str(tiny_lm / "ck"), templates=tmp_path / "nowhere")
 
 
 @pytest.fixture(scope="module")

@@ -197,13 +197,18 @@ def test_a_queue_is_waited_in_until_its_head_is_stuck_then_passed_whole():
     assert passing and passing[0].blocker_id == "bike1"
 
 
-def test_a_long_queue_is_traffic_not_a_deadlock():
-    """More than QUEUE_PASS standing vehicles in line: waited in, however long they stand."""
+@pytest.mark.parametrize("length", [QUEUE_PASS, QUEUE_PASS + 1])
+def test_a_queue_longer_than_queue_pass_is_traffic_not_a_deadlock(length):
+    """QUEUE_PASS standing vehicles in line, stuck: passed; one more: waited in, however long they stand."""
     route, roadmap = straight_road()
-    queue = [Actor(f"car{k}", "car", 80.0 + 7.0 * k, 0.0, 0.0, 4.5, 1.8, 1.5, 0.0) for k in range(QUEUE_PASS + 1)]
-    expert, monitor, decisions, egos = drive(route, roadmap, lambda t: queue, seconds=60.0)
-    assert not collisions(monitor) and max(e.y for e in egos) < 0.3 and egos[-1].speed < 0.05
-    assert not [e for e in expert.events if e["resolution"].startswith("overtaking")]
+    queue = [Actor(f"car{k}", "car", 80.0 + 7.0 * k, 0.0, 0.0, 4.5, 1.8, 1.5, 0.0) for k in range(length)]
+    expert, monitor, decisions, egos = drive(route, roadmap, lambda t: queue, seconds=70.0)
+    assert not collisions(monitor)
+    overtakes = [e for e in expert.events if e["resolution"].startswith("overtaking")]
+    if length <= QUEUE_PASS:
+        assert overtakes and monitor.status == "completed" and abs(egos[-1].y) < 0.3
+    else:
+        assert not overtakes and max(e.y for e in egos) < 0.3 and egos[-1].speed < 0.05
 
 
 def test_a_car_cutting_in_close_ahead_is_followed_without_contact():
