@@ -482,17 +482,18 @@ class Expert:
         route = self.route
         gap = binding.distance or 0.0  # [m] front bumper to the blocker's rear
         blocker_s = i * DENSE_SPACING + gap + EGO_LENGTH / 2 + blocker.length / 2
+        signals = [c.distance for c in constraints if c.kind in ("red_light", "stop_sign") and c.distance is not None]
+        if any(d < gap + 30.0 for d in signals):
+            return  # a queue at a light or a sign (checked first: this runs every tick the ego stands behind someone)
         queue = self._queue(blocker, actors)
         if queue is None:
             return  # a queue that moves, or is too long to pass
         head = queue[-1]
-        head_s = blocker_s + (np.array([head.x - blocker.x, head.y - blocker.y])
-                              @ (math.cos(blocker.yaw), math.sin(blocker.yaw)))
+        head_s = blocker_s + (head.x - blocker.x) * math.cos(blocker.yaw) + (head.y - blocker.y) * math.sin(blocker.yaw)
         if len(queue) > 1 and self._stood(head) < QUEUE_WAIT:
             return  # the queue's head may yet go on
-        if any(c.kind in ("red_light", "stop_sign") and c.distance is not None
-               and c.distance < gap + (head_s - blocker_s) + 30.0 for c in constraints):
-            return  # a queue at a light or a sign
+        if any(d < gap + (head_s - blocker_s) + 30.0 for d in signals):
+            return  # a longer queue at a light or a sign
         end = head_s + head.length / 2 + OVERTAKE_CLEAR + EGO_LENGTH
         stretch = range(i, min(len(route.dense), int(end + OVERTAKE_RAMP) + 1))
         if route.in_junction[list(stretch)].any() or int(end + OVERTAKE_RAMP) >= len(route.dense):
@@ -527,22 +528,22 @@ class Expert:
         """The blocker and the standing vehicles in line ahead of it, nearest first, up to the first with no one
         ahead (the head); None when one in line moves or has not stood DEADLOCK_WAIT, or the line is longer than
         QUEUE_PASS."""
-        queue = [blocker]
+        queue, ids = [blocker], {blocker.id}
         while True:
             last = queue[-1]
-            ahead = np.array([math.cos(last.yaw), math.sin(last.yaw)])
+            c, s = math.cos(last.yaw), math.sin(last.yaw)
             in_line = []
             for a in actors:
-                rel = np.array([a.x - last.x, a.y - last.y])
-                if all(a.id != q.id for q in queue) and 0.0 < rel @ ahead < QUEUE_GAP and abs(
-                        rel @ (-ahead[1], ahead[0])) < 2.0:
-                    in_line.append((float(rel @ ahead), a))
+                along, across = (a.x - last.x) * c + (a.y - last.y) * s, -(a.x - last.x) * s + (a.y - last.y) * c
+                if a.id not in ids and 0.0 < along < QUEUE_GAP and abs(across) < 2.0:
+                    in_line.append((along, a))
             if not in_line:
                 return queue
             nxt = min(in_line, key=lambda t: t[0])[1]
             if nxt.cls in ("pedestrian", "static") or self._stood(nxt) < DEADLOCK_WAIT or len(queue) == QUEUE_PASS:
                 return None
             queue.append(nxt)
+            ids.add(nxt.id)
 
     def _note(self, kind: str, blocker: Actor, resolution: str, force: bool = False) -> None:
         last = self.events[-1] if self.events else None

@@ -10,6 +10,7 @@ shows as a car that stays stopped until the route's blocked or timeout ends it."
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -31,8 +32,9 @@ class StopCounts:
     def kind(expert_throttle: float, expert_brake: float) -> str:
         return "drive_off" if expert_throttle > expert_brake else "hold"
 
-    def full(self, kind: str, limit: int) -> bool:
-        return bool(limit) and self.frames[kind] >= limit
+    def room(self, kind: str, limit: int) -> float:
+        """How many more frames of `kind` fit under `limit` (0: no limit)."""
+        return limit - self.frames[kind] if limit else math.inf
 
     def add(self, kind: str, throttle: float, brake: float) -> None:
         self.frames[kind] += 1
@@ -154,15 +156,14 @@ def lm_offline_metrics(ckpt: str, data: Path, split: str = "validation", max_row
                           infinite=False, workers=0)
     rows, whole, errors, wp_l1 = 0, 0, {"steer": [], "throttle": [], "brake": [], "waypoints": []}, []
     examples = []
+
     def answers(batch, picked: list[int] | None = None) -> list[str]:
         """Greedy answers to the batch's rows (or its rows `picked`). The whole batch is encoded: its LiDAR pillars
         are concatenated over the rows, so a row's tokens are only cut out after the encoder."""
         dev = {k: v.to(agent.device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
-        joint = agent.model.encoder(dev)
-        rows = range(len(batch["prompt"])) if picked is None else picked
-        if picked is not None:
-            joint = joint[torch.as_tensor(picked, device=joint.device)]
-        contexts = [agent.model.context_ids(batch["system"][k], batch["prompt"][k]) for k in rows]
+        which = list(range(len(batch["prompt"]))) if picked is None else picked
+        joint = agent.model.encoder(dev)[which]
+        contexts = [agent.model.context_ids(batch["system"][k], batch["prompt"][k]) for k in which]
         return [agent.tokenizer.decode(ids) for ids in agent.model.generate(contexts, joint, MAX_NEW_TOKENS)]
 
     with torch.no_grad():
@@ -193,7 +194,7 @@ def lm_offline_metrics(ckpt: str, data: Path, split: str = "validation", max_row
                                   infinite=False, workers=0, tasks=DRIVER_TASKS):
             speed, truth_c = batch["speed"].numpy(), batch["controls"].numpy()
             kinds = [StopCounts.kind(truth_c[k, 1], truth_c[k, 2]) for k in range(len(speed))]
-            room = {kind: stop_rows - n if stop_rows else len(speed) for kind, n in stops.frames.items()}
+            room = {kind: stops.room(kind, stop_rows) for kind in stops.frames}
             picked = []
             for k in np.flatnonzero(speed < STOPPED_SPEED):
                 if room[kinds[k]] > 0:
@@ -205,7 +206,7 @@ def lm_offline_metrics(ckpt: str, data: Path, split: str = "validation", max_row
                     readable = not parsed.missing and not parsed.problems
                     # An unreadable answer brakes, as the lm agent does.
                     stops.add(kinds[k], parsed.throttle if readable else 0.0, parsed.brake if readable else 1.0)
-            if all(stops.full(kind, stop_rows) for kind in stops.frames):
+            if all(stops.room(kind, stop_rows) <= 0 for kind in stops.frames):
                 break
     return {"checkpoint": agent.checkpoint, "data": str(data), "split": split, "rows": rows, "stops": stops.to_dict(),
             "parse_rate": round(whole / max(rows, 1), 4),

@@ -23,6 +23,7 @@ from tqdm import tqdm
 
 from promptdrive.collector.config import CollectConfig, RouteSpec
 from promptdrive.collector.engine import map_jobs
+from promptdrive.collector.expert import EXPERT_VERSION
 from promptdrive.collector.infractions import INFRACTION_KINDS
 from promptdrive.collector.outputs import OutputKind, OutputRefused, claim_output, read_json_object
 from promptdrive.collector.reader import LogError, RouteLog
@@ -218,8 +219,6 @@ def evaluate(bench: Benchmark, spec: AgentSpec, seeds: list[int], out: Path, wor
         settings["dagger_beta"] = dagger_beta
     if spec.name == "expert" or dagger_beta is not None:
         # Where the expert drives or labels, its version is part of what was measured (and resumed).
-        from promptdrive.collector.expert import EXPERT_VERSION
-
         settings["expert_version"] = EXPERT_VERSION
     done: dict[str, dict] = {}
     previous = read_json_object(out / RESULTS_FILE)
