@@ -24,6 +24,31 @@ def sumo_backend():
 
 
 @pytest.fixture(scope="session")
+def tiny_corpus(tmp_path_factory):
+    """A 2-route SUMO run (grid-small-v1, 100 m, seed 3) in `run/` and its task-1 corpus in `corpus/`: what the
+    trained-model tests of the evaluator and the miners share (read it, write beside it only under new names)."""
+    from promptdrive.collector.collect import collect
+    from promptdrive.collector.config import CollectConfig
+    from promptdrive.descriptor.pd_describe import main as describe
+
+    root = tmp_path_factory.mktemp("tiny")
+    collect(CollectConfig(routes=2, towns=["grid-small-v1"], route_length=100.0, seed=3), root / "run", 1, quiet=True)
+    assert describe([str(root / "run"), "--out", str(root / "corpus"), "--quiet", "--workers", "1"]) == 0
+    return root
+
+
+@pytest.fixture(scope="session")
+def tiny_driver(tiny_corpus):
+    """A pd-train driver checkpoint trained 3 steps on the tiny corpus."""
+    pytest.importorskip("torch")
+    from promptdrive.trainer.pd_train import main as train
+
+    assert train(["driver", "--data", str(tiny_corpus / "corpus"), "--out", str(tiny_corpus / "driver"), "--steps",
+                  "3", "--quiet", "--workers", "0"]) == 0
+    return tiny_corpus / "driver"
+
+
+@pytest.fixture(scope="session")
 def grid_town():
     from promptdrive.collector.towns import TOWNS
 

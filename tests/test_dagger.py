@@ -88,27 +88,21 @@ def test_the_mixing_is_the_share_beta_of_the_calls_and_the_same_every_run(backen
 
 
 @pytest.mark.slow
-def test_closed_loop_mining_writes_error_data_that_describes_into_tasks(tmp_path, capsys):
+def test_closed_loop_mining_writes_error_data_that_describes_into_tasks(tiny_driver, tmp_path, capsys):
     torch = pytest.importorskip("torch")  # noqa: F841
     from dataclasses import replace
 
-    from promptdrive.collector.collect import collect
     from promptdrive.datasets.format import open_corpus
     from promptdrive.descriptor.pd_describe import main as describe
     from promptdrive.evaluator.benchmarks import BENCHMARKS
     from promptdrive.evaluator.dagger import mine_closed_loop
     from promptdrive.datasets.mined import read_mined
     from promptdrive.evaluator.pd_mine import main as pd_mine
-    from promptdrive.trainer.pd_train import main as train
 
-    collect(CollectConfig(routes=2, towns=["grid-small-v1"], route_length=100.0, seed=3), tmp_path / "run", 1,
-            quiet=True)
-    assert describe([str(tmp_path / "run"), "--out", str(tmp_path / "c"), "--quiet", "--workers", "1"]) == 0
-    assert train(["driver", "--data", str(tmp_path / "c"), "--out", str(tmp_path / "ck"), "--steps", "2",
-                  "--quiet", "--workers", "0"]) == 0
+    ck = str(tiny_driver)
     bench = BENCHMARKS["smoke"]
     bench = replace(bench, routes=bench.routes[:1])
-    meta = mine_closed_loop(bench, str(tmp_path / "ck"), tmp_path / "m", [0], beta=0.5, agent_hz=5, quiet=True)
+    meta = mine_closed_loop(bench, ck, tmp_path / "m", [0], beta=0.5, agent_hz=5, quiet=True)
     info, table = read_mined(tmp_path / "m")
     assert info["kind"] == "closed-loop" and table.num_rows == meta["rows"] > 10
     assert meta["before_infraction"] == int(np.sum(table.column("before_infraction")))
@@ -116,8 +110,8 @@ def test_closed_loop_mining_writes_error_data_that_describes_into_tasks(tmp_path
                      str(tmp_path / "m"), "--quiet", "--workers", "1"]) == 0
     c3 = open_corpus(tmp_path / "c3")
     assert c3.error_data["frames"] == table.num_rows and int(c3.task_counts["1"]) >= table.num_rows
-    again = mine_closed_loop(bench, str(tmp_path / "ck"), tmp_path / "m", [0], beta=0.5, agent_hz=5, quiet=True)
+    again = mine_closed_loop(bench, ck, tmp_path / "m", [0], beta=0.5, agent_hz=5, quiet=True)
     assert again["rows"] == meta["rows"]  # the same command resumes (here: nothing left to drive)
-    assert pd_mine(["--closed-loop", "--ckpt", str(tmp_path / "ck"), "--out", str(tmp_path / "x"),
+    assert pd_mine(["--closed-loop", "--ckpt", ck, "--out", str(tmp_path / "x"),
                     "--beta", "1.5"]) == 2
     assert "--beta 1.5: must be in [0, 1)" in capsys.readouterr().err

@@ -214,20 +214,10 @@ def test_benchmark_routes_are_not_pd_collect_routes():
 
 
 @pytest.mark.slow
-def test_a_trained_driver_drives_from_the_sensors(tmp_path):
-    torch = pytest.importorskip("torch")  # noqa: F841
-    from promptdrive.collector.collect import collect
-    from promptdrive.collector.config import CollectConfig
-    from promptdrive.descriptor.pd_describe import main as describe
-    from promptdrive.trainer.pd_train import main as train
-
-    collect(CollectConfig(routes=2, towns=["grid-small-v1"], route_length=100.0, seed=3), tmp_path / "run", 1,
-            quiet=True)
-    assert describe([str(tmp_path / "run"), "--out", str(tmp_path / "corpus"), "--quiet", "--workers", "1"]) == 0
-    assert train(["driver", "--data", str(tmp_path / "corpus"), "--out", str(tmp_path / "ck"), "--steps", "3",
-                  "--quiet", "--workers", "0"]) == 0
+def test_a_trained_driver_drives_from_the_sensors(tiny_corpus, tiny_driver, tmp_path):
+    corpus, ck = tiny_corpus / "corpus", tiny_driver
     out = tmp_path / "driver"
-    assert main(["run", "--agent", "driver", "--ckpt", str(tmp_path / "ck"), "--bench", "smoke", "--seeds", "1",
+    assert main(["run", "--agent", "driver", "--ckpt", str(ck), "--bench", "smoke", "--seeds", "1",
                  "--limit", "1", "--out", str(out), "--quiet", "--agent-hz", "5"]) == 0
     [r] = results(out)["_checkpoint"]["records"]
     assert r["agent_calls"] > 10 and r["agent_latency_p50_ms"] > 0
@@ -240,7 +230,7 @@ def test_a_trained_driver_drives_from_the_sensors(tmp_path):
     assert RouteLog(out / r["log"]).summary is not None
     assert main(["run", "--agent", "driver", "--bench", "smoke", "--out", str(tmp_path / "x")]) == 2  # no --ckpt
     # Open loop on the corpus it was trained on, beside the trivial baselines.
-    assert main(["offline", "--data", str(tmp_path / "corpus"), "--ckpt", str(tmp_path / "ck"), "--split", "train",
+    assert main(["offline", "--data", str(corpus), "--ckpt", str(ck), "--split", "train",
                  "--json", str(tmp_path / "offline.json")]) == 0
     metrics = json.loads((tmp_path / "offline.json").read_text())
     assert {"driver", "cv_straight", "cv_route", "cv_target", "stop"} == set(metrics["methods"])
@@ -250,7 +240,7 @@ def test_a_trained_driver_drives_from_the_sensors(tmp_path):
     import pyarrow.compute as pc
     import pyarrow.dataset as ds
 
-    frames = ds.dataset(tmp_path / "corpus" / "data").to_table(columns=["split", "task", "speed", "throttle", "brake"])
+    frames = ds.dataset(corpus / "data").to_table(columns=["split", "task", "speed", "throttle", "brake"])
     stopped = frames.filter(pc.and_(pc.and_(pc.equal(frames["split"], "train"), pc.equal(frames["task"], 1)),
                                     pc.less(frames["speed"], 0.3)))
     drive_off = pc.sum(pc.greater(stopped["throttle"], stopped["brake"])).as_py()
@@ -258,24 +248,18 @@ def test_a_trained_driver_drives_from_the_sensors(tmp_path):
     assert (stops["drive_off"]["frames"], stops["hold"]["frames"]) == (drive_off, stopped.num_rows - drive_off)
     assert drive_off >= 1  # a route's first frame at least
     assert all(0 <= d["model_drives_off"] <= d["frames"] for d in stops.values())
-    assert main(["offline", "--data", str(tmp_path / "nowhere"), "--ckpt", str(tmp_path / "ck")]) == 2
+    assert main(["offline", "--data", str(tmp_path / "nowhere"), "--ckpt", str(ck)]) == 2
 
 
 @pytest.fixture(scope="module")
-def tiny_lm(tmp_path_factory):
-    """A pd-train lm checkpoint trained a few steps on a 2-route corpus, and that corpus's run."""
+def tiny_lm(tiny_corpus):
+    """A pd-train lm checkpoint (`ck/`) trained a few steps beside the tiny corpus (`run/`, `corpus/`)."""
     pytest.importorskip("torch")
-    from promptdrive.collector.collect import collect
-    from promptdrive.collector.config import CollectConfig
-    from promptdrive.descriptor.pd_describe import main as describe
     from promptdrive.trainer.pd_train import main as train
 
-    root = tmp_path_factory.mktemp("lm")
-    collect(CollectConfig(routes=2, towns=["grid-small-v1"], route_length=100.0, seed=3), root / "run", 1, quiet=True)
-    assert describe([str(root / "run"), "--out", str(root / "corpus"), "--quiet", "--workers", "1"]) == 0
-    assert train(["lm", "--data", str(root / "corpus"), "--out", str(root / "ck"), "--steps", "3", "--quiet",
-                  "--workers", "0"]) == 0
-    return root
+    assert train(["lm", "--data", str(tiny_corpus / "corpus"), "--out", str(tiny_corpus / "ck"), "--steps", "3",
+                  "--quiet", "--workers", "0"]) == 0
+    return tiny_corpus
 
 
 @pytest.mark.slow
@@ -433,16 +417,6 @@ def test_the_lm_agent_renders_the_templates_it_was_trained_on(tiny_lm, tiny_driv
         DriverLMAgent(str(tiny_driver), str(tiny_lm / "ck"), templates=other_correction)
     with pytest.raises(AgentProblem, match=r"--templates .*nowhere: .*system\.j2: missing"):
         LMAgent(str(tiny_lm / "ck"), templates=tmp_path / "nowhere")
-
-
-@pytest.fixture(scope="module")
-def tiny_driver(tiny_lm):
-    """A pd-train driver checkpoint trained a few steps on the tiny LM's corpus."""
-    from promptdrive.trainer.pd_train import main as train
-
-    assert train(["driver", "--data", str(tiny_lm / "corpus"), "--out", str(tiny_lm / "driver"), "--steps", "3",
-                  "--quiet", "--workers", "0"]) == 0
-    return tiny_lm / "driver"
 
 
 def test_driver_plus_lm_asks_the_lm_only_where_the_driver_is_uncertain(tiny_lm, tiny_driver, monkeypatch):
