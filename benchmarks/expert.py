@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from promptdrive.common.definitions import STANDING_SPEED
 
 HARSH_DECEL = -4.0  # [m/s²]
 
@@ -48,7 +49,7 @@ def measure(run: Path) -> dict:
         previous_time = 0.0
         for f in log.frames(sensors=False):
             e = f.ego
-            standing = standing + (f.time - previous_time) if e.speed < 0.1 else 0.0
+            standing = standing + (f.time - previous_time) if e.speed < STANDING_SPEED else 0.0
             stood_long |= standing > 30.0
             previous_time = f.time
             lon.append(e.accel)

@@ -19,7 +19,7 @@ import ray
 from promptdrive.collector.backends.base import make_backend
 from promptdrive.collector.collect import collect
 from promptdrive.collector.config import CollectConfig
-from promptdrive.collector.engine import map_jobs
+from promptdrive.common.engine import map_jobs
 from promptdrive.collector.towns import TOWNS
 
 

@@ -1,5 +1,5 @@
 """A collection run: routes planned from the config, driven in worker processes (one simulator each) of a local pool
-or of Ray (collector/engine.py), resumable, with the run's index (`routes.parquet`) and the expert's scores at the
+or of Ray (common/engine.py), resumable, with the run's index (`routes.parquet`) and the expert's scores at the
 end."""
 
 from __future__ import annotations
@@ -22,10 +22,10 @@ from tqdm import tqdm
 from .config import CollectConfig, ConfigError, RouteSpec, plan_routes
 from .index import RouteRow
 from .infractions import INFRACTION_KINDS
-from .engine import map_jobs
-from .errors import PromptDriveError
+from promptdrive.common.engine import map_jobs
+from promptdrive.common.errors import PromptDriveError
 from .logformat import LOG_FORMAT_VERSION
-from .outputs import OutputKind, claim_output, read_json_object
+from promptdrive.common.outputs import OutputKind, claim_output, read_json_object
 from .towns import TOWNS
 
 CONFIG_FILE = "config.json"

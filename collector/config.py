@@ -2,21 +2,20 @@
 
 from __future__ import annotations
 
-import hashlib
-import json
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
 from .backends.base import BACKEND_NAMES, DENSITIES
-from .errors import PromptDriveError
+from promptdrive.common.errors import PromptDriveError
+from promptdrive.common.definitions import TICK_HZ
+from promptdrive.common.hashing import json_digest
 from .expert import EXPERT_PRESETS
 from .scenarios import scenario_rates
 from .sensors.rig import SENSOR_CHOICES
 from .sensors.weather import PRESETS
 from .towns import TOWNS, towns_of
 
-TICK_HZ = 20  # the simulation and the expert run at 20 Hz
 ROUTE_LENGTH_SPREAD = 0.25  # each route's length is drawn within ±25 % of the requested mean
 MIN_ROUTE_LENGTH = 50.0  # [m] shorter routes cannot be planned (a route needs a start, a goal and room to stop)
 
@@ -96,7 +95,7 @@ class CollectConfig:
 
     @property
     def digest(self) -> str:
-        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
+        return json_digest(self.to_dict())
 
 
 @dataclass(frozen=True)
@@ -114,13 +113,6 @@ class RouteSpec:
     @property
     def name(self) -> str:
         return f"route-{self.index:05d}"
-
-
-def uniform_of(*parts) -> float:
-    """A uniform number in [0, 1) drawn from `parts` (a kind, a seed, ids): the same in every process, run and
-    build, whatever the order things are done in (DAgger's mixing, the corpus's task and cruise draws)."""
-    digest = hashlib.sha256(":".join(map(str, parts)).encode()).digest()
-    return int.from_bytes(digest[:8], "big") / 2**64
 
 
 def plan_routes(config: CollectConfig) -> list[RouteSpec]:

@@ -8,14 +8,16 @@ Every decision leaves a reason, which the descriptor turns into language.
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from promptdrive.common.controller import PID, SPEED_GAINS, TURN_GAINS
+from promptdrive.common.definitions import COMMANDS, STANDING_SPEED, TICK_DT, light_colour
+
 from .geometry import polyline_headings, world_to_ego, wrap_angle
 from .roadmap import RoadMap
-from .routes import COMMANDS, DENSE_SPACING, Route, RouteTracker
+from .routes import DENSE_SPACING, Route, RouteTracker
 from .scenarios import neighbour_lane_side
 from .vehicle_model import DRAG_COEFF, EGO_LENGTH, EGO_WIDTH, MAX_DECEL, ROLLING_DECEL
 from .world import Actor, Control, EgoState
@@ -39,8 +41,6 @@ STOP_SIGN_WAIT = 1.0  # [s] standing still at a stop sign before going on
 YIELD_TIME_MARGIN = 2.0  # [s] yield when another reaches a shared point no later than this after the ego
 HARSH_DECEL = 4.0  # [m/s^2] braking harder than this is an emergency (nuPlan's comfort bound is 4.05)
 STOP_CREEP_DECEL = 2.0  # [m/s^2] the last 0.3 m/s of a stop (then the brake holds the car)
-RED_STATES = frozenset("rRu")  # SUMO link states that forbid entry ('u' red-yellow)
-YELLOW_STATES = frozenset("yY")
 DEADLOCK_WAIT = 5.0  # [s] standing behind a vehicle that stands too, with nothing ahead of it, is a deadlock
 QUEUE_WAIT = 20.0  # [s] the head of a queue standing this long with nothing ahead of it (no light, no one) is stuck
 QUEUE_PASS = 3  # vehicles passed at most in one overtake (a longer queue is traffic: waited in)
@@ -79,20 +79,6 @@ EXPERT_PRESETS = {
     "careful": ExpertConfig(),
     "paper": ExpertConfig("paper", cruise_speed=CRUISE_SPEED, turn_speed=TURN_SPEED),
 }
-
-
-class PID:
-    """PID over a window of the last n errors (InterFuser's PIDController)."""
-
-    def __init__(self, k_p: float, k_i: float, k_d: float, n: int = 40):
-        self.k_p, self.k_i, self.k_d = k_p, k_i, k_d
-        self.window: deque[float] = deque([0.0] * n, maxlen=n)
-
-    def step(self, error: float) -> float:
-        self.window.append(error)
-        integral = sum(self.window) / len(self.window)
-        derivative = self.window[-1] - self.window[-2]
-        return self.k_p * error + self.k_i * integral + self.k_d * derivative
 
 
 @dataclass
@@ -143,7 +129,7 @@ class Expert:
     """Drives one route. Call `act` once per tick with the ego state, nearby actors and the signal states."""
 
     route: Route
-    dt: float = 0.05  # [s]
+    dt: float = TICK_DT  # [s]
     config: ExpertConfig = field(default_factory=ExpertConfig)
     roadmap: RoadMap | None = None  # to find the next lane when a deadlock needs an overtake (none: wait)
     tracker: RouteTracker = field(init=False)
@@ -151,8 +137,8 @@ class Expert:
     def __post_init__(self) -> None:
         self.tracker = RouteTracker(self.route)
         self.route_headings = polyline_headings(self.route.dense)
-        self.turn_pid = PID(1.25, 0.75, 0.3, n=40)
-        self.speed_pid = PID(5.0, 0.5, 1.0, n=40)
+        self.turn_pid = PID(*TURN_GAINS)
+        self.speed_pid = PID(*SPEED_GAINS)
         self.stopped_time = 0.0  # [s] standing still
         self.cleared_stop_signs: set[int] = set()
         self.seen_yellow: set[int] = set()  # lights whose yellow phase the expert has decided on
@@ -222,9 +208,9 @@ class Expert:
         s = i * DENSE_SPACING + frac
         v = ego.speed
         self.time += self.dt
-        self.stopped_time = self.stopped_time + self.dt if v < 0.1 else 0.0
+        self.stopped_time = self.stopped_time + self.dt if v < STANDING_SPEED else 0.0
         for a in actors:
-            if a.speed < 0.1:
+            if a.speed < STANDING_SPEED:
                 self.standing_since.setdefault(a.id, self.time)
             else:
                 self.standing_since.pop(a.id, None)
@@ -250,7 +236,7 @@ class Expert:
             constraints.append(_Constraint(OVERTAKE_SPEED, f"overtaking {self.overtake.noun}", "cruise",
                                            self.overtake.blocker, cause="overtake"))
         binding = min(constraints, key=lambda c: c.target)
-        if self.overtake is None and binding.cause == "follow" and v < 0.1:
+        if self.overtake is None and binding.cause == "follow" and v < STANDING_SPEED:
             self._resolve_deadlock(i, ego, actors, binding, constraints)
         target = max(0.0, binding.target)
         emergency = False
@@ -337,19 +323,18 @@ class Expert:
             if sig.s_stop < front - 0.5 or gap > 60.0:
                 continue  # passed, or too far to matter
             if sig.kind == "traffic_light":
-                state = states.get(k, "G")
-                if state not in RED_STATES and state not in YELLOW_STATES:
+                colour = light_colour(states.get(k, "G"))
+                if colour not in ("red", "yellow"):
                     self.seen_yellow.discard(k)  # a new cycle: decide afresh at its yellow
                     self.go_on_yellow.discard(k)
                     continue
                 # At the first sight of yellow, decide once: go on if a comfortable stop is no longer possible.
-                if state in YELLOW_STATES and k not in self.seen_yellow:
+                if colour == "yellow" and k not in self.seen_yellow:
                     self.seen_yellow.add(k)
                     if v * v / (2 * max(gap, 0.1)) > 1.5 * COMFORT_DECEL:
                         self.go_on_yellow.add(k)
                 if k in self.go_on_yellow:
                     continue
-                colour = "red" if state in RED_STATES else "yellow"
                 out.append(_Constraint(_stop_speed(gap, 0.0), f"braking: {colour} light in {max(gap, 0):.0f} m",
                                        "red_light", cause=f"{colour}_light", distance=max(gap, 0.0), stop_in=gap))
             elif sig.kind == "stop_sign" and k not in self.cleared_stop_signs:

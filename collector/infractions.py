@@ -10,26 +10,20 @@ from dataclasses import asdict, dataclass, field
 
 from .geometry import box_corners, boxes_overlap, polyline_headings, wrap_angle
 from .roadmap import RoadMap
-from .routes import COMMANDS, DENSE_SPACING, STOP_ZONE, Route, RouteTracker
+from promptdrive.common.definitions import COMMANDS, INFRACTION_KINDS, INFRACTIONS, STANDING_SPEED
+from .routes import DENSE_SPACING, STOP_ZONE, Route, RouteTracker
 from .vehicle_model import EGO_LENGTH, EGO_WIDTH
 from .world import Actor, EgoState
 
-# Penalty factors of the infraction score (IP), per infraction.
-PENALTY = {
-    "collision_pedestrian": 0.50,
-    "collision_vehicle": 0.60,
-    "collision_static": 0.65,
-    "red_light": 0.70,
-    "stop_sign": 0.80,
-}
-# Infractions that end a route as failed (RC freezes); they carry no penalty factor.
-TERMINAL = ("route_deviation", "blocked", "timeout")
-INFRACTION_KINDS = tuple(PENALTY) + ("outside_route_lanes",) + TERMINAL
+# Penalty factors of the infraction score (IP), per infraction, and the kinds that end a route as failed (RC
+# freezes; no factor): common/definitions.INFRACTIONS.
+PENALTY = {k.name: k.penalty for k in INFRACTIONS.values() if k.penalty is not None}
+TERMINAL = tuple(k.name for k in INFRACTIONS.values() if k.terminal)
 
-MIN_COLLISION_SPEED = 0.1  # [m/s] the ego slower than this is not at fault
+MIN_COLLISION_SPEED = STANDING_SPEED  # [m/s] the ego slower than this is not at fault
 COLLISION_REPEAT = 5.0  # [s] one collision per other actor within this window
 DEVIATION_DISTANCE = 30.0  # [m] from the route
-BLOCKED_SPEED = 0.1  # [m/s]
+BLOCKED_SPEED = STANDING_SPEED  # [m/s]
 BLOCKED_TIME = 180.0  # [s]
 TIMEOUT_PER_METRE = 0.8  # [s/m]
 TIMEOUT_EXTRA = 5.0  # [s]

@@ -8,19 +8,19 @@ from dataclasses import replace
 
 import numpy as np
 
+from promptdrive.common.definitions import N_WAYPOINTS, WAYPOINT_DT
+
 from .geometry import world_to_ego
 from .logformat import WaypointsFrame
 
-WAYPOINTS = 4  # future waypoints per frame
-WAYPOINT_DT = 0.5  # [s] between them
 
 
 def future_waypoints(trajectory: list[tuple[float, float, float]], tick: int, ticks_apart: int) -> tuple[list, int]:
-    """The ego's positions WAYPOINTS × `ticks_apart` ticks later, in the ego frame at `tick`; positions past the
+    """The ego's positions N_WAYPOINTS × `ticks_apart` ticks later, in the ego frame at `tick`; positions past the
     end of the route repeat its last pose. Returns (points, how many are real)."""
     x, y, yaw = trajectory[tick]
     last = len(trajectory) - 1
-    idx = [tick + ticks_apart * (k + 1) for k in range(WAYPOINTS)]
+    idx = [tick + ticks_apart * (k + 1) for k in range(N_WAYPOINTS)]
     valid = sum(j <= last for j in idx)
     pts = np.array([trajectory[min(j, last)][:2] for j in idx])
     return np.round(world_to_ego(pts, x, y, yaw), 3).tolist(), valid
@@ -43,12 +43,12 @@ def expert_rollout(expert, model, ego, control, actors: list, states: dict) -> W
     x, y, yaw = ego.x, ego.y, ego.yaw
     end = expert.route.length - 1.0  # [m] within a metre of the goal: arrived
     points, valid = [], 0
-    for k in range(1, WAYPOINTS * ticks + 1):
+    for k in range(1, N_WAYPOINTS * ticks + 1):
         ego = model.step(ego, control)
         if k % ticks == 0:
             points.append((ego.x, ego.y))
             valid += twin.tracker.s < end
-        if k < WAYPOINTS * ticks:
+        if k < N_WAYPOINTS * ticks:
             moved = [replace(a, x=a.x + a.vx * k * dt, y=a.y + a.vy * k * dt) for a in actors]
             control = twin.act(ego, moved, states).control
     return WaypointsFrame(dt=WAYPOINT_DT, points=np.round(world_to_ego(np.array(points), x, y, yaw), 3).tolist(),

@@ -17,8 +17,8 @@ from pathlib import Path
 
 from .backends.base import BACKEND_NAMES, DENSITIES
 from .config import CollectConfig, ConfigError
-from .engine import ENGINES, RAY_INSTALL, check_engine
-from .errors import PromptDriveError, interrupted_status, stop_on_sigterm
+from promptdrive.common.engine import ENGINES, RAY_INSTALL, check_engine
+from promptdrive.common.errors import PromptDriveError, interrupted_status, stop_on_sigterm
 from .scenarios import DEFAULT_RATES, SCENARIO_KINDS
 from .towns import TOWNS
 

@@ -8,7 +8,9 @@ import math
 
 import numpy as np
 
-from .expert import RED_STATES, YELLOW_STATES, ExpertDecision
+from promptdrive.common.definitions import light_colour
+
+from .expert import ExpertDecision
 from .geometry import world_to_ego, wrap_angle
 from .logformat import Affordances, Lane, LeadVehicle, ObjectFrame, StopSign, TrafficLight, rounded
 from .roadmap import RoadMap
@@ -91,8 +93,7 @@ def signals_ahead(route: Route, i: int, states: dict[int, str],
         if dist < -SIGNAL_BEHIND or dist > OBJECT_RADIUS:
             continue
         if sig.kind == "traffic_light" and light is None:
-            raw = states.get(k, "G")
-            state = "red" if raw in RED_STATES else "yellow" if raw in YELLOW_STATES else "green"
+            state = light_colour(states.get(k, "G")) or "green"
             light = TrafficLight(id=sig.id, state=state, distance=rounded(max(dist, 0.0), 2))
         elif sig.kind == "stop_sign" and stop is None and k not in cleared_stops:
             stop = StopSign(id=sig.id, distance=rounded(max(dist, 0.0), 2))

@@ -18,7 +18,7 @@ from google.protobuf.message import DecodeError
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
-from .errors import PromptDriveError
+from promptdrive.common.errors import PromptDriveError
 from .logformat import (
     LOG_FORMAT_VERSION, METADATA_PLAN, METADATA_ROUTE, METADATA_SENSORS, PROFILE, TOPIC_AFFORDANCES, TOPIC_CAMERA,
     TOPIC_EGO, TOPIC_EXPERT, TOPIC_INFRACTION, TOPIC_LIDAR, TOPIC_OBJECTS, TOPIC_ROUTE, TOPIC_SUMMARY,

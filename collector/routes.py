@@ -11,20 +11,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from promptdrive.common.definitions import COMMANDS
+
 from .geometry import resample_polyline
 
 # High-level commands: CARLA's RoadOption ids, as InterFuser and TransFuser use them.
-COMMANDS = {
-    "void": -1,
-    "left": 1,
-    "right": 2,
-    "straight": 3,
-    "follow_lane": 4,
-    "change_lane_left": 5,
-    "change_lane_right": 6,
-}
-COMMAND_NAMES = {v: k for k, v in COMMANDS.items()}
-
 DENSE_SPACING = 1.0  # [m] between dense route points
 COMMAND_LEAD = 20.0  # [m] a junction's command is announced this far before its entry
 FAR_TARGET_SPACING = 50.0  # [m] at most between two far target points (CARLA's sparse GPS plan)

@@ -15,9 +15,10 @@ import numpy as np
 
 from . import __version__, foxglove
 from .agent import Agent, AgentOutput, Observation, SparsePlan, as_output
-from .errors import TimeLimitExceeded, time_limit
+from promptdrive.common.errors import TimeLimitExceeded, time_limit
 from .backends.base import Backend
-from .config import CollectConfig, RouteSpec, uniform_of
+from promptdrive.common.hashing import uniform_of
+from .config import CollectConfig, RouteSpec
 from .expert import EXPERT_PRESETS, Expert, ExpertDecision
 from .geometry import gps_of, world_to_ego
 from .index import AgentStats, RouteRow
@@ -33,7 +34,8 @@ from .roadmap import RoadMap
 from .scenarios import ScenarioDirector, plan_events, scenario_rates
 from .sensors.rig import SensorFrame, SensorRig
 from .sensors.weather import PRESETS
-from .routes import COMMAND_NAMES, DENSE_SPACING, Route
+from promptdrive.common.definitions import COMMAND_NAMES
+from .routes import DENSE_SPACING, Route
 from .towns import TOWNS
 from .vehicle_model import ROAD_FRICTION, BicycleModel
 from .world import Actor, Control, EgoState

@@ -13,6 +13,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from promptdrive.common.definitions import light_colour
+
 from .roadmap import RoadMap
 from .geometry import resample_polyline, wrap_angle
 from .routes import DENSE_SPACING, Route
@@ -266,7 +268,7 @@ class ScenarioDirector:
             if to_event < -2.0:
                 ev.status = "skipped: the ego crossed the line before its light showed green near it"
                 return
-            if state not in ("G", "g"):
+            if light_colour(state) != "green":
                 return  # waiting at red: the runner comes on the ego's green, when it starts off
             found = _runner_path(route, self.roadmap, ev.s)
             if found is None:

@@ -12,6 +12,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from promptdrive.common.definitions import TICK_DT
+
 from .world import Control, EgoState
 
 EGO_LENGTH = 4.6  # [m] box length (a mid-size sedan)
@@ -36,7 +38,7 @@ class BicycleModel:
     """Integrates the ego state by one tick of `dt` seconds (semi-implicit Euler on the centre of mass), within
     the friction circle of radius mu·g."""
 
-    dt: float = 0.05  # [s]
+    dt: float = TICK_DT  # [s]
     mu: float = MU_DRY  # tyre-road friction coefficient
 
     def step(self, state: EgoState, control: Control) -> EgoState:

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from promptdrive.collector.errors import PromptDriveError
+from promptdrive.common.errors import PromptDriveError
 from promptdrive.datasets.format import (
     CARD_FILE, INFO_FILE, SPLITS, TASKS, CorpusInfo, card_text, open_corpus, verify_shards, write_atomic,
 )

@@ -10,7 +10,6 @@ A corpus folder:
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import warnings
@@ -21,7 +20,8 @@ from typing import NamedTuple
 
 import pyarrow as pa
 import pyarrow.parquet as pq
-from promptdrive.collector.errors import PromptDriveError
+from promptdrive.common.errors import PromptDriveError
+from promptdrive.common.hashing import sha256_of
 
 # MAJOR.MINOR (docs/corpus.md): a major changes the rows, a minor only adds info.json fields.
 # 2.0: driving language v2 (no label in the prompt, reasons from the action), BEV optional.
@@ -494,14 +494,6 @@ class ShardWriter:
             self._writer.close()
             self._tmp.unlink(missing_ok=True)
             self._writer = None
-
-
-def sha256_of(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 # What every number means: the card states it, docs/corpus.md explains it.

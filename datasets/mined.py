@@ -15,13 +15,13 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-from promptdrive.collector.errors import PromptDriveError
+from promptdrive.common.definitions import HORIZONS
+from promptdrive.common.errors import PromptDriveError
 
 MINED_FILE = "mined.parquet"
 MINED_INFO = "mined.json"
 MINED_FORMAT = "promptdrive-mined"
 MINED_VERSION = 1
-HORIZONS = (0.5, 1.0, 1.5, 2.0)  # [s] of the 4 waypoints
 
 
 @dataclass(frozen=True)

@@ -33,13 +33,13 @@ import numpy as np
 import pyarrow as pa
 from tqdm import tqdm
 
-from promptdrive.collector.config import uniform_of
-from promptdrive.collector.engine import map_jobs
-from promptdrive.collector.errors import BadValue, PromptDriveError
+from promptdrive.common.hashing import uniform_of
+from promptdrive.common.engine import map_jobs
+from promptdrive.common.errors import BadValue, PromptDriveError
 from promptdrive.collector.logformat import DAGGER_LABELS, Frame
-from promptdrive.collector.outputs import OutputKind, claim_output
+from promptdrive.common.outputs import OutputKind, claim_output
 from promptdrive.collector.reader import LogError, RouteLog
-from promptdrive.collector.routes import COMMAND_NAMES
+from promptdrive.common.definitions import COMMAND_NAMES
 from promptdrive.collector.sensors.codecs import (
     BevGrid, CalibrationError, CameraLayout, LidarSpec, bev_from_range_cm,
 )
@@ -126,7 +126,7 @@ def build_corpus(run: Path, out: Path, templates: Path | None = None, test_towns
                  quiet: bool = False, workers: int = 1, sampling: Sampling = Sampling(), engine: str = "pool",
                  ray_address: str | None = None) -> Build:
     """Build the corpus of `run` into `out`, resuming an interrupted build of the same `out` (module docstring).
-    Logs are described by `workers` processes of `engine` (collector/engine.py: the local pool or Ray tasks); the
+    Logs are described by `workers` processes of `engine` (common/engine.py: the local pool or Ray tasks); the
     corpus does not depend on either.
 
     A log that cannot be read is skipped whole and listed in info.json."""

@@ -8,7 +8,7 @@
 Every export checks the corpus's format version and shards first, records the corpus it came from in its
 `export.json`, and is written in `<out>.tmp-<pid>/` and renamed to `<out>` when complete, so `<out>` is never half
 written. It lives in descriptor/ because it needs the prompt's placeholder (render.MM_TOKENS) and the output
-claim (collector/outputs.py), which datasets/ may not import (docs/design.md section 2).
+claim (common/outputs.py).
 """
 
 from __future__ import annotations
@@ -30,8 +30,8 @@ import pyarrow.parquet as pq
 from tqdm import tqdm
 
 from promptdrive.collector import __version__
-from promptdrive.collector.errors import BadValue, PromptDriveError
-from promptdrive.collector.outputs import OutputKind, claim_output, process_running, read_json_object
+from promptdrive.common.errors import BadValue, PromptDriveError
+from promptdrive.common.outputs import OutputKind, claim_output, process_running, read_json_object
 from promptdrive.datasets.format import INFO_FILE, SPLITS, CorpusInfo, open_corpus, verify_shards
 
 from .render import COMMAND_TEXT, MM_TOKENS

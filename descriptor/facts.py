@@ -21,6 +21,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from promptdrive.collector.logformat import Frame
+from promptdrive.common.definitions import STOPPED_SPEED, sample_id
 
 from .codec import NumberCodec
 
@@ -28,7 +29,6 @@ RELATIONS = ("same_lane", "left", "right", "opposite", "crossing")  # a lane rel
 PEDESTRIAN_RANGE = 30.0  # [m] pedestrians nearer than this are always mentioned
 COLLISION_TTC = 4.0  # [s] an object closing in faster than this is "on a collision course"
 MAX_OBJECTS = 6  # mentioned per frame besides the lead and the expert's yield target, nearest first
-STOPPED_SPEED = 0.3  # [m/s] an object (or the ego) slower than this is stopped
 HOLD_TARGET = 0.05  # [m/s] a target speed below this means the expert holds the car still
 ACCELERATING_MARGIN = 0.5  # [m/s] below its target speed by more than this, the expert is accelerating
 # Bearings: the direction of an object's centre seen from the ego's, 45° sectors from straight ahead.
@@ -165,7 +165,7 @@ def facts_of(frame: Frame) -> Facts:
     described = {o.id for o in objects}
     cause_id = frame.blocker_id if frame.blocker_id in described else None
     return Facts(
-        sample_id=f"{frame.run}/{frame.route:05d}/{frame.index:05d}",
+        sample_id=sample_id(frame.run, frame.route, frame.index),
         speed=speed, accel=f32(ego.accel), speed_limit=f32(ego.speed_limit), latitude=ego.latitude,
         longitude=ego.longitude, command=plan.command_name, target_x=tx, target_y=ty,
         target_distance=f32(math.hypot(tx, ty)), objects=objects,

@@ -149,7 +149,7 @@ def proposal_action(f: Facts, p, codec: NumberCodec) -> str:
     """What the proposal's controls do, from the controls as the prompt writes them: hold (braking at rest), brake,
     coast or accelerate. Not "keep": that compares with the expert's target speed, which the proposal does not
     know."""
-    from .facts import STOPPED_SPEED
+    from promptdrive.common.definitions import STOPPED_SPEED
 
     throttle, brake = (codec.rounded("control", v) for v in (p.throttle, p.brake))
     if brake > 0 and throttle > 0:  # a regression head does this; the expert never does

@@ -14,7 +14,7 @@ import json
 import sys
 from pathlib import Path
 
-from promptdrive.collector.errors import BadValue, PromptDriveError, interrupted_status, stop_on_sigterm
+from promptdrive.common.errors import BadValue, PromptDriveError, interrupted_status, stop_on_sigterm
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -102,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
         mix = TaskMix(tasks, parse_mix(args.mix), args.error_share, args.keep_share, args.task_seed)
         sampling = Sampling(args.bev, args.cruise_keep, args.cruise_seed, mix, tuple(p.resolve() for p in args.errors),
                             parse_rule(args.error_rule))
-        from promptdrive.collector.engine import check_engine
+        from promptdrive.common.engine import check_engine
 
         check_engine(args.engine, args.ray_address)
         build = build_corpus(args.source, out, args.templates, tests, quiet=args.quiet, workers=args.workers,

@@ -11,7 +11,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from promptdrive.collector.errors import BadValue, PromptDriveError, interrupted_status, stop_on_sigterm
+from promptdrive.common.errors import BadValue, PromptDriveError, interrupted_status, stop_on_sigterm
 
 from .export import KINDS, LEROBOT_DATA_FILE_MB, export
 

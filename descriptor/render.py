@@ -15,7 +15,7 @@ from typing import ClassVar
 
 from jinja2 import StrictUndefined, TemplateError, meta, nodes
 from jinja2.sandbox import SandboxedEnvironment
-from promptdrive.collector.errors import PromptDriveError, TimeLimitExceeded, time_limit
+from promptdrive.common.errors import PromptDriveError, TimeLimitExceeded, time_limit
 
 from .codec import NumberCodec
 from .facts import Facts, ObjectFact, Proposal

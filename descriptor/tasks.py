@@ -25,9 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
-from promptdrive.collector.config import uniform_of
-from promptdrive.collector.errors import BadValue, PromptDriveError
-from promptdrive.datasets.mined import HORIZONS, ErrorRule, read_mined
+from promptdrive.common.hashing import uniform_of
+from promptdrive.common.errors import BadValue, PromptDriveError
+from promptdrive.common.definitions import HORIZONS
+from promptdrive.datasets.mined import ErrorRule, read_mined
 
 from .facts import Proposal
 
@@ -185,7 +186,7 @@ class ErrorData:
 
     def content_hash(self) -> str:
         """What the rows made from this data depend on: the mined tables' bytes and the rule."""
-        from promptdrive.datasets.format import sha256_of
+        from promptdrive.common.hashing import sha256_of
         from promptdrive.datasets.mined import MINED_FILE
 
         h = {str(f): sha256_of(f / MINED_FILE) for f in self.folders}

@@ -9,10 +9,9 @@ import importlib
 from dataclasses import dataclass
 
 from promptdrive.collector.agent import Agent, AgentOutput, Observation, SparsePlan
-from promptdrive.collector.errors import PromptDriveError
 from promptdrive.collector.world import Control
-
-from .controller import WaypointController
+from promptdrive.common.controller import WaypointController
+from promptdrive.common.errors import PromptDriveError
 
 BUILTIN = ("expert", "driver", "lm", "driver+lm")
 MODELS = ("driver", "lm", "driver+lm")  # the agents that load checkpoints (once per worker)
@@ -116,7 +115,8 @@ class DriverAgent:
 
     def act(self, obs: Observation) -> AgentOutput:
         waypoints, own, uncertainty = self.predict(obs)
-        return AgentOutput(self.controller.control(waypoints, obs.speed), waypoints=waypoints, uncertainty=uncertainty,
+        control = Control(*self.controller.control(waypoints, obs.speed))
+        return AgentOutput(control, waypoints=waypoints, uncertainty=uncertainty,
                            extra={"own_control": [own.steer, own.throttle, own.brake]})
 
 
@@ -139,7 +139,7 @@ def agent_geometry(state: dict, calibration: dict | None = None):
     command vocabulary of its training corpus (state.json's `geometry`). A checkpoint from before they were recorded
     was trained with the collector's vocabulary and TransFuser's grid; it needs a route's calibration (None until
     setup)."""
-    from promptdrive.collector.routes import COMMAND_NAMES
+    from promptdrive.common.definitions import COMMAND_NAMES
     from promptdrive.collector.sensors.codecs import CalibrationError
     from promptdrive.trainer.data import CorpusGeometry
 

@@ -22,17 +22,16 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from promptdrive.collector.errors import BadValue
+from promptdrive.common.controller import pid_controls
+from promptdrive.common.definitions import FAULTS, sample_id
+from promptdrive.common.errors import BadValue
 from promptdrive.collector.logformat import DAGGER_LABELS
-from promptdrive.collector.outputs import claim_output
+from promptdrive.common.outputs import claim_output
 from promptdrive.datasets.mined import MINED_FILE, MINED_FORMAT, MINED_INFO, MINED_VERSION, deviations
 
-from .mine import CLOSED_LOOP_KEY, MINED, pid_controls
+from .mine import CLOSED_LOOP_KEY, MINED
 
 BEFORE_INFRACTION_S = 2.0  # [s] frames this close before an infraction are marked
-# The infractions a driver's action causes within seconds (a timeout or being blocked is no fault of one frame).
-FAULTS = frozenset({"collisions_vehicle", "collisions_pedestrian", "collisions_layout", "red_light",
-                    "stop_infraction", "outside_route_lanes", "route_dev"})
 EVAL_DIR = "eval"
 
 
@@ -40,7 +39,7 @@ def mine_closed_loop(bench, ckpt: str, out: Path, seeds: list[int], beta: float 
                      agent_hz: float = 10.0, device: str = "cpu", quiet: bool = False) -> dict:
     """Drive `bench` with the driver checkpoint under DAgger mixing `beta`, then mine the logs; returns mined.json.
     Resumes: the evaluation resumes route by route, and the table is made again from the logs."""
-    from promptdrive.datasets.format import sha256_of
+    from promptdrive.common.hashing import sha256_of
 
     from .agents import AgentSpec, trained_checkpoint
     from .run import LOGS_DIR, evaluate
@@ -95,7 +94,7 @@ def mined_table(logs: list[Path]) -> pa.Table:
             if len(answer.get("waypoints", [])) != 4 or len(answer.get("own_control", [])) != 3:
                 continue  # before the driver's first answer
             ahead = [t for t in infractions if 0.0 <= t - frame.time <= BEFORE_INFRACTION_S]
-            columns["sample_id"].append(f"{frame.run}/{frame.route:05d}/{frame.index:05d}")  # facts.sample_id's
+            columns["sample_id"].append(sample_id(frame.run, frame.route, frame.index))
             columns["waypoints"].append(answer["waypoints"])
             columns["own"].append(answer["own_control"])
             columns["uncertainty"].append(answer.get("uncertainty") or 0.0)

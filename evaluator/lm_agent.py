@@ -21,9 +21,9 @@ from types import SimpleNamespace
 
 from promptdrive.collector.agent import AgentOutput, Observation, SparsePlan
 from promptdrive.collector.world import Control
+from promptdrive.common.controller import WaypointController
 
 from .agents import AgentProblem, agent_geometry, observation_batch, trained_checkpoint
-from .controller import WaypointController
 
 MAX_NEW_TOKENS = 256  # a target is about 120-200 tokens of the corpus's BPE
 STEER_AGREEMENT = 0.2  # |steer difference| within which the answer's controls and its waypoints agree
@@ -129,7 +129,7 @@ class LMAgent:
             return None
         own = Control(parsed.steer, parsed.throttle, parsed.brake).clipped()
         # The waypoints' controls from a fresh PID, as pd-mine computes the corpus's (a frame alone, no history).
-        return own, WaypointController().control(parsed.waypoints, speed), parsed.waypoints
+        return own, Control(*WaypointController().control(parsed.waypoints, speed)), parsed.waypoints
 
     def act(self, obs: Observation) -> AgentOutput:
         import torch
@@ -188,7 +188,8 @@ class DriverLMAgent:
             return AgentOutput(control, waypoints=waypoints, uncertainty=uncertainty)
         lm = self.lm
         context = context_of(obs)
-        pid = WaypointController().control(waypoints, obs.speed)  # as the corpus's proposals have it (pd-mine)
+        # As the corpus's proposals have it (pd-mine): a fresh PID.
+        pid = Control(*WaypointController().control(waypoints, obs.speed))
         system, prompt = lm.renderer.render_task_context(context, 3, proposal_of(waypoints, own, pid))
         with torch.no_grad():
             joint = lm.model.encoder(observation_batch(obs, lm.preset, lm.geometry, lm.device))

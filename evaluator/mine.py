@@ -21,7 +21,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from promptdrive.collector.outputs import OutputKind, claim_output, read_json_object
+from promptdrive.common.controller import pid_controls
+from promptdrive.common.outputs import OutputKind, claim_output, read_json_object
 from promptdrive.datasets.mined import MINED_FILE, MINED_FORMAT, MINED_INFO, MINED_VERSION, deviations
 
 PART_BATCHES = 16  # batches per resumable part
@@ -43,24 +44,13 @@ def _is_mined(folder: Path) -> bool:
 MINED = OutputKind("mined folder", f"one holds the {MINED_INFO} of pd-mine", _is_mined)
 
 
-def pid_controls(waypoints: np.ndarray, speeds: np.ndarray) -> np.ndarray:
-    """The controls TransFuser's PID makes of each row's waypoints, from a fresh controller (one frame, no history)."""
-    from .controller import WaypointController
-
-    out = []
-    for wp, v in zip(waypoints, speeds):
-        c = WaypointController().control(wp, float(v))
-        out.append((c.steer, c.throttle, c.brake))
-    return np.array(out, dtype=np.float32).reshape(-1, 3)
-
-
 def mine(data: Path, out: Path, predict, split: str = "train", batch_size: int = 32, lidar_input: str = "pillars",
          source: dict | None = None, quiet: bool = False) -> dict:
     """Run `predict(batch) -> {waypoints (B,4,2), controls (B,3), uncertainty (B,)}` (numpy) over the split and
     write the mined folder; resumes from its parts. Returns mined.json's content."""
     import torch
 
-    from promptdrive.datasets.format import sha256_of
+    from promptdrive.common.hashing import sha256_of
     from promptdrive.trainer.data import DRIVER_COLUMNS, DRIVER_TASKS, CorpusStream, require_corpus
 
     corpus = require_corpus(data)
@@ -137,7 +127,7 @@ def driver_predictor(ckpt: str, device: str = "cpu"):
     """A pd-train driver checkpoint as mine()'s predict, with what mined.json records of it."""
     import torch
 
-    from promptdrive.datasets.format import sha256_of
+    from promptdrive.common.hashing import sha256_of
 
     from .agents import DriverAgent
 

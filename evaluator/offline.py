@@ -15,9 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from promptdrive.descriptor.facts import STOPPED_SPEED  # the descriptor's "stopped": one threshold
+from promptdrive.common.definitions import HORIZONS, STOPPED_SPEED
 
-HORIZONS = (0.5, 1.0, 1.5, 2.0)  # [s]
 STOP_ROWS = 32  # an LM answers this many stopped frames of each kind at most (the driver: all of them)
 
 
@@ -63,7 +62,7 @@ def offline_metrics(ckpt: str, data: Path, split: str = "validation", max_rows: 
 
     require_corpus(data)  # a missing or foreign corpus is refused here, with a message
 
-    from .controller import WaypointController
+    from promptdrive.common.controller import WaypointController
 
     agent = DriverAgent(ckpt, device)
     stops = StopCounts()
@@ -87,8 +86,8 @@ def offline_metrics(ckpt: str, data: Path, split: str = "validation", max_rows: 
             driver_waypoints, true_c = out["waypoints"].cpu().numpy(), batch["controls"].numpy()
             for k in np.flatnonzero(speed[:, 0] < STOPPED_SPEED):
                 # Its waypoints through a fresh PID, as pd-mine reads its action (closed loop adds the history).
-                act = WaypointController().control(driver_waypoints[k], float(speed[k, 0]))
-                stops.add(StopCounts.kind(true_c[k, 1], true_c[k, 2]), act.throttle, act.brake)
+                _, throttle, brake = WaypointController().control(driver_waypoints[k], float(speed[k, 0]))
+                stops.add(StopCounts.kind(true_c[k, 1], true_c[k, 2]), throttle, brake)
             labels.append(batch["waypoints"].numpy()[valid])
             controls.append(out["controls"].cpu().numpy()[valid])
             true_controls.append(batch["controls"].numpy()[valid])

@@ -19,7 +19,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from promptdrive.collector.errors import BadValue, PromptDriveError, interrupted_status, stop_on_sigterm
+from promptdrive.common.errors import BadValue, PromptDriveError, interrupted_status, stop_on_sigterm
 
 from .benchmarks import BENCHMARKS
 
@@ -142,7 +142,7 @@ def _run(args) -> int:
         raise BadValue(f"--limit must be ≥ 0, got {args.limit}")
     if args.limit:
         bench = replace(bench, name=f"{bench.name}[:{args.limit}]", routes=bench.routes[:args.limit])
-    from promptdrive.collector.engine import check_engine
+    from promptdrive.common.engine import check_engine
 
     check_engine(args.engine, args.ray_address)
     results = evaluate(bench, spec, list(range(args.seeds)), args.out, args.workers,

@@ -12,7 +12,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from promptdrive.collector.errors import BadValue, PromptDriveError, interrupted_status, stop_on_sigterm
+from promptdrive.common.errors import BadValue, PromptDriveError, interrupted_status, stop_on_sigterm
 
 SPLITS = ("train", "validation", "test")
 

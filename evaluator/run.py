@@ -22,11 +22,11 @@ import numpy as np
 from tqdm import tqdm
 
 from promptdrive.collector.config import CollectConfig, RouteSpec
-from promptdrive.collector.engine import map_jobs
+from promptdrive.common.engine import map_jobs
 from promptdrive.collector.expert import EXPERT_VERSION
-from promptdrive.collector.infractions import INFRACTION_KINDS
-from promptdrive.collector.outputs import OutputKind, OutputRefused, claim_output, read_json_object
+from promptdrive.common.outputs import OutputKind, OutputRefused, claim_output, read_json_object
 from promptdrive.collector.reader import LogError, RouteLog
+from promptdrive.common.definitions import INFRACTION_KINDS, LEADERBOARD_NAMES
 
 from .agents import MODELS, AgentSpec, make_agent
 from .benchmarks import Benchmark, traffic_seed
@@ -34,13 +34,6 @@ from .benchmarks import Benchmark, traffic_seed
 RESULTS_FILE = "results.json"
 LOGS_DIR = "logs"
 RESULTS_VERSION = 1
-# Our infraction kinds -> the CARLA leaderboard's keys (statistics_manager.py).
-CARLA_INFRACTIONS = {
-    "collision_static": "collisions_layout", "collision_pedestrian": "collisions_pedestrian",
-    "collision_vehicle": "collisions_vehicle", "red_light": "red_light", "stop_sign": "stop_infraction",
-    "outside_route_lanes": "outside_route_lanes", "route_deviation": "route_dev", "blocked": "vehicle_blocked",
-    "timeout": "route_timeout",
-}
 CARLA_EMPTY = ("min_speed_infractions", "yield_emergency_vehicle_infractions", "scenario_timeouts")
 STATUS = {  # the route row's failure -> the leaderboard's status
     "route_deviation": "Failed - Agent deviated from the route", "blocked": "Failed - Agent got blocked",
@@ -94,7 +87,7 @@ def _eval_one(job: tuple) -> dict:
 
 def record_of(route: RouteSpec, seed: int, spec: AgentSpec, row: dict, log: Path | None) -> dict:
     """A leaderboard record (statistics_manager.py's fields) of one route's index row, plus ours."""
-    infractions: dict[str, list[str]] = {v: [] for v in CARLA_INFRACTIONS.values()}
+    infractions: dict[str, list[str]] = {v: [] for v in LEADERBOARD_NAMES.values()}
     infractions.update({k: [] for k in CARLA_EMPTY})
     events = []
     if log is not None:
@@ -105,7 +98,7 @@ def record_of(route: RouteSpec, seed: int, spec: AgentSpec, row: dict, log: Path
     for e in events:
         where = f"at (x={e['x']:.1f}, y={e['y']:.1f})"
         who = f" with {e['actor_class']} (id={e['actor_id']})" if e.get("actor_id") else ""
-        infractions[CARLA_INFRACTIONS[e["kind"]]].append(f"{e['kind']}{who} {where} t={e['time']:.1f} s"
+        infractions[LEADERBOARD_NAMES[e["kind"]]].append(f"{e['kind']}{who} {where} t={e['time']:.1f} s"
                                                           + (f": {e['detail']}" if e.get("detail") else ""))
     failure = row["failure"]
     crashed = failure.startswith("error")
@@ -159,7 +152,7 @@ def global_record(records: list[dict], planned: int, seeds: list[int]) -> dict:
         "index": -1, "route_id": -1, "status": "Completed" if len(records) == planned else "Started",
         "scores_mean": {k: round(v[0], 3) for k, v in stats.items()},
         "scores_std_dev": {k: round(v[1], 3) for k, v in stats.items()},
-        "infractions": {CARLA_INFRACTIONS[k]: round(sum(r["infraction_counts"][k] for r in records) / km, 4)
+        "infractions": {LEADERBOARD_NAMES[k]: round(sum(r["infraction_counts"][k] for r in records) / km, 4)
                         if km > 0 else 0.0 for k in INFRACTION_KINDS},
         "meta": {"total_length": round(sum(r["meta"]["route_length"] for r in records), 2),
                  "duration_game": round(sum(r["meta"]["duration_game"] for r in records), 2),
@@ -192,7 +185,7 @@ def results_of(bench: Benchmark, spec: AgentSpec, seeds: list[int], records: lis
                    "Red lights infractions", "Stop sign infractions", "Off-road infractions", "Route deviations",
                    "Route timeouts", "Agent blocked"],
         "values": [g["scores_mean"]["score_composed"], g["scores_mean"]["score_route"],
-                   g["scores_mean"]["score_penalty"], *(g["infractions"][CARLA_INFRACTIONS[k]] for k in (
+                   g["scores_mean"]["score_penalty"], *(g["infractions"][LEADERBOARD_NAMES[k]] for k in (
                        "collision_pedestrian", "collision_vehicle", "collision_static", "red_light", "stop_sign",
                        "outside_route_lanes", "route_deviation", "timeout", "blocked"))],
         "promptdrive": {"results_version": RESULTS_VERSION, "benchmark": bench.name,

@@ -8,7 +8,7 @@ import io
 import json
 from pathlib import Path
 
-from promptdrive.collector.errors import PromptDriveError
+from promptdrive.common.errors import PromptDriveError
 
 from .run import RESULTS_FILE
 

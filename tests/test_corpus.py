@@ -211,7 +211,7 @@ def test_info_json_carries_the_logs_calibration_and_the_command_vocabulary(corpu
     from dataclasses import asdict
 
     from promptdrive.collector.reader import RouteLog
-    from promptdrive.collector.routes import COMMANDS
+    from promptdrive.common.definitions import COMMANDS
     from promptdrive.collector.sensors.codecs import BevGrid, CameraLayout, LidarSpec, decode_jpeg, range_image
 
     info = open_corpus(corpus)

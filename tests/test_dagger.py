@@ -73,7 +73,7 @@ def test_the_experts_rollout_follows_where_the_expert_drives(backend, tmp_path):
 
 
 def test_the_mixing_is_the_share_beta_of_the_calls_and_the_same_every_run(backend, tmp_path):
-    from promptdrive.collector.config import uniform_of
+    from promptdrive.common.hashing import uniform_of
 
     share = np.mean([uniform_of("dagger", 5, 0, t) < 0.3 for t in range(4000)])
     assert abs(share - 0.3) < 0.03

@@ -12,7 +12,8 @@ import pytest
 from promptdrive.collector.expert import HARSH_DECEL, QUEUE_PASS, QUEUE_WAIT, Expert
 from promptdrive.collector.infractions import InfractionMonitor
 from promptdrive.collector.roadmap import Lane, RoadMap
-from promptdrive.collector.routes import COMMANDS, Route, RoutePiece, Signal
+from promptdrive.collector.routes import Route, RoutePiece, Signal
+from promptdrive.common.definitions import COMMANDS
 from promptdrive.collector.vehicle_model import EGO_LENGTH, EGO_WIDTH, BicycleModel
 from promptdrive.collector.world import Actor, EgoState
 

@@ -15,7 +15,7 @@ from promptdrive.collector.backends.highway import HighwayBackend  # noqa: E402
 from promptdrive.collector.expert import Expert  # noqa: E402
 from promptdrive.collector.geometry import wrap_angle  # noqa: E402
 from promptdrive.collector.infractions import InfractionMonitor  # noqa: E402
-from promptdrive.collector.routes import COMMANDS  # noqa: E402
+from promptdrive.common.definitions import COMMANDS  # noqa: E402
 from promptdrive.collector.towns import TOWNS, towns_of  # noqa: E402
 from promptdrive.collector.vehicle_model import BicycleModel  # noqa: E402
 

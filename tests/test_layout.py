@@ -33,7 +33,7 @@ def test_only_promptdrive_is_a_top_level_name(tmp_path):
     # And from outside the checkout (no cwd on sys.path), none of the folder names is importable from it.
     code = textwrap.dedent("""
         import importlib.util
-        for name in ("collector", "descriptor", "datasets", "prompts", "trainer", "evaluator"):
+        for name in ("common", "collector", "descriptor", "datasets", "prompts", "trainer", "evaluator"):
             spec = importlib.util.find_spec(name)
             print(name, spec.origin if spec is not None else None)
     """)
@@ -49,17 +49,18 @@ def test_only_promptdrive_is_a_top_level_name(tmp_path):
     assert __version__ == distribution("promptdrive").version
 
 
-# docs/design.md section 2: which folder may import which (besides itself).
+# docs/design.md section 2: which folder may import which (besides itself). `common` is below every stage and
+# imports nothing of the project; no stage imports a later one.
 IMPORT_TABLE = {
-    "collector": set(),
-    "datasets": set(),
+    "common": set(),
+    "collector": {"common"},
+    "datasets": {"common"},
     "prompts": set(),
-    "descriptor": {"collector", "datasets", "prompts"},
-    "trainer": {"collector", "datasets", "descriptor"},
-    "evaluator": {"collector", "datasets", "descriptor", "trainer", "prompts"},
+    "descriptor": {"common", "collector", "datasets", "prompts"},
+    "trainer": {"common", "collector", "datasets", "descriptor"},
+    "evaluator": {"common", "collector", "datasets", "descriptor", "trainer", "prompts"},
 }
-NO_SIMULATOR_OR_TORCH = ("descriptor", "datasets")
-LEAVES = {"promptdrive.collector.errors"}  # the error base every stage raises from (design.md section 2)
+NO_SIMULATOR_OR_TORCH = ("common", "descriptor", "datasets")
 
 
 def test_every_import_follows_the_design_table():
@@ -75,8 +76,22 @@ def test_every_import_follows_the_design_table():
                 for name in names:
                     parts = name.split(".")
                     if parts[0] == "promptdrive" and len(parts) > 1 and parts[1] != folder \
-                            and parts[1] not in allowed and name not in LEAVES:
+                            and parts[1] not in allowed:
                         problems.append(f"{path.relative_to(ROOT)} imports {name}")
                     if folder in NO_SIMULATOR_OR_TORCH and parts[0] in ("libsumo", "traci", "highway_env", "torch"):
                         problems.append(f"{path.relative_to(ROOT)} imports {name}")
     assert not problems, problems
+
+
+def test_common_imports_no_stage_and_no_heavy_library():
+    # A stage that only hashes a string or claims a folder must not pay for the simulators, cv2 or torch.
+    code = textwrap.dedent("""
+        import sys
+        import promptdrive.common.errors, promptdrive.common.outputs, promptdrive.common.engine
+        import promptdrive.common.hashing, promptdrive.common.definitions, promptdrive.common.controller
+        loaded = sorted(m for m in sys.modules if m.split(".")[0] in ("libsumo", "traci", "highway_env", "torch", "cv2")
+                        or (m.startswith("promptdrive.") and not m.startswith("promptdrive.common")))
+        print(" ".join(loaded))
+    """)
+    out = subprocess.run([sys.executable, "-P", "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.split() == [], out

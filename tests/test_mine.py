@@ -107,7 +107,7 @@ def test_pd_mine_runs_a_real_checkpoint_and_refuses_bad_input(corpus, tmp_path, 
 
 def test_parts_of_other_settings_are_not_resumed_and_a_users_parts_folder_is_refused(corpus, tmp_path, monkeypatch):
     import promptdrive.evaluator.mine as m
-    from promptdrive.collector.outputs import OutputRefused
+    from promptdrive.common.outputs import OutputRefused
 
     monkeypatch.setattr(m, "PART_BATCHES", 2)
     calls = {"n": 0}

@@ -1,4 +1,4 @@
-"""No command deletes or replaces a folder it does not own: every --out is claimed first (collector/outputs.py).
+"""No command deletes or replaces a folder it does not own: every --out is claimed first (common/outputs.py).
 
 Each case snapshots what the user had, runs the real command, and checks exit status 2, the message, and that every
 file is still there with the same bytes."""

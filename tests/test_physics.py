@@ -75,7 +75,7 @@ def test_a_driver_too_fast_for_a_junction_turn_leaves_its_lane(sumo_backend, gri
     """The expert's steering, but at 14 m/s through a turn of ~10 m radius (~20 m/s^2 asked of 8.8 available):
     it runs wide and the monitor sees it leave the route's lanes; the same steering at the careful expert's speeds
     stays in lane."""
-    from promptdrive.collector.routes import COMMANDS
+    from promptdrive.common.definitions import COMMANDS
 
     for seed in range(60):
         route = sumo_backend.sample_route(grid_town, seed, seed, 200.0)

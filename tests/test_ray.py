@@ -1,4 +1,4 @@
-"""The Ray engine (collector/engine.py) on a real local Ray: the same logs and index as the process pool, a task
+"""The Ray engine (common/engine.py) on a real local Ray: the same logs and index as the process pool, a task
 whose worker dies is run again, a rerun skips finished routes, Ctrl-C keeps what finished."""
 
 import json
@@ -16,7 +16,7 @@ ray = pytest.importorskip("ray")
 
 from promptdrive.collector.collect import collect
 from promptdrive.collector.config import CollectConfig
-from promptdrive.collector.engine import JobLost, map_jobs
+from promptdrive.common.engine import JobLost, map_jobs
 
 CONFIG = dict(routes=2, towns=["grid-small-v1"], route_length=100.0, seed=7)
 

@@ -264,7 +264,7 @@ def test_a_full_disk_stops_collection_with_a_message_and_no_partial_log(tmp_path
 def test_pool_workers_ignore_ctrl_c_from_their_first_instruction():
     """Ctrl-C reaches the whole process group: a worker still importing must not print a KeyboardInterrupt
     traceback, so SIGINT is ignored before the worker's interpreter starts, and the parent's handler is restored."""
-    from promptdrive.collector.errors import worker_pool
+    from promptdrive.common.errors import worker_pool
 
     before = signal.getsignal(signal.SIGINT)
     pool = worker_pool(1)

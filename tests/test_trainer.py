@@ -182,7 +182,7 @@ def test_the_trainer_imports_no_sensor_or_route_constants_of_the_collector():
     """What the rows mean comes from info.json: the trainer takes only the codecs, errors and output folders."""
     import ast
 
-    allowed = {"promptdrive.collector.errors", "promptdrive.collector.outputs", "promptdrive.collector.sensors.codecs"}
+    allowed = {"promptdrive.common.errors", "promptdrive.common.outputs", "promptdrive.collector.sensors.codecs"}
     used = set()
     for path in sorted((Path(__file__).resolve().parents[1] / "trainer").glob("*.py")):
         for node in ast.walk(ast.parse(path.read_text())):

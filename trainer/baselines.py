@@ -11,9 +11,8 @@ waypoints), on the same validation rows.
 from __future__ import annotations
 
 import numpy as np
+from promptdrive.common.definitions import N_WAYPOINTS, WAYPOINT_DT
 
-WAYPOINTS = 4
-WAYPOINT_DT = 0.5  # [s]
 BASELINES = ("cv_straight", "cv_route", "stop")
 
 
@@ -38,11 +37,11 @@ def along_route(route_ahead, distances: np.ndarray) -> np.ndarray:
 
 def prediction(name: str, speed: float, route_ahead) -> np.ndarray:
     """(4, 2) waypoints [m] of a trivial baseline."""
-    distances = speed * WAYPOINT_DT * np.arange(1, WAYPOINTS + 1)
+    distances = speed * WAYPOINT_DT * np.arange(1, N_WAYPOINTS + 1)
     if name == "stop":
-        return np.zeros((WAYPOINTS, 2))
+        return np.zeros((N_WAYPOINTS, 2))
     if name == "cv_straight":
-        return np.stack([distances, np.zeros(WAYPOINTS)], axis=1)
+        return np.stack([distances, np.zeros(N_WAYPOINTS)], axis=1)
     if name == "cv_route":
         return along_route(route_ahead, distances)
     raise ValueError(f"unknown baseline {name!r}: expected one of {', '.join(BASELINES)}")

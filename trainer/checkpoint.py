@@ -18,9 +18,9 @@ from dataclasses import asdict
 from pathlib import Path
 
 import torch
-from promptdrive.collector.errors import PromptDriveError
-from promptdrive.collector.outputs import process_running
-from promptdrive.datasets.format import sha256_of
+from promptdrive.common.errors import PromptDriveError
+from promptdrive.common.outputs import process_running
+from promptdrive.common.hashing import sha256_of
 from safetensors import SafetensorError
 from safetensors.torch import load_file, load_model, save_file, save_model
 

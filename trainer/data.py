@@ -18,14 +18,15 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import torch
-from promptdrive.collector.errors import PromptDriveError
+from promptdrive.common.definitions import N_WAYPOINTS, WAYPOINT_DT
+from promptdrive.common.errors import PromptDriveError
 from promptdrive.collector.sensors.codecs import (
     BevGrid, CalibrationError, CameraLayout, LidarSpec, bev, decode_jpeg, decode_ranges, points_from_ranges,
     range_image,
 )
 from promptdrive.datasets.format import CORPUS_VERSION, SCHEMA, CorpusInfo, open_corpus
 
-from .baselines import WAYPOINT_DT, WAYPOINTS, prediction
+from .baselines import prediction
 
 UNIT_ROWS = 64
 # What the encoder takes (the paper's sizes; a corpus's geometry must fit them): the camera image, the square BEV
@@ -228,7 +229,7 @@ def target_prior(far_target: np.ndarray, speed: float) -> np.ndarray:
     """(4, 2) float32: the current speed held towards the target point (straight ahead when it is within 1 m)."""
     distance = float(np.hypot(*far_target))
     direction = far_target / distance if distance > 1.0 else np.array([1.0, 0.0], dtype=np.float32)
-    steps = speed * WAYPOINT_DT * np.arange(1, WAYPOINTS + 1, dtype=np.float32)
+    steps = speed * WAYPOINT_DT * np.arange(1, N_WAYPOINTS + 1, dtype=np.float32)
     return (steps[:, None] * direction[None, :]).astype(np.float32)
 
 

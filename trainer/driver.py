@@ -8,11 +8,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from promptdrive.common.definitions import N_WAYPOINTS
+
 from .data import COMMAND_SLOTS
 from .encoder import JointTokenEncoder
 from .presets import EncoderConfig
 
-WAYPOINTS = 4
 SPEED_SCALE = 10.0  # [m/s] speeds are fed to the network divided by this (with residual_prior)
 
 
@@ -24,7 +25,7 @@ class DrivingModel(nn.Module):
         self.command = nn.Embedding(COMMAND_SLOTS, d)
         # speed, far target x, y (and, with residual_prior, the last control's steer, throttle, brake)
         self.measurements = nn.Sequential(nn.Linear(6 if cfg.residual_prior else 3, d), nn.ReLU(), nn.Linear(d, d))
-        self.queries = nn.Parameter(torch.zeros(WAYPOINTS + 2, d))
+        self.queries = nn.Parameter(torch.zeros(N_WAYPOINTS + 2, d))
         layer = nn.TransformerDecoderLayer(d, cfg.encoder_heads, 4 * d, cfg.dropout, batch_first=True, norm_first=True)
         self.decoder = nn.TransformerDecoder(layer, 2)
         self.waypoint_head = nn.Linear(d, 2)  # a step from the previous waypoint
@@ -37,7 +38,7 @@ class DrivingModel(nn.Module):
             # alone explain (most of the waypoints' error is how the car speeds up or slows down), learned fast;
             # the tokens' path starts at zero and adds what perception explains on top.
             self.kinematics = nn.Sequential(nn.Linear(6, d), nn.ReLU(), nn.Linear(d, d), nn.ReLU(),
-                                            nn.Linear(d, WAYPOINTS * 2))
+                                            nn.Linear(d, N_WAYPOINTS * 2))
             self.kinematics_command = nn.Embedding(COMMAND_SLOTS, d)
             nn.init.zeros_(self.waypoint_head.weight)
             nn.init.zeros_(self.waypoint_head.bias)
@@ -57,15 +58,15 @@ class DrivingModel(nn.Module):
         tokens = self.encoder(batch)
         queries = self.queries[None] + self.condition(batch)[:, None]
         h = self.decoder(queries, tokens)
-        waypoints = torch.cumsum(self.waypoint_head(h[:, :WAYPOINTS]), 1)
+        waypoints = torch.cumsum(self.waypoint_head(h[:, :N_WAYPOINTS]), 1)
         if self.residual_prior:
             m = self.measured(batch)
             k = self.kinematics[1:](self.kinematics[0](m) + self.kinematics_command(batch["command"]))
-            waypoints = waypoints + batch["prior"] + k.view(-1, WAYPOINTS, 2)
-        c = self.control_head(h[:, WAYPOINTS])
+            waypoints = waypoints + batch["prior"] + k.view(-1, N_WAYPOINTS, 2)
+        c = self.control_head(h[:, N_WAYPOINTS])
         controls = torch.stack([torch.tanh(c[:, 0]), torch.sigmoid(c[:, 1]), torch.sigmoid(c[:, 2])], 1)
         return {"waypoints": waypoints, "controls": controls,
-                "uncertainty_logit": self.uncertainty_head(h[:, WAYPOINTS + 1])[:, 0]}
+                "uncertainty_logit": self.uncertainty_head(h[:, N_WAYPOINTS + 1])[:, 0]}
 
 
 def driver_loss(out: dict, batch: dict, waypoint_weight: float = 1.0, control_weight: float = 0.5,

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
-from promptdrive.collector.errors import BadValue, MissingDependency
+from promptdrive.common.errors import BadValue, MissingDependency
 from promptdrive.descriptor.lint import SPECIAL_TOKENS, train_bpe
 from promptdrive.descriptor.render import MM_TOKENS
 from torch import nn

@@ -19,8 +19,8 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import torch
 import torch.distributed as dist
-from promptdrive.collector.errors import BadValue, PromptDriveError
-from promptdrive.collector.outputs import OutputKind, claim_output
+from promptdrive.common.errors import BadValue, PromptDriveError
+from promptdrive.common.outputs import OutputKind, claim_output
 from promptdrive.datasets.format import open_corpus, verify_shards
 from tqdm import tqdm
 

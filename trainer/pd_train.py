@@ -48,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"pd-train: warning: --set is deprecated and goes in the next release; use {' '.join(became)}",
               file=sys.stderr)
     args = build_parser().parse_args(argv)
-    from promptdrive.collector.errors import interrupted_status, stop_on_sigterm
+    from promptdrive.common.errors import interrupted_status, stop_on_sigterm
 
     stop_on_sigterm()
     try:
@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"pd-train: error: {e.name} is not installed; install the trainer with "
               "pip install 'promptdrive[train]' (torch==2.13.0)", file=sys.stderr)
         return 2
-    from promptdrive.collector.errors import BadValue, PromptDriveError
+    from promptdrive.common.errors import BadValue, PromptDriveError
 
     from .loop import RunSpec, train
 

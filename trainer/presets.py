@@ -13,7 +13,7 @@ import textwrap
 import tokenize
 from dataclasses import asdict, dataclass, field, fields, replace
 
-from promptdrive.collector.errors import BadValue
+from promptdrive.common.errors import BadValue
 
 
 @dataclass(frozen=True)

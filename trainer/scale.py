@@ -16,7 +16,7 @@ import contextlib
 from dataclasses import dataclass
 
 import torch
-from promptdrive.collector.errors import BadValue, MissingDependency
+from promptdrive.common.errors import BadValue, MissingDependency
 from torch import nn
 
 from .presets import LoRAConfig

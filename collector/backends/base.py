@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 
+from promptdrive.common.definitions import TICK_DT
+
 from ..roadmap import RoadMap
 from ..routes import Route
 from ..towns import TownSpec
@@ -20,7 +22,7 @@ class Backend(ABC):
     """One simulator in one process. Routes of any of its towns run one after another on the same instance."""
 
     name: str = ""
-    dt: float = 0.05  # [s] one tick (20 Hz)
+    dt: float = TICK_DT  # [s] one tick
 
     @abstractmethod
     def prepare(self, town: TownSpec) -> None:

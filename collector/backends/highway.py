@@ -32,7 +32,8 @@ from highway_env.vehicle.objects import RoadObject
 
 from ..geometry import wrap_angle
 from ..roadmap import Lane, RoadMap
-from ..routes import COMMANDS, Route, RoutePiece
+from promptdrive.common.definitions import COMMANDS, STANDING_SPEED
+from ..routes import Route, RoutePiece
 from ..towns import TownSpec
 from ..vehicle_model import EGO_LENGTH, EGO_WIDTH
 from ..world import Actor, EgoState
@@ -58,7 +59,6 @@ ARC_MIN_SPEED = 1.0  # [m/s] below this highway-env's steering is meaningless (i
 EGO_CORRIDOR_MARGIN = 0.5  # [m] beyond a vehicle's half-width (from its lane's centre) where the ego is in its path
 EGO_STANDING_MARGIN = 0.2  # [m] the same for a standing ego, which traffic may pass closely: the expert, yielding,
 # sometimes stops with a corner in the path of the car it yields to, and both would wait forever
-STANDING_SPEED = 0.1  # [m/s]
 JUNCTION_MARGIN = 20.0  # [m] a route extends at least this far before and after its junction or merge
 
 HIGHWAY_START = (250.0, 750.0)  # [m] range of the route start along the motorway (room for traffic behind)

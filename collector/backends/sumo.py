@@ -22,7 +22,8 @@ import numpy as np
 from ..geometry import resample_polyline, wrap_angle
 from ..roadmap import Lane, RoadMap
 from ..scenarios import is_scripted
-from ..routes import COMMANDS, DENSE_SPACING, Route, RoutePiece, Signal
+from promptdrive.common.definitions import COMMANDS
+from ..routes import DENSE_SPACING, Route, RoutePiece, Signal
 from ..towns import TownSpec, cache_root
 from ..vehicle_model import EGO_HEIGHT, EGO_LENGTH, EGO_WIDTH
 from ..world import Actor, EgoState

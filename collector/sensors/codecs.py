@@ -17,7 +17,7 @@ from dataclasses import asdict, dataclass, fields
 import cv2
 import numpy as np
 
-from ..errors import PromptDriveError
+from promptdrive.common.errors import PromptDriveError
 
 CM_PER_M = 100.0
 RANGE_UNIT_M = 0.01  # [m] one unit of the stored range image (what the calibration's range_unit_m says)

@@ -8,6 +8,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from promptdrive.common.definitions import light_colour
+
 from ..geometry import world_to_ego, wrap_angle
 from ..roadmap import RoadMap
 from ..world import Actor, EgoState
@@ -24,7 +26,6 @@ VIEW_RADIUS = 60.0  # [m] boxes farther than this are not drawn (the backends re
 LIGHT_HEAD = (0.35, 0.35, 0.9, 2.4)  # [m] length, width, height, bottom above the ground
 STOP_PLATE = (0.08, 0.75, 0.75, 1.7)
 STOP_RED = (40, 30, 200)  # BGR
-LIGHT_OF_STATE = {"r": "red", "R": "red", "u": "red", "y": "yellow", "Y": "yellow", "g": "green", "G": "green"}
 
 
 @dataclass
@@ -91,7 +92,7 @@ def scene_boxes(actors: list[Actor], ego: EgoState, light_states: dict[str, str]
         x, y, yaw = _ego_box(a, ego)
         boxes.append(Box(x, y, yaw, a.length, a.width, a.height, 0.0, CLASS_COLOURS[a.cls]))
         if a.id.startswith("tl_pole:"):
-            lamp = LAMP_COLOURS[LIGHT_OF_STATE.get(light_states.get(a.id, ""), "off")]
+            lamp = LAMP_COLOURS[light_colour(light_states.get(a.id, "")) or "off"]
             l, w, h, z0 = LIGHT_HEAD
             boxes.append(Box(x, y, yaw, l, w, h, z0, lamp, emissive=True))
         elif a.id.startswith("stop_post:"):
