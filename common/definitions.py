@@ -78,6 +78,10 @@ def sample_id(run: str, route: int, index: int) -> str:
 REQUERY_DISAGREEMENT = 0.3  # Σ|own − PID| over steer, throttle, brake
 
 
-def disagreement(own, pid) -> float:
-    """Σ |own − pid| over (steer, throttle, brake)."""
-    return sum(abs(float(a) - float(b)) for a, b in zip(own, pid))
+def disagreement(own, pid):
+    """Σ |own − pid| over (steer, throttle, brake): a float for one pair, an array for (N, 3) arrays (of their dtype,
+    as pd-mine's float32 columns)."""
+    import numpy as np
+
+    d = np.abs(np.asarray(own) - np.asarray(pid)).sum(axis=-1)
+    return float(d) if d.ndim == 0 else d

@@ -571,6 +571,9 @@ def tasks_text(info: CorpusInfo) -> list[str]:
            f"- the paper's 20/80, read as the task of each error frame: task 2 with probability {t['task2']}, task 3 "
            f"with {t['task3']}, drawn from the seed {t['seed']} and the sample id; read as the shares of all error "
            f"rows, the same in expectation (here: {e.get('error_rows', 0)} error rows)",
+           f"- a task-2 (re-query) row only where the proposal's controls and waypoints disagree by more than "
+           f"{t.get('requery_above')} (Σ |own − PID|), the trigger the lm agent re-queries on; other error frames "
+           "are task 3",
            f"- error_share {t['error_share']}: the share of error frames given an error row; keep_share "
            f"{t['keep_share']}: the share of non-error mined frames given a task-3 row that keeps the proposal "
            f"({e.get('keep_rows', 0)} rows); every task-1 row is kept",

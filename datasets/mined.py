@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-from promptdrive.common.definitions import HORIZONS
+from promptdrive.common.definitions import HORIZONS, disagreement
 from promptdrive.common.errors import PromptDriveError
 
 MINED_FILE = "mined.parquet"
@@ -76,7 +76,7 @@ def deviations(waypoints: np.ndarray, controls: np.ndarray, pid: np.ndarray, tru
     out = {"waypoint_l1": np.abs(waypoints - truth_waypoints).mean((1, 2))}
     out.update({f"waypoint_l2_{h:.1f}s": l2[:, k] for k, h in enumerate(HORIZONS)})
     out.update(d_steer=d[:, 0], d_throttle=d[:, 1], d_brake=d[:, 2],
-               pid_disagreement=np.abs(controls - pid).sum(1))
+               pid_disagreement=disagreement(controls, pid))
     return out
 
 

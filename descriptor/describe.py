@@ -389,7 +389,7 @@ def describe_log(job: tuple) -> dict:
                     counts = record["error_counts"]
                     counts["frames"] += 1
                     counts["error_frames"] += mined.error
-                    for task in sampling.mix.tasks_of(facts.sample_id, mined.error):
+                    for task in sampling.mix.tasks_of(facts.sample_id, mined.error, mined.proposal.disagreement):
                         text = renderer.render_task(facts, task, mined.proposal, mined.fired)
                         rows.append(corpus_row(frame, facts, text, split, log.has_sensors, task, mined, log_name))
                         record["task_rows"][str(task)] += 1

@@ -21,7 +21,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from promptdrive.collector.logformat import Frame
-from promptdrive.common.definitions import STOPPED_SPEED, sample_id
+from promptdrive.common.definitions import STOPPED_SPEED, disagreement, sample_id
 
 from .codec import NumberCodec
 
@@ -122,13 +122,13 @@ class Proposal:
     pid_throttle: float
     pid_brake: float
     uncertainty: float | None = None
-    disagreement: float = 0.0  # sum of |own - PID| over the three controls
+    disagreement: float = 0.0  # common/definitions.disagreement of own and PID
 
     @classmethod
     def of(cls, waypoints, steer, throttle, brake, pid_steer, pid_throttle, pid_brake, uncertainty=None):
         own, pid = (f32(steer), f32(throttle), f32(brake)), (f32(pid_steer), f32(pid_throttle), f32(pid_brake))
         return cls([(f32(x), f32(y)) for x, y in waypoints], *own, *pid, _opt32(uncertainty),
-                   f32(sum(abs(a - b) for a, b in zip(own, pid))))
+                   f32(disagreement(own, pid)))
 
 
 def f32(value: float) -> float:

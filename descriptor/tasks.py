@@ -27,7 +27,7 @@ import numpy as np
 
 from promptdrive.common.hashing import uniform_of
 from promptdrive.common.errors import BadValue, PromptDriveError
-from promptdrive.common.definitions import HORIZONS
+from promptdrive.common.definitions import HORIZONS, REQUERY_DISAGREEMENT
 from promptdrive.datasets.mined import ErrorRule, read_mined
 
 from .facts import Proposal
@@ -58,14 +58,17 @@ class TaskMix:
     def errors_needed(self) -> bool:
         return len(self.tasks) > 1
 
-    def tasks_of(self, sample_id: str, error: bool) -> list[int]:
-        """The extra tasks (2, 3) a mined frame gets besides its task-1 row."""
+    def tasks_of(self, sample_id: str, error: bool, disagreement: float) -> list[int]:
+        """The extra tasks (2, 3) a mined frame gets besides its task-1 row. A re-query needs a proposal whose
+        controls and waypoints disagree past the trigger the lm agent re-queries on (REQUERY_DISAGREEMENT): an LM
+        is taught to answer again only where it will be asked to."""
         if error:
             if uniform_of("error", self.seed, sample_id) >= self.error_share:
                 return []
+            requery = TASK_REQUERY in self.tasks and disagreement > REQUERY_DISAGREEMENT
             if TASK_CORRECTION not in self.tasks:  # one error task built: every error row is of it
-                return [TASK_REQUERY]
-            if TASK_REQUERY not in self.tasks:
+                return [TASK_REQUERY] if requery else []
+            if not requery:
                 return [TASK_CORRECTION]
             return [TASK_REQUERY if uniform_of("task", self.seed, sample_id) < self.task2 else TASK_CORRECTION]
         if TASK_CORRECTION in self.tasks and uniform_of("keep", self.seed, sample_id) < self.keep_share:
@@ -74,7 +77,8 @@ class TaskMix:
 
     def to_dict(self) -> dict:
         return {"tasks": list(self.tasks), "task2": self.task2, "task3": round(1.0 - self.task2, 6),
-                "error_share": self.error_share, "keep_share": self.keep_share, "seed": self.seed}
+                "error_share": self.error_share, "keep_share": self.keep_share, "seed": self.seed,
+                "requery_above": REQUERY_DISAGREEMENT}
 
 
 _FLAGS = {"task2": "--mix task2=", "error_share": "--error-share", "keep_share": "--keep-share"}

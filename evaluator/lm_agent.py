@@ -4,9 +4,9 @@
 `lm`: each call renders the system text and the prompt from what the car knows (its speed, the previous control,
 the target point, the command), generates the target greedily and parses it with the number codec. An answer the
 codec cannot read is counted and the car brakes. The paper's re-query rule: when the controls that TransFuser's PID
-makes of the answer's waypoints disagree with the answer's own controls, the LM is asked once more with the task-2
-(re-query) prompt, which gives that answer and the disagreement, as the corpus does; if they still disagree, the
-waypoints lead.
+makes of the answer's waypoints disagree with the answer's own controls (Σ|Δ| over REQUERY_DISAGREEMENT,
+common/definitions.py), the LM is asked once more with the task-2 (re-query) prompt, which gives that answer and
+the disagreement, as the corpus does; if they still disagree, the waypoints lead.
 
 `driver+lm`: the driver drives (its waypoints through the PID); when its uncertainty head reaches the threshold,
 the LM is given the driver's proposal in the task-3 (correction) prompt and its answer drives instead, under the
@@ -22,19 +22,18 @@ from types import SimpleNamespace
 from promptdrive.collector.agent import AgentOutput, Observation, SparsePlan
 from promptdrive.collector.world import Control
 from promptdrive.common.controller import WaypointController
+from promptdrive.common.definitions import REQUERY_DISAGREEMENT, disagreement
 
 from .agents import AgentProblem, agent_geometry, observation_batch, trained_checkpoint
 
 MAX_NEW_TOKENS = 256  # a target is about 120-200 tokens of the corpus's BPE
-STEER_AGREEMENT = 0.2  # |steer difference| within which the answer's controls and its waypoints agree
-PEDAL_AGREEMENT = 0.4  # |(throttle - brake) difference| within which they agree
 BRAKE = Control(0.0, 0.0, 1.0)  # what the car does when the answer cannot be read
 
 
-def disagreement(a: Control, b: Control) -> float:
-    """How far two controls are apart, in units of the agreement bounds (> 1: they disagree)."""
-    return max(abs(a.steer - b.steer) / STEER_AGREEMENT,
-               abs((a.throttle - a.brake) - (b.throttle - b.brake)) / PEDAL_AGREEMENT)
+def disagree(a: Control, b: Control) -> bool:
+    """Whether an answer's controls and its waypoints' are apart by more than the re-query trigger: the disagreement
+    the corpus's task-2 prompts state, and over which its task-2 rows are drawn (descriptor/tasks.py)."""
+    return disagreement((a.steer, a.throttle, a.brake), (b.steer, b.throttle, b.brake)) > REQUERY_DISAGREEMENT
 
 
 def proposal_of(waypoints, own: Control, led: Control):
@@ -149,14 +148,14 @@ class LMAgent:
         task-2 re-query, else the waypoints lead."""
         own, led, waypoints = read
         requeries = 0
-        if self.requery and disagreement(own, led) > 1.0:
+        if self.requery and disagree(own, led):
             requeries = 1
             system, prompt = self.renderer.render_task_context(context, 2, proposal_of(waypoints, own, led))
             text = self._answer(joint, system, prompt)
             again = self._read(text, speed)
             if again is not None:
                 own, led, waypoints = again
-            control = own if again is not None and disagreement(own, led) <= 1.0 else led
+            control = own if again is not None and not disagree(own, led) else led
         else:
             control = own
         return AgentOutput(control, waypoints=[tuple(map(float, p)) for p in waypoints], text=text,
@@ -183,7 +182,7 @@ class DriverLMAgent:
         import torch
 
         waypoints, own, uncertainty = self.driver.predict(obs)
-        control = self.driver.controller.control(waypoints, obs.speed)  # the driver's own, with its history
+        control = Control(*self.driver.controller.control(waypoints, obs.speed))  # the driver's own, with its history
         if uncertainty < self.threshold:
             return AgentOutput(control, waypoints=waypoints, uncertainty=uncertainty)
         lm = self.lm

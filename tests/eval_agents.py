@@ -57,3 +57,23 @@ class Watcher:
     def act(self, obs):
         self.seen.append(obs)
         return Control(0.0, 0.2 if obs.speed < 2.0 else 0.0, 0.0)
+
+
+class Rammer:
+    """Steers at the target point at up to 7 m/s and never brakes: it runs into what stands in its lane. Gives
+    straight-ahead waypoints and its own control, as a driver's output in a DAgger log."""
+
+    def setup(self, plan):
+        pass
+
+    def act(self, obs):
+        import math
+
+        from promptdrive.collector.agent import AgentOutput
+
+        tx, ty = obs.target_point
+        control = Control(max(-1.0, min(1.0, 1.5 * math.atan2(ty, max(tx, 1.0)))), 0.6 if obs.speed < 7.0 else 0.0,
+                          0.0)
+        step = max(obs.speed, 1.0) * 0.5
+        return AgentOutput(control, waypoints=[(step * k, 0.0) for k in range(1, 5)],
+                           extra={"own_control": [control.steer, control.throttle, control.brake]})

@@ -13,7 +13,7 @@ from promptdrive.collector.logformat import TOPIC_AGENT, TOPIC_EXPERT
 from promptdrive.collector.reader import RouteLog
 from promptdrive.collector.runner import run_route
 
-from eval_agents import StopsForever
+from eval_agents import Rammer, StopsForever
 
 SPEC = RouteSpec(index=0, simulator="sumo", town="grid-v1", seed=5, length_m=150.0, density="low",
                  weather="clear_noon")
@@ -46,6 +46,26 @@ def test_where_the_agent_drives_the_frames_hold_the_experts_control(backend, tmp
         assert frame.ego.speed < 0.1
         moving += frame.ego.throttle > 0 and frame.waypoints[3][0] > 1.0  # the expert would drive off
     assert moving >= len(frames) - 2  # every frame teaches driving off, not the agent's standing still
+
+
+def test_the_frames_before_a_collision_are_marked(backend, tmp_path):
+    # The mined rows' infraction part: the log's own kinds (collision_vehicle), not the leaderboard's names.
+    from promptdrive.evaluator.dagger import BEFORE_INFRACTION_S, mined_table
+
+    spec = RouteSpec(index=0, simulator="sumo", town="grid-v1", seed=10, length_m=300.0, density="low",
+                     weather="clear_noon")
+    config = CollectConfig(routes=1, towns=["grid-v1"], seed=10, sensors="none", scenarios="parked_vehicle=10")
+    log = tmp_path / "ram.mcap"
+    run_route(backend, spec, config, "dagger", log, agent=Rammer(), agent_hz=10, dagger_beta=0.0)
+    frames = list(RouteLog(log).frames(sensors=False))
+    hits = [i["time"] for f in frames for i in f.infractions]
+    assert [i["kind"] for f in frames for i in f.infractions] == ["collision_vehicle"], hits
+    table = mined_table([log])
+    times = {f"dagger/00000/{f.index:05d}": f.time for f in frames}
+    marked = {times[sid] for sid, m in zip(table.column("sample_id").to_pylist(),
+                                           table.column("before_infraction").to_pylist()) if m}
+    want = {t for t in times.values() if 0.0 <= hits[0] - t <= BEFORE_INFRACTION_S}
+    assert len(want) >= 4 and marked == want  # 2 s of 2 Hz frames up to the collision, and nothing else
 
 
 def test_an_evaluation_of_another_agent_is_not_described_into_a_corpus(backend, tmp_path, capsys):

@@ -14,6 +14,7 @@ torch = pytest.importorskip("torch", reason="mining needs torch: pip install 'pr
 from promptdrive.collector.collect import collect  # noqa: E402
 from promptdrive.collector.config import CollectConfig  # noqa: E402
 from promptdrive.collector.reader import RouteLog  # noqa: E402
+from promptdrive.common.definitions import REQUERY_DISAGREEMENT  # noqa: E402
 from promptdrive.datasets.format import open_corpus  # noqa: E402
 from promptdrive.descriptor.codec import NumberCodec  # noqa: E402
 from promptdrive.descriptor.describe import Sampling, describe_run  # noqa: E402
@@ -110,11 +111,25 @@ def test_a_perfect_driver_gives_no_error_rows_only_keep_rows(mined, tmp_path):
 
 def test_the_task_draw_is_20_80_over_thousands_of_error_frames():
     mix = TaskMix((1, 2, 3))
-    drawn = Counter(t for k in range(5000) for t in mix.tasks_of(f"run/{k // 300:05d}/{k % 300:05d}", True))
+    drawn = Counter(t for k in range(5000) for t in mix.tasks_of(f"run/{k // 300:05d}/{k % 300:05d}", True, 1.0))
     assert sum(drawn.values()) == 5000
     assert abs(drawn[2] / 5000 - 0.2) <= 0.03
-    kept = sum(len(mix.tasks_of(f"run/00000/{k:05d}", False)) for k in range(5000))
+    kept = sum(len(mix.tasks_of(f"run/00000/{k:05d}", False, 1.0)) for k in range(5000))
     assert abs(kept / 5000 - mix.keep_share) <= 0.03
+
+
+def test_a_re_query_row_needs_the_disagreement_the_agent_re_queries_on():
+    from promptdrive.common.definitions import REQUERY_DISAGREEMENT
+
+    ids = [f"run/00000/{k:05d}" for k in range(2000)]
+    mix = TaskMix((1, 2, 3))
+    # At or under the trigger the lm agent would never re-query: those error frames are corrections.
+    assert {t for i in ids for t in mix.tasks_of(i, True, REQUERY_DISAGREEMENT)} == {3}
+    over = Counter(t for i in ids for t in mix.tasks_of(i, True, REQUERY_DISAGREEMENT + 0.01))
+    assert over[2] > 300 and over[3] > 1200
+    # Task 2 alone: no row where it would not be asked.
+    assert not any(TaskMix((1, 2)).tasks_of(i, True, 0.1) for i in ids)
+    assert TaskMix((1, 2, 3)).to_dict()["requery_above"] == REQUERY_DISAGREEMENT
 
 
 def test_error_frames_become_task_2_or_3_and_info_counts_them(tasks_corpus):
@@ -173,6 +188,7 @@ def test_a_task_prompt_holds_the_proposal_and_never_the_expert_action(tasks_corp
             assert codec.waypoints(r["waypoints"]) == codec.waypoints(p.waypoints)
         if r["task"] == 2:
             assert codec.number(p.disagreement, codec.control_decimals) in r["prompt"]
+            assert p.disagreement > REQUERY_DISAGREEMENT  # where the lm agent would re-query
 
 
 def test_a_correction_says_what_is_wrong_from_the_frames_facts(tasks_corpus, facts_by_id):
