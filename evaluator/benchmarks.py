@@ -7,7 +7,6 @@ Version 2 plays the default scenario events on every route (version 1 had none: 
 from __future__ import annotations
 
 import hashlib
-import json
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -16,6 +15,7 @@ from promptdrive.collector.backends.base import DENSITIES
 from promptdrive.collector.config import RouteSpec
 from promptdrive.collector.sensors.weather import PRESETS
 from promptdrive.collector.towns import TOWNS, towns_of
+from promptdrive.common.hashing import json_digest
 
 BENCH_SALT = 0x5EED_BE7C  # the seed sequence benchmark routes are drawn from (pd-collect's is [run seed, k])
 
@@ -30,9 +30,13 @@ class Benchmark:
 
     @property
     def checksum(self) -> str:
-        blob = json.dumps({"name": self.name, "version": self.version, "routes": [asdict(r) for r in self.routes],
-                           "scenarios": self.scenarios}, sort_keys=True)
-        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+        """Everything that changes a route: its specs and the scenario events it plays, by their rates (the word
+        "default" names rates that code can change) and the plan's salt."""
+        from promptdrive.collector.scenarios import SCENARIO_SALT, scenario_rates
+
+        return json_digest({"name": self.name, "version": self.version, "routes": [asdict(r) for r in self.routes],
+                            "scenarios": self.scenarios, "scenario_rates": scenario_rates(self.scenarios),
+                            "scenario_salt": SCENARIO_SALT})
 
 
 def _route_seed(name: str, k: int) -> int:

@@ -201,6 +201,15 @@ def test_a_bug_is_not_reported_as_bad_input(tmp_path, monkeypatch, capsys):
     assert "pd-eval: error" not in capsys.readouterr().err
 
 
+def test_a_benchmarks_checksum_covers_its_scenario_rates(monkeypatch):
+    from promptdrive.collector import scenarios
+
+    before = BENCHMARKS["long"].checksum
+    assert BENCHMARKS["long"].checksum == before  # stable
+    monkeypatch.setitem(scenarios.DEFAULT_RATES, "cut_in", scenarios.DEFAULT_RATES["cut_in"] + 1.0)
+    assert BENCHMARKS["long"].checksum != before  # "default" is the same word, the routes are not
+
+
 def test_benchmark_routes_are_not_pd_collect_routes():
     from promptdrive.collector.config import CollectConfig, plan_routes
 
@@ -366,9 +375,11 @@ def test_the_requery_rule(tiny_lm, monkeypatch):
     answers(say(0.0, 0.0, 1.0))
     first = agent.act(obs)
     assert first.requeries == 0 and first.control.brake == 1.0 and not first.parse_failed
-    answers(say(0.0, 0.7, 0.0), say(0.1, 0.0, 0.8))  # contradicts its waypoints, then agrees
+    answers(say(0.0, 0.7, 0.0), say(0.05, 0.0, 0.85))  # contradicts its waypoints, then agrees (Σ|Δ| 0.2)
     fixed = agent.act(obs)
-    assert fixed.requeries == 1 and (fixed.control.steer, fixed.control.brake) == (0.1, 0.8)
+    assert fixed.requeries == 1 and (fixed.control.steer, fixed.control.brake) == (0.05, 0.85)
+    answers(say(0.0, 0.0, 0.65), say(0.0, 0.0, 1.0))  # Σ|Δ| 0.35: over the trigger
+    assert agent.act(obs).requeries == 1
     answers(say(0.0, 0.7, 0.0), say(0.0, 0.7, 0.0))  # contradicts twice: the waypoints lead
     led = agent.act(obs)
     assert led.requeries == 1 and led.control.throttle == 0.0 and led.control.brake == 1.0
