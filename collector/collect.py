@@ -7,7 +7,6 @@ from __future__ import annotations
 import errno
 import hashlib
 import json
-import os
 import sys
 import time
 import traceback
@@ -22,6 +21,7 @@ from tqdm import tqdm
 from .config import CollectConfig, ConfigError, RouteSpec, plan_routes
 from .index import RouteRow
 from .infractions import INFRACTION_KINDS
+from promptdrive.common.outputs import atomic_path, write_json_atomic
 from promptdrive.common.engine import map_jobs
 from promptdrive.common.errors import PromptDriveError
 from .logformat import LOG_FORMAT_VERSION
@@ -71,7 +71,7 @@ def _run_one(args: tuple[RouteSpec, CollectConfig, str, str]) -> RouteRow:
         row = _crash_row(spec, e, started)
     except Exception as e:  # noqa: BLE001 - any crash of one route is recorded and the run goes on
         row = _crash_row(spec, e, started)
-    _write_json_atomic(Path(out) / ROUTES_DIR / f"{spec.name}.json", row.columns())
+    write_json_atomic(Path(out) / ROUTES_DIR / f"{spec.name}.json", row.columns())
     return row
 
 
@@ -79,7 +79,7 @@ def _lost_row(job: tuple[RouteSpec, CollectConfig, str, str], e: Exception) -> R
     """The row of a route whose worker process died on every try (Ray): a crash, run again on the next rerun."""
     spec, _, _, out = job
     row = RouteRow.crashed(spec, f"{type(e).__name__}: its worker process died on every try", 0.0)
-    _write_json_atomic(Path(out) / ROUTES_DIR / f"{spec.name}.json", row.columns())
+    write_json_atomic(Path(out) / ROUTES_DIR / f"{spec.name}.json", row.columns())
     return row
 
 
@@ -98,12 +98,6 @@ def crash_row(spec: RouteSpec, e: Exception, started: float, backends: dict) -> 
             pass
     last = traceback.format_exception_only(type(e), e)[-1].strip()
     return RouteRow.crashed(spec, last, time.perf_counter() - started)
-
-
-def _write_json_atomic(path: Path, data) -> None:
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
-    os.replace(tmp, path)
 
 
 def check_output_folder(out: Path, config: CollectConfig) -> None:
@@ -176,7 +170,7 @@ def collect(config: CollectConfig, out: Path, workers: int, quiet: bool = False,
     (out / ROUTES_DIR).mkdir(parents=True, exist_ok=True)
     for stale in (out / ROUTES_DIR).glob("*.tmp-*"):
         stale.unlink()  # left by a run that was killed
-    _write_json_atomic(out / CONFIG_FILE, config.to_dict())
+    write_json_atomic(out / CONFIG_FILE, config.to_dict())
     run_name = out.name
     specs = plan_routes(config)
     rows = {}
@@ -247,10 +241,9 @@ def write_index(out: Path, rows: list[RouteRow]) -> None:
     if not rows:
         return
     table = pa.Table.from_pylist([r.columns() for r in rows])
-    tmp = out / f"{INDEX_FILE}.tmp-{os.getpid()}"
-    pq.write_table(table, tmp, compression="zstd")
-    os.replace(tmp, out / INDEX_FILE)
-    _write_json_atomic(out / SUMMARY_FILE, summarise(rows))
+    with atomic_path(out / INDEX_FILE) as tmp:
+        pq.write_table(table, tmp, compression="zstd")
+    write_json_atomic(out / SUMMARY_FILE, summarise(rows))
 
 
 def summarise(rows: list[RouteRow]) -> dict:

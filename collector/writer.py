@@ -10,6 +10,8 @@ from pathlib import Path
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
+from promptdrive.common.outputs import temporary_name
+
 from . import __version__
 from .logformat import PROFILE, PROTOBUF_TOPICS, SCHEMA_OF_TOPIC, schema_bytes
 
@@ -19,7 +21,7 @@ class RouteLogWriter:
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
-        self.tmp = self.path.with_name(f"{self.path.name}.tmp-{os.getpid()}")
+        self.tmp = temporary_name(self.path)
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._sequence = 0

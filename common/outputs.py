@@ -6,7 +6,9 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Callable
+import shutil
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -86,3 +88,37 @@ def process_running(pid: int) -> bool:
     except PermissionError:
         return True
     return True
+
+
+def temporary_name(path: Path) -> Path:
+    """Where `path` is written before it is renamed into place: `.NAME.tmp-PID` beside it (hidden, and the pid says
+    whether the writer still runs)."""
+    path = Path(path)
+    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
+
+
+@contextmanager
+def atomic_path(path: Path) -> Iterator[Path]:
+    """A temporary path to write `path` through: renamed onto `path` when the block ends, removed if it raises, so
+    `path` is never half written and an old one stays until the new one is whole."""
+    tmp = temporary_name(path)
+    try:
+        yield tmp
+    except BaseException:
+        if tmp.is_dir():
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            tmp.unlink(missing_ok=True)
+        raise
+    os.replace(tmp, path)
+
+
+def write_atomic(path: Path, data: str | bytes) -> None:
+    """Write a whole file atomically (atomic_path)."""
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data) if isinstance(data, bytes) else tmp.write_text(data)
+
+
+def write_json_atomic(path: Path, data) -> None:
+    """JSON as every output of the project writes it (indent 1, sorted keys, a final newline), atomically."""
+    write_atomic(path, json.dumps(data, indent=1, sort_keys=True) + "\n")

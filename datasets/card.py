@@ -24,9 +24,10 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
+from promptdrive.common.outputs import write_atomic
 from promptdrive.common.errors import PromptDriveError
 from promptdrive.datasets.format import (
-    CARD_FILE, INFO_FILE, SPLITS, TASKS, CorpusInfo, card_text, open_corpus, verify_shards, write_atomic,
+    CARD_FILE, INFO_FILE, SPLITS, TASKS, CorpusInfo, card_text, open_corpus, verify_shards,
 )
 
 # What the statistics read of a shard: never the sensor columns (nearly all of its bytes).

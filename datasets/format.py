@@ -20,6 +20,7 @@ from typing import NamedTuple
 
 import pyarrow as pa
 import pyarrow.parquet as pq
+from promptdrive.common.outputs import temporary_name
 from promptdrive.common.errors import PromptDriveError
 from promptdrive.common.hashing import sha256_of
 
@@ -385,12 +386,6 @@ def is_corpus(folder: str | Path) -> bool:
     return {"version", "split_rule", "shards"} <= set(info)
 
 
-def write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 # Parquet options of the shards. Dictionary encoding and min/max statistics only where they help (ids, names,
 # text; not camera, range image or BEV bytes, where hashing and comparing them cost a third of the writing).
 _BULK_COLUMNS = ("camera", "lidar_range_cm", "lidar_bev")
@@ -459,7 +454,7 @@ class ShardWriter:
             rel = SHARD_PATH.format(split=self.split, index=len(self.shards))
             final = self.root / rel
             final.parent.mkdir(parents=True, exist_ok=True)
-            self._tmp = final.with_name(f"{final.name}.tmp-{os.getpid()}")
+            self._tmp = temporary_name(final)
             self._rel = rel
             self._writer = pq.ParquetWriter(self._tmp, self._schema, **_WRITER_OPTIONS)
             self._shard_rows = 0

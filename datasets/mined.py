@@ -23,6 +23,22 @@ MINED_INFO = "mined.json"
 MINED_FORMAT = "promptdrive-mined"
 MINED_VERSION = 1
 
+_F32 = pa.float32()
+DEVIATION_COLUMNS = ("waypoint_l1", *(f"waypoint_l2_{h:.1f}s" for h in HORIZONS), "d_steer", "d_throttle", "d_brake",
+                     "pid_disagreement")
+# One row per frame: the driver's waypoints (ego frame, m) and own controls, the PID's controls of its waypoints, its
+# uncertainty, the deviations from the expert's labels (deviations()); closed-loop data adds before_infraction.
+MINED_SCHEMA = pa.schema([
+    ("sample_id", pa.string()), ("waypoints", pa.list_(pa.list_(_F32, 2), 4)),
+    *((c, _F32) for c in ("steer", "throttle", "brake", "pid_steer", "pid_throttle", "pid_brake", "uncertainty")),
+    *((c, _F32) for c in DEVIATION_COLUMNS),
+])
+CLOSED_LOOP_SCHEMA = MINED_SCHEMA.append(pa.field("before_infraction", pa.bool_()))
+# What every mined.json holds (more keys are allowed: the offline or closed-loop run's own settings).
+INFO_KEYS = ("format", "version", "kind", "rows", "split", "checkpoint", "checkpoint_sha256", "corpus",
+             "corpus_info_sha256")
+KINDS = ("offline", "closed-loop")
+
 
 @dataclass(frozen=True)
 class ErrorRule:
@@ -80,6 +96,37 @@ def deviations(waypoints: np.ndarray, controls: np.ndarray, pid: np.ndarray, tru
     return out
 
 
+def mined_rows(sample_ids: list[str], waypoints: np.ndarray, own: np.ndarray, pid: np.ndarray,
+               uncertainty: np.ndarray, truth_waypoints: np.ndarray, truth_controls: np.ndarray,
+               before_infraction: list[bool] | None = None) -> pa.Table:
+    """Mined rows of MINED_SCHEMA (CLOSED_LOOP_SCHEMA with `before_infraction`): waypoints (N, 4, 2), own, pid and
+    truth_controls (N, 3), float32."""
+    dev = deviations(waypoints, own, pid, truth_waypoints, truth_controls)
+    columns = {"sample_id": list(sample_ids), "waypoints": np.asarray(waypoints, np.float32).tolist(),
+               "steer": own[:, 0], "throttle": own[:, 1], "brake": own[:, 2],
+               "pid_steer": pid[:, 0], "pid_throttle": pid[:, 1], "pid_brake": pid[:, 2],
+               "uncertainty": np.asarray(uncertainty, np.float32), **dev}
+    if before_infraction is None:
+        return pa.table(columns, schema=MINED_SCHEMA)
+    return pa.table({**columns, "before_infraction": before_infraction}, schema=CLOSED_LOOP_SCHEMA)
+
+
+def write_mined(folder: Path, table: pa.Table, info: dict) -> None:
+    """mined.parquet, then mined.json (which marks the folder complete), each atomically; refuses (a bug) a table
+    or an info that is not of the format."""
+    from promptdrive.common.outputs import atomic_path, write_json_atomic
+
+    if table.schema not in (MINED_SCHEMA, CLOSED_LOOP_SCHEMA):
+        raise ValueError(f"mined rows of schema {table.schema}, expected datasets/mined.py MINED_SCHEMA")
+    info = {"format": MINED_FORMAT, "version": MINED_VERSION, **info, "rows": table.num_rows}
+    missing = [k for k in INFO_KEYS if k not in info]
+    if missing or info["kind"] not in KINDS:
+        raise ValueError(f"{MINED_INFO} without {', '.join(missing)} or of kind {info.get('kind')!r}")
+    with atomic_path(Path(folder) / MINED_FILE) as tmp:
+        pq.write_table(table, tmp)
+    write_json_atomic(Path(folder) / MINED_INFO, info)
+
+
 def read_mined(folder: Path) -> tuple[dict, pa.Table]:
     """mined.json and mined.parquet of a pd-mine --out folder; PromptDriveError naming what is wrong."""
     try:
@@ -91,4 +138,15 @@ def read_mined(folder: Path) -> tuple[dict, pa.Table]:
     if int(meta.get("version", -1)) != MINED_VERSION:
         raise PromptDriveError(f"{folder}: mined format version {meta.get('version')}, this code reads "
                                f"{MINED_VERSION}")
-    return meta, pq.read_table(Path(folder) / MINED_FILE)
+    path = Path(folder) / MINED_FILE
+    try:
+        table = pq.read_table(path)
+    except (OSError, pa.ArrowException) as e:
+        raise PromptDriveError(f"{path}: unreadable mined rows ({e})") from None
+    missing = [f.name for f in MINED_SCHEMA if table.schema.get_field_index(f.name) < 0]
+    wrong = [f"{f.name} ({table.schema.field(f.name).type}, expected {f.type})" for f in MINED_SCHEMA
+             if f.name not in missing and table.schema.field(f.name).type != f.type]
+    if missing or wrong:
+        raise PromptDriveError(f"{path}: not of the mined format (" + "; ".join(
+            ([f"missing column {', '.join(missing)}"] if missing else []) + [f"column {w}" for w in wrong]) + ")")
+    return meta, table

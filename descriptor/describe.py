@@ -33,6 +33,7 @@ import numpy as np
 import pyarrow as pa
 from tqdm import tqdm
 
+from promptdrive.common.outputs import temporary_name, write_atomic
 from promptdrive.common.hashing import uniform_of
 from promptdrive.common.engine import map_jobs
 from promptdrive.common.errors import BadValue, PromptDriveError
@@ -47,7 +48,6 @@ from promptdrive.datasets.mined import ErrorRule
 from promptdrive.datasets.card import write_card
 from promptdrive.datasets.format import (
     CORPUS_FORMAT, CORPUS_VERSION, INFO_FILE, SCHEMA, SPLITS, CorpusInfo, ShardWriter, is_corpus, sha256_of, split_of,
-    write_atomic,
 )
 
 from .facts import Facts, facts_of, is_cruising
@@ -367,7 +367,7 @@ def describe_log(job: tuple) -> dict:
               "dropped": 0, "bytes": 0, "config_hash": "", "problem": "",
               "task_rows": {str(t): 0 for t in sampling.mix.tasks},
               "error_counts": {"frames": 0, "error_frames": 0, "error_rows": 0, "keep_rows": 0}}
-    tmp = part.with_name(f"{part.name}.tmp-{os.getpid()}")
+    tmp = temporary_name(part)
     try:
         log = RouteLog(path)
         m = log.metadata

@@ -15,19 +15,17 @@ routes never sees.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from promptdrive.common.controller import pid_controls
 from promptdrive.common.definitions import FAULTS, sample_id
 from promptdrive.common.errors import BadValue
 from promptdrive.collector.logformat import DAGGER_LABELS
 from promptdrive.common.outputs import claim_output
-from promptdrive.datasets.mined import MINED_FILE, MINED_FORMAT, MINED_INFO, MINED_VERSION, deviations
+from promptdrive.datasets.mined import mined_rows, read_mined, write_mined
 
 from .mine import CLOSED_LOOP_KEY, MINED
 
@@ -54,20 +52,14 @@ def mine_closed_loop(bench, ckpt: str, out: Path, seeds: list[int], beta: float 
     results = evaluate(bench, AgentSpec("driver", ckpt, device), seeds, out / EVAL_DIR, workers,
                        agent_hz=agent_hz, quiet=quiet, dagger_beta=beta)
     table = mined_table(sorted((out / EVAL_DIR / LOGS_DIR).glob("*.mcap")))
-    tmp = out / f".{MINED_FILE}.tmp-{os.getpid()}"
-    pq.write_table(table, tmp)
-    os.replace(tmp, out / MINED_FILE)
     g = results["_checkpoint"]["global_record"]
-    meta = {"format": MINED_FORMAT, "version": MINED_VERSION, "kind": "closed-loop", "benchmark": bench.name,
-            "benchmark_checksum": bench.checksum, "seeds": seeds, "beta": beta, "agent_hz": agent_hz,
-            "rows": table.num_rows, "before_infraction": int(np.sum(table.column("before_infraction"))),
-            "driving_score": g.get("scores_mean", {}).get("score_composed"), "split": "closed-loop",
-            "checkpoint": str(path), "checkpoint_sha256": sha256_of(Path(path) / "model.safetensors"),
-            "corpus": None, "corpus_info_sha256": None, "eval": str(out / EVAL_DIR)}
-    tmp = out / f".{MINED_INFO}.tmp-{os.getpid()}"
-    tmp.write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
-    os.replace(tmp, out / MINED_INFO)
-    return meta
+    write_mined(out, table, {
+        "kind": "closed-loop", "benchmark": bench.name, "benchmark_checksum": bench.checksum, "seeds": seeds,
+        "beta": beta, "agent_hz": agent_hz, "before_infraction": int(np.sum(table.column("before_infraction"))),
+        "driving_score": g.get("scores_mean", {}).get("score_composed"), "split": "closed-loop",
+        "checkpoint": str(path), "checkpoint_sha256": sha256_of(Path(path) / "model.safetensors"),
+        "corpus": None, "corpus_info_sha256": None, "eval": str(out / EVAL_DIR)})
+    return read_mined(out)[0]
 
 
 def mined_table(logs: list[Path]) -> pa.Table:
@@ -103,15 +95,7 @@ def mined_table(logs: list[Path]) -> pa.Table:
             columns["truth_ctl"].append([frame.ego.steer, frame.ego.throttle, frame.ego.brake])
             columns["before_infraction"].append(bool(ahead))
     waypoints = np.asarray(columns["waypoints"], np.float32).reshape(-1, 4, 2)
-    own = np.asarray(columns["own"], np.float32).reshape(-1, 3)
-    pid = pid_controls(waypoints, np.asarray(columns["speed"], np.float32))
-    dev = deviations(waypoints, own, pid, np.asarray(columns["truth_wp"], np.float32).reshape(-1, 4, 2),
-                     np.asarray(columns["truth_ctl"], np.float32).reshape(-1, 3))
-    return pa.table({
-        "sample_id": columns["sample_id"],
-        "waypoints": pa.array(waypoints.tolist(), type=pa.list_(pa.list_(pa.float32(), 2), 4)),
-        "steer": own[:, 0], "throttle": own[:, 1], "brake": own[:, 2],
-        "pid_steer": pid[:, 0], "pid_throttle": pid[:, 1], "pid_brake": pid[:, 2],
-        "uncertainty": np.asarray(columns["uncertainty"], np.float32), **dev,
-        "before_infraction": pa.array(columns["before_infraction"], pa.bool_()),
-    })
+    return mined_rows(columns["sample_id"], waypoints, np.asarray(columns["own"], np.float32).reshape(-1, 3),
+                      pid_controls(waypoints, np.asarray(columns["speed"], np.float32)), columns["uncertainty"],
+                      np.asarray(columns["truth_wp"], np.float32).reshape(-1, 4, 2),
+                      np.asarray(columns["truth_ctl"], np.float32).reshape(-1, 3), columns["before_infraction"])

@@ -11,7 +11,6 @@ kept under `parts/` until the last one is written.
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import sys
 import time
@@ -22,8 +21,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from promptdrive.common.controller import pid_controls
-from promptdrive.common.outputs import OutputKind, claim_output, read_json_object
-from promptdrive.datasets.mined import MINED_FILE, MINED_FORMAT, MINED_INFO, MINED_VERSION, deviations
+from promptdrive.common.outputs import OutputKind, atomic_path, claim_output, read_json_object
+from promptdrive.datasets.mined import MINED_FORMAT, MINED_INFO, mined_rows, read_mined, write_mined
 
 PART_BATCHES = 16  # batches per resumable part
 
@@ -74,14 +73,9 @@ def mine(data: Path, out: Path, predict, split: str = "train", batch_size: int =
         for batch in stream:
             pred = predict(batch)
             speeds = batch["speed"].numpy()
-            pid = pid_controls(pred["waypoints"], speeds)
-            dev = deviations(pred["waypoints"], pred["controls"], pid, batch["waypoints"].numpy(),
-                             batch["controls"].numpy())
-            buffer.append({"sample_id": list(batch["sample_id"]),
-                           "waypoints": pred["waypoints"].astype(np.float32).tolist(),
-                           "steer": pred["controls"][:, 0], "throttle": pred["controls"][:, 1],
-                           "brake": pred["controls"][:, 2], "pid_steer": pid[:, 0], "pid_throttle": pid[:, 1],
-                           "pid_brake": pid[:, 2], "uncertainty": pred["uncertainty"], **dev})
+            buffer.append(mined_rows(list(batch["sample_id"]), pred["waypoints"], pred["controls"],
+                                     pid_controls(pred["waypoints"], speeds), pred["uncertainty"],
+                                     batch["waypoints"].numpy(), batch["controls"].numpy()))
             seen += len(speeds)
             if len(buffer) == PART_BATCHES:
                 rows += _write_part(parts, len(done), buffer)
@@ -89,8 +83,8 @@ def mine(data: Path, out: Path, predict, split: str = "train", batch_size: int =
                 buffer = []
             if not quiet:
                 rate = seen / max(time.perf_counter() - started, 1e-9)
-                left = (total - rows - sum(len(b["sample_id"]) for b in buffer)) / max(rate, 1e-9)
-                print(f"\rpd-mine: {rows + sum(len(b['sample_id']) for b in buffer)}/{total} frames, "
+                left = (total - rows - sum(b.num_rows for b in buffer)) / max(rate, 1e-9)
+                print(f"\rpd-mine: {rows + sum(b.num_rows for b in buffer)}/{total} frames, "
                       f"{rate:.0f} frames/s, ETA {left:.0f} s", end="", file=sys.stderr, flush=True)
     if buffer:
         rows += _write_part(parts, len(done), buffer)
@@ -98,28 +92,18 @@ def mine(data: Path, out: Path, predict, split: str = "train", batch_size: int =
     if not quiet:
         print(file=sys.stderr)
     table = pa.concat_tables([pq.read_table(p) for p in sorted(parts.glob("part-*.parquet"))])
-    tmp = out / f".{MINED_FILE}.tmp-{os.getpid()}"
-    pq.write_table(table, tmp)
-    os.replace(tmp, out / MINED_FILE)
-    meta = {"format": MINED_FORMAT, "version": MINED_VERSION, "corpus": str(data), "corpus_version": corpus.version,
-            "corpus_info_sha256": key["corpus_info_sha256"], "split": split, "rows": table.num_rows,
+    info = {"kind": "offline", "corpus": str(data), "corpus_version": corpus.version,
+            "corpus_info_sha256": key["corpus_info_sha256"], "split": split,
             "frames_per_second": round(seen / max(time.perf_counter() - started, 1e-9), 1), **(source or {})}
-    tmp = out / f".{MINED_INFO}.tmp-{os.getpid()}"
-    tmp.write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
-    os.replace(tmp, out / MINED_INFO)
+    write_mined(out, table, info)
     shutil.rmtree(parts)
-    return meta
+    return read_mined(out)[0]
 
 
-def _write_part(parts: Path, k: int, buffer: list[dict]) -> int:
-    columns = {key: np.concatenate([np.asarray(b[key]) for b in buffer]) if key not in ("sample_id", "waypoints")
-               else sum((list(b[key]) for b in buffer), []) for key in buffer[0]}
-    table = pa.table({k2: (pa.array(v, type=pa.list_(pa.list_(pa.float32(), 2), 4)) if k2 == "waypoints"
-                           else pa.array(v)) for k2, v in columns.items()})
-    path = parts / f"part-{k:05d}.parquet"
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    pq.write_table(table, tmp)
-    os.replace(tmp, path)
+def _write_part(parts: Path, k: int, buffer: list[pa.Table]) -> int:
+    table = pa.concat_tables(buffer).combine_chunks()
+    with atomic_path(parts / f"part-{k:05d}.parquet") as tmp:
+        pq.write_table(table, tmp)
     return table.num_rows
 
 

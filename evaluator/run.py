@@ -11,8 +11,6 @@ The same command resumes a killed evaluation: finished records are kept, the res
 
 from __future__ import annotations
 
-import json
-import os
 import sys
 import time
 from dataclasses import asdict
@@ -22,6 +20,7 @@ import numpy as np
 from tqdm import tqdm
 
 from promptdrive.collector.config import CollectConfig, RouteSpec
+from promptdrive.common.outputs import write_json_atomic
 from promptdrive.common.engine import map_jobs
 from promptdrive.collector.expert import EXPERT_VERSION
 from promptdrive.common.outputs import OutputKind, OutputRefused, claim_output, read_json_object
@@ -195,9 +194,7 @@ def results_of(bench: Benchmark, spec: AgentSpec, seeds: list[int], records: lis
 
 
 def _write_results(out: Path, results: dict) -> None:
-    tmp = out / f".{RESULTS_FILE}.tmp-{os.getpid()}"
-    tmp.write_text(json.dumps(results, indent=1, sort_keys=True) + "\n")
-    os.replace(tmp, out / RESULTS_FILE)
+    write_json_atomic(out / RESULTS_FILE, results)
 
 
 def evaluate(bench: Benchmark, spec: AgentSpec, seeds: list[int], out: Path, workers: int = 1,

@@ -130,3 +130,31 @@ def test_parts_of_other_settings_are_not_resumed_and_a_users_parts_folder_is_ref
     with pytest.raises(OutputRefused):
         mine(corpus, user, perfect, quiet=True)
     assert (user / "parts" / "notes.txt").read_text() == "keep me"
+
+
+def test_a_mined_folder_is_read_through_its_schema(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from promptdrive.common.errors import PromptDriveError
+    from promptdrive.datasets.mined import INFO_KEYS, MINED_FILE, MINED_SCHEMA, mined_rows, read_mined, write_mined
+
+    n = 3
+    wp = np.zeros((n, 4, 2), np.float32)
+    ctl = np.tile(np.float32([0.1, 0.5, 0.0]), (n, 1))
+    table = mined_rows([f"r/00000/{k:05d}" for k in range(n)], wp, ctl, np.zeros((n, 3), np.float32),
+                       np.zeros(n), wp, np.zeros((n, 3), np.float32))
+    assert table.schema == MINED_SCHEMA
+    assert table.column("pid_disagreement").to_pylist() == pytest.approx([0.6] * n)
+    with pytest.raises(ValueError, match="kind"):
+        write_mined(tmp_path, table, {"kind": "guess"})
+    write_mined(tmp_path, table, {k: None for k in INFO_KEYS if k not in ("format", "version", "rows")}
+                | {"kind": "offline", "split": "train"})
+    info, back = read_mined(tmp_path)
+    assert back.equals(table) and info["rows"] == n and set(INFO_KEYS) <= set(info)
+    pq.write_table(table.drop(["d_brake"]).append_column("d_brake", pa.array(["x"] * n)), tmp_path / MINED_FILE)
+    with pytest.raises(PromptDriveError, match=r"mined.parquet: not of the mined format \(column d_brake \(string"):
+        read_mined(tmp_path)
+    pq.write_table(table.drop(["uncertainty"]), tmp_path / MINED_FILE)
+    with pytest.raises(PromptDriveError, match="missing column uncertainty"):
+        read_mined(tmp_path)

@@ -12,12 +12,12 @@ and loading refuses anything else.
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from dataclasses import asdict
 from pathlib import Path
 
 import torch
+from promptdrive.common.outputs import temporary_name, write_atomic
 from promptdrive.common.errors import PromptDriveError
 from promptdrive.common.outputs import process_running
 from promptdrive.common.hashing import sha256_of
@@ -78,7 +78,7 @@ def save(out: Path, step: int, model: torch.nn.Module, optimizer: torch.optim.Op
     root = checkpoint_dir(out)
     root.mkdir(parents=True, exist_ok=True)
     final = root / f"step-{step:06d}"
-    tmp = root / f".{final.name}.tmp-{os.getpid()}"
+    tmp = temporary_name(final)
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
     tensors = trained_tensors(model, gathered[0] if gathered else None)
@@ -100,9 +100,7 @@ def save(out: Path, step: int, model: torch.nn.Module, optimizer: torch.optim.Op
         shutil.rmtree(final)
     tmp.rename(final)
     pointer = root / "latest"
-    pointer_tmp = root / f".latest.tmp-{os.getpid()}"
-    pointer_tmp.write_text(final.name + "\n")
-    os.replace(pointer_tmp, pointer)
+    write_atomic(pointer, final.name + "\n")
     for old in sorted(root.glob("step-*"))[:-KEEP]:
         shutil.rmtree(old, ignore_errors=True)
     return final
