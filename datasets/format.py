@@ -30,7 +30,7 @@ from promptdrive.common.hashing import sha256_of
 # 3.0: tasks 2 and 3 from the base model's error data: a frame may have several rows (one per task; sample_id is
 #      the frame's, (sample_id, task) the row's); `uncertainty` became `error`, with `error_rule`, `proposal` and
 #      `deviations` beside it.
-CORPUS_VERSION = "3.0"
+CORPUS_VERSION = "3.1"
 CORPUS_FORMAT = "promptdrive-corpus"  # info.json's "format": what marks a folder as a corpus
 INFO_FILE = "info.json"
 CARD_FILE = "README.md"
@@ -308,6 +308,8 @@ class CorpusInfo:
     # and its error rows (tasks 2, 3 of error frames) and keep rows (task 3 of non-error frames). None: task 1 only.
     tasks: dict | None = None
     error_data: dict | None = None
+    # 3.1: the waypoint horizon of the `waypoints` labels, {"count": 4, "dt": 0.5} (None before: the same).
+    waypoints: dict | None = None
 
     @classmethod
     def from_dict(cls, d: dict) -> "CorpusInfo":

@@ -34,20 +34,20 @@ import pyarrow as pa
 from tqdm import tqdm
 
 from promptdrive.common.outputs import temporary_name, write_atomic
-from promptdrive.common.hashing import uniform_of
+from promptdrive.common.hashing import sha256_of, uniform_of
 from promptdrive.common.engine import map_jobs
 from promptdrive.common.errors import BadValue, PromptDriveError
 from promptdrive.collector.logformat import DAGGER_LABELS, Frame
 from promptdrive.common.outputs import OutputKind, claim_output
 from promptdrive.collector.reader import LogError, RouteLog
-from promptdrive.common.definitions import COMMAND_NAMES
+from promptdrive.common.definitions import COMMAND_NAMES, N_WAYPOINTS, WAYPOINT_DT
 from promptdrive.collector.sensors.codecs import (
     BevGrid, CalibrationError, CameraLayout, LidarSpec, bev_from_range_cm,
 )
 from promptdrive.datasets.mined import ErrorRule
 from promptdrive.datasets.card import write_card
 from promptdrive.datasets.format import (
-    CORPUS_FORMAT, CORPUS_VERSION, INFO_FILE, SCHEMA, SPLITS, CorpusInfo, ShardWriter, is_corpus, sha256_of, split_of,
+    CORPUS_FORMAT, CORPUS_VERSION, INFO_FILE, SCHEMA, SPLITS, CorpusInfo, ShardWriter, is_corpus, split_of,
 )
 
 from .facts import Facts, facts_of, is_cruising
@@ -203,7 +203,8 @@ def _build(run, out, logs, renderer, templates, test_towns, key, work, quiet, wo
                                  for n, t in renderer.templates.items()},
                       bev=sampling.bev, cruise_keep=sampling.cruise_keep, cruise_seed=sampling.cruise_seed,
                       sensors=calibration, bev_grid=asdict(BEV_GRID) if "lidar" in calibration else None,
-                      commands={str(i): name for i, name in sorted(COMMAND_NAMES.items())})
+                      commands={str(i): name for i, name in sorted(COMMAND_NAMES.items())},
+                      waypoints={"count": N_WAYPOINTS, "dt": WAYPOINT_DT})
     if errors is not None:
         info.tasks = sampling.mix.to_dict()
         info.error_data = {"rule": errors.rule.to_dict(), "sources": errors.sources, "mined": errors.counts(),

@@ -237,9 +237,25 @@ def test_a_corpus_without_its_geometry_is_not_trained(corpus, tmp_path):
     (old / INFO_FILE).write_text(json.dumps(info))
     opened = open_corpus(old)  # the rows are readable, the check of the shards too
     assert opened.sensors is None and verify_shards(old, opened) > 0
-    with pytest.raises(CorpusProblem, match=r"corpus format 3\.0 records no sensors or commands in info\.json "
-                                            r"\(format 3\.0 does\); rebuild it .*pd-describe"):
+    with pytest.raises(CorpusProblem, match=r"corpus format 3\.1 records no sensors or commands in info\.json "
+                                            r"\(format 3\.1 does\); rebuild it .*pd-describe"):
         CorpusStream(old, workers=0)
+
+
+def test_the_waypoint_horizon_is_read_from_info_json(corpus, tmp_path):
+    import shutil
+
+    from promptdrive.trainer.data import require_corpus
+
+    assert open_corpus(corpus).waypoints == {"count": 4, "dt": 0.5}
+    other = tmp_path / "other"
+    shutil.copytree(corpus, other)
+    info = json.loads((other / INFO_FILE).read_text())
+    info["waypoints"] = {"count": 4, "dt": 0.25}
+    (other / INFO_FILE).write_text(json.dumps(info))
+    with pytest.raises(CorpusProblem, match=r"its waypoints are 4 at 0\.25 s \(info\.json\); the models and the "
+                                            r"waypoint controller are built for 4 at 0\.5 s"):
+        require_corpus(other)
 
 
 def test_a_checkpoint_records_the_geometry_it_was_trained_on(corpus, tmp_path):

@@ -140,7 +140,13 @@ def require_corpus(root: Path):
     """The corpus's info (its version checked), or a CorpusProblem naming the folder."""
     if not Path(root).is_dir():
         raise CorpusProblem(f"--data {root}: no such folder (build a corpus with pd-describe RUN --out {root})")
-    return open_corpus(root)
+    info = open_corpus(root)
+    horizon = {"count": N_WAYPOINTS, "dt": WAYPOINT_DT}
+    if info.waypoints is not None and info.waypoints != horizon:
+        raise CorpusProblem(f"--data {root}: its waypoints are {info.waypoints['count']} at "
+                            f"{info.waypoints['dt']} s (info.json); the models and the waypoint controller are built "
+                            f"for {N_WAYPOINTS} at {WAYPOINT_DT} s")
+    return info
 
 
 def split_units(root: str | Path, split: str, tasks: tuple[int, ...] | None = None) -> list[Unit]:
