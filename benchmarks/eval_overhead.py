@@ -17,6 +17,7 @@ from pathlib import Path
 from promptdrive.collector.backends.base import make_backend
 from promptdrive.collector.config import CollectConfig
 from promptdrive.collector.runner import run_route
+from promptdrive.common.definitions import TICK_HZ
 from promptdrive.evaluator.agents import AgentSpec
 from promptdrive.evaluator.benchmarks import BENCHMARKS, traffic_seed
 from promptdrive.evaluator.run import evaluate
@@ -54,7 +55,7 @@ def main() -> None:
         if k == 0:
             continue
         seconds = time.perf_counter() - started
-        n = sum(round(r["meta"]["duration_game"] * 20) for r in results["_checkpoint"]["records"])
+        n = sum(round(r["meta"]["duration_game"] * TICK_HZ) for r in results["_checkpoint"]["records"])
         print(f"pd-eval {name}: {n} ticks, {seconds / n * 1e3:.3f} ms per tick, "
               f"{seconds / n / collector:.2f}x the collector's")
 

@@ -118,7 +118,8 @@ class EgoFrame:
     speed: float  # [m/s]
     accel: float  # [m/s^2]
     yaw_rate: float  # [rad/s]
-    steer: float  # the expert's controls at this tick (the label)
+    steer: float  # the controls at this tick: the expert's where it drives or labels (pd-collect, DAgger), else the
+    # applied ones (a pd-eval log of an agent)
     throttle: float
     brake: float
     target_speed: float  # [m/s]

@@ -18,6 +18,7 @@ from google.protobuf.message import DecodeError
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
+from promptdrive.common.definitions import TICK_HZ
 from promptdrive.common.errors import PromptDriveError
 from .logformat import (
     LOG_FORMAT_VERSION, METADATA_PLAN, METADATA_ROUTE, METADATA_SENSORS, PROFILE, TOPIC_AFFORDANCES, TOPIC_CAMERA,
@@ -82,6 +83,10 @@ class RouteLog:
         # Whose labels the frames hold: {} the driven car's (the expert drove), {"kind": DAGGER_LABELS, ...} the
         # expert's where an agent drove (logformat.DAGGER_LABELS).
         self.labels = json.loads(self.metadata.get("labels", "{}"))
+        # The simulation's tick rate the log was recorded at (every log holds it; the clock of common/definitions).
+        self.tick_hz = int(self.metadata.get("tick_hz", TICK_HZ))
+        if self.tick_hz != TICK_HZ:
+            raise LogError(self.path, f"recorded at {self.tick_hz} Hz; this reader's stages tick at {TICK_HZ} Hz")
         self.route = Route.from_dict(json.loads(meta[METADATA_PLAN]["route"]))
 
     def frames(self, sensors: bool = True) -> Iterator[Frame]:

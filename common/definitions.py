@@ -49,19 +49,20 @@ class InfractionKind:
     leaderboard: str  # the CARLA leaderboard's key (statistics_manager.py)
     penalty: float | None  # the infraction score's factor; None: none (outside lanes scales by share, terminal ones)
     terminal: bool = False  # ends the route as failed (RC freezes)
+    label: str  # a few words for tables and plots
     fault: bool = True  # caused by a driver's action within seconds (a timeout or being blocked is no one frame's)
 
 
 INFRACTIONS = {k.name: k for k in (
-    InfractionKind("collision_pedestrian", "collisions_pedestrian", 0.50),
-    InfractionKind("collision_vehicle", "collisions_vehicle", 0.60),
-    InfractionKind("collision_static", "collisions_layout", 0.65),
-    InfractionKind("red_light", "red_light", 0.70),
-    InfractionKind("stop_sign", "stop_infraction", 0.80),
-    InfractionKind("outside_route_lanes", "outside_route_lanes", None),
-    InfractionKind("route_deviation", "route_dev", None, terminal=True),
-    InfractionKind("blocked", "vehicle_blocked", None, terminal=True, fault=False),
-    InfractionKind("timeout", "route_timeout", None, terminal=True, fault=False),
+    InfractionKind("collision_pedestrian", "collisions_pedestrian", 0.50, label="pedestrian"),
+    InfractionKind("collision_vehicle", "collisions_vehicle", 0.60, label="vehicle"),
+    InfractionKind("collision_static", "collisions_layout", 0.65, label="static"),
+    InfractionKind("red_light", "red_light", 0.70, label="red light"),
+    InfractionKind("stop_sign", "stop_infraction", 0.80, label="stop sign"),
+    InfractionKind("outside_route_lanes", "outside_route_lanes", None, label="off-road"),
+    InfractionKind("route_deviation", "route_dev", None, terminal=True, label="deviation"),
+    InfractionKind("blocked", "vehicle_blocked", None, terminal=True, fault=False, label="blocked"),
+    InfractionKind("timeout", "route_timeout", None, terminal=True, fault=False, label="timeout"),
 )}
 INFRACTION_KINDS = tuple(INFRACTIONS)
 FAULTS = frozenset(k.name for k in INFRACTIONS.values() if k.fault)

@@ -1,4 +1,5 @@
-"""Compiles a run's route logs into a task-1 corpus: every frame -> facts -> prompt and target -> a Parquet row.
+"""Compiles a run's route logs into a corpus: every frame -> facts -> prompt and target -> a Parquet row (task 1),
+and with error data the task-2 and task-3 rows of its mined frames (descriptor/tasks.py).
 
 A build works in `<out>.partial/` beside the corpus:
 

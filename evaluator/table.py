@@ -8,17 +8,15 @@ import io
 import json
 from pathlib import Path
 
+from promptdrive.common.definitions import INFRACTIONS
 from promptdrive.common.errors import PromptDriveError
 
 from .run import RESULTS_FILE
 
-COLLISIONS = ("collisions_vehicle", "collisions_pedestrian", "collisions_layout")
+COLLISIONS = tuple(k.leaderboard for k in INFRACTIONS.values() if k.name.startswith("collision_"))
 COLUMNS = ("method", "benchmark", "seeds", "DS", "RC", "IS", "collisions/km", "red lights/km", "off-road/km",
            "success %", "routes", "LM re-queries / corrections / calls", "latency p50 / p95 [ms]", "wall [min]")
-PLOTTED_INFRACTIONS = {"collisions_vehicle": "vehicle", "collisions_pedestrian": "pedestrian",
-                       "collisions_layout": "static", "red_light": "red light", "stop_infraction": "stop sign",
-                       "outside_route_lanes": "off-road", "route_dev": "deviation", "vehicle_blocked": "blocked",
-                       "route_timeout": "timeout"}
+PLOTTED_INFRACTIONS = {k.leaderboard: k.label for k in INFRACTIONS.values()}
 _KIND_OF = {name: kind for kind, name in PLOTTED_INFRACTIONS.items()}
 
 
