@@ -48,8 +48,8 @@ class InfractionKind:
     name: str  # as the infraction monitor logs it
     leaderboard: str  # the CARLA leaderboard's key (statistics_manager.py)
     penalty: float | None  # the infraction score's factor; None: none (outside lanes scales by share, terminal ones)
-    terminal: bool = False  # ends the route as failed (RC freezes)
     label: str  # a few words for tables and plots
+    terminal: bool = False  # ends the route as failed (RC freezes)
     fault: bool = True  # caused by a driver's action within seconds (a timeout or being blocked is no one frame's)
 
 
