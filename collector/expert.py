@@ -12,8 +12,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from promptdrive.common.controller import PID, SPEED_GAINS, TURN_GAINS
-from promptdrive.common.definitions import COMMANDS, STANDING_SPEED, TICK_DT, light_colour
+from promptdrive.common.controller import CLIP_DELTA, MAX_THROTTLE, PID, SPEED_GAINS, TURN_GAINS
+from promptdrive.common.definitions import COMMANDS, STANDING_SPEED, STOPPED_SPEED, TICK_DT, light_colour
 
 from .geometry import polyline_headings, world_to_ego, wrap_angle
 from .roadmap import RoadMap
@@ -29,28 +29,81 @@ EXPERT_VERSION = 3
 TURN_SPEED = 4.0  # [m/s] through junction turns
 CRUISE_SPEED = 6.5  # [m/s] elsewhere, capped by the lane's limit
 COMFORT_DECEL = 2.5  # [m/s^2] planned deceleration towards a stop point
-MAX_THROTTLE = 0.75
+MIN_STOP_DISTANCE = 0.1  # [m] a stop point closer than this is planned over this (no division by zero)
+
+# Lateral control: TURN_GAINS on the angle to the aim point, as a share of a right angle (InterFuser's).
 AIM_DISTANCE_MIN = 2.0  # [m] look-ahead of the aim point at rest
 AIM_TIME = 0.3  # [s] look-ahead grows with speed
+STEER_ANGLE_SCALE = 90.0  # [deg] the aim angle that steers fully
+
+# Longitudinal control: SPEED_GAINS on the speed error (clipped to CLIP_DELTA), at most MAX_THROTTLE.
+STOP_TARGET = 0.05  # [m/s] a target speed under this is a stop: once STOPPED_SPEED is reached, the brake holds
+SPEED_TOLERANCE = 0.05  # [m/s] above the target by more than this, the expert brakes (for the excess beyond it)
+BRAKE_GAIN = 3.0  # [1/s] extra deceleration per m/s above the target speed
+HARSH_DECEL = 4.0  # [m/s^2] braking harder than this is an emergency (nuPlan's comfort bound is 4.05)
+STOP_CREEP_DECEL = 2.0  # [m/s^2] the last STOPPED_SPEED of a stop (then the brake holds the car)
+CREEP_END_SPEED = 0.05  # [m/s] slower than this, the creep ends in the full brake
+
+# The decision record: which constraints count as hazards, and what the reason says.
+HAZARD_SPEED_MARGIN = 0.5  # [m/s] a constraint whose target is under the speed plus this is a hazard
+SLOW_MARGIN = 0.5  # [m/s] a target this far under the speed means "should slow"
+ACCELERATING_MARGIN = 1.0  # [m/s] further than this under the target, cruising is "accelerating"
+
+# Cruising, signals and the goal.
+ENVELOPE_TOLERANCE = 0.05  # [m/s] an envelope this close to the lane's speed is the lane's, not a turn's
+STOP_LINE_MARGIN = 1.0  # [m] front bumper short of the stop line
+PASSED_MARGIN = 0.5  # [m] a stop line or junction entry this far behind the front bumper is passed
+SIGNAL_REACH = 60.0  # [m] lights and signs further than this ahead are not looked at yet
+YELLOW_STOP_SHARE = 1.5  # of COMFORT_DECEL: a yellow that needs more to stop at is crossed
+STOP_SIGN_WAIT = 1.0  # [s] standing still at a stop sign before going on
+STOP_SIGN_REACH = 1.5  # [m] standing closer than this to the stop sign's line counts as stopped at it
+GOAL_MARGIN = 1.0  # [m] the ego's centre stops this far short of the route's end
+
+# Hazards: others' paths extrapolated at constant velocity against the ego's path ahead.
 PREDICTION_TIMES = np.arange(0.0, 3.01, 0.5)  # [s] horizon over which others' paths are extrapolated
+HAZARD_HORIZON_MIN = 10.0  # [m] of path ahead checked at least (plus EGO_LENGTH) ...
+HAZARD_HORIZON_TIME = 3.0  # [s] ... or this long at the ego's speed
+JUNCTION_HORIZON = 20.0  # [m] with a junction this far past the horizon, at least this much (plus EGO_LENGTH)
+PEDESTRIAN_MARGIN = 0.8  # [m] added to a pedestrian's half width when it meets the path
+VEHICLE_MARGIN = 0.4  # [m] added to any other's
+BEHIND_FRONT = 1.0  # [m] a hit further than this behind the front bumper is beside or behind: not yielded to
+ALIGNED_ANGLE = 45  # [deg] another heading within this of the path goes our way (followed)
+MIN_ARRIVAL_SPEED = 1.0  # [m/s] the ego's time to a shared point is taken at least at this speed
+YIELD_TIME_MARGIN = 2.0  # [s] yield when another reaches a shared point no later than this after the ego
 STOP_GAP_VEHICLE = 3.0  # [m] bumper gap kept behind a vehicle in the path
 STOP_GAP_PEDESTRIAN = 4.0  # [m]
-STOP_LINE_MARGIN = 1.0  # [m] front bumper short of the stop line
-BRAKE_GAIN = 3.0  # [1/s] extra deceleration per m/s above the target speed
-STOP_SIGN_WAIT = 1.0  # [s] standing still at a stop sign before going on
-YIELD_TIME_MARGIN = 2.0  # [s] yield when another reaches a shared point no later than this after the ego
-HARSH_DECEL = 4.0  # [m/s^2] braking harder than this is an emergency (nuPlan's comfort bound is 4.05)
-STOP_CREEP_DECEL = 2.0  # [m/s^2] the last 0.3 m/s of a stop (then the brake holds the car)
+ONCOMING_REACH = 45.0  # [m] oncoming vehicles this close make a left turn wait at the junction's entry
+ONCOMING_CENTRE = 8  # [m] (dense points) past the junction's entry, where oncoming traffic is measured to
+ONCOMING_MIN_SPEED = 1.0  # [m/s] slower ones are not coming
+ONCOMING_ANGLE = 135  # [deg] headings at least this far from the ego's at the entry come the other way
+
+# Deadlocks and overtakes.
 DEADLOCK_WAIT = 5.0  # [s] standing behind a vehicle that stands too, with nothing ahead of it, is a deadlock
+SIGNAL_QUEUE_REACH = 30.0  # [m] a light or sign within this past the blocker (or the queue's head) holds the queue
 QUEUE_WAIT = 20.0  # [s] the head of a queue standing this long with nothing ahead of it (no light, no one) is stuck
 QUEUE_PASS = 3  # vehicles passed at most in one overtake (a longer queue is traffic: waited in)
 QUEUE_GAP = 15.0  # [m] centre to centre: closer in line ahead than this, a vehicle queues behind the other
+QUEUE_LATERAL = 2.0  # [m] centre off the line ahead by less than this: in the queue
 OVERTAKE_RAMP = 8.0  # [m] of travel over which the ego moves into the next lane (and as much to return)
 OVERTAKE_CLEAR = 6.0  # [m] past the blocker's front before the ego returns to its lane
 OVERTAKE_LOOK_BACK = 35.0  # [m] of the next lane behind the ego that must be free of traffic to pull out
 COMING_SPEED = 0.5  # [m/s] slower than this, a vehicle behind the ego is not coming up the next lane
+LANE_FREE_MARGIN = 0.5  # [m] between the ego's box in the next lane and another's for the lane to be free
 OVERTAKE_SPEED = 6.0  # [m/s] at most while passing
-ONCOMING_REACH = 45.0  # [m] oncoming vehicles this close make a left turn wait at the junction's entry
+
+
+@dataclass(frozen=True)
+class ExpertTraits:
+    """How a preset drives beyond its fields. Not fields: the preset's fields are in every log's metadata, so a
+    new one would change the logs' bytes; a preset's traits follow from its name (PRESET_TRAITS)."""
+
+    precise_progress: bool = True  # progress to the centimetre (else whole dense points: distances in 1 m steps)
+    planned_braking: bool = True  # brake at what a stop ahead needs, jerk-bounded (else for the speed excess)
+    creep_stop: bool = True  # the last STOPPED_SPEED of a stop at STOP_CREEP_DECEL (else the full brake at once)
+
+
+CAREFUL_TRAITS = ExpertTraits()
+PRESET_TRAITS = {"paper": ExpertTraits(False, False, False)}  # by preset name; any other: CAREFUL_TRAITS
 
 
 @dataclass(frozen=True)
@@ -69,6 +122,10 @@ class ExpertConfig:
     max_jerk: float = 6.0  # [m/s^3] how fast the braking may grow outside emergencies (nuPlan: 8.37)
     start_decel: float = 1.5  # [m/s^2] a stop ahead that needs this much starts the braking (then held constant)
     curvature_window: float = 4.0  # [m] half-window over which the route's heading change gives its curvature
+
+    @property
+    def traits(self) -> ExpertTraits:
+        return PRESET_TRAITS.get(self.name, CAREFUL_TRAITS)
 
     def to_dict(self) -> dict:
         """The preset and the expert's code version, as the route metadata records them."""
@@ -121,7 +178,7 @@ class _Constraint:
         """[m/s^2] the deceleration that reaches end_speed within stop_in from speed v (0 without a distance)."""
         if self.stop_in is None or v <= self.end_speed:
             return 0.0
-        return (v * v - self.end_speed ** 2) / (2.0 * max(self.stop_in, 0.1))
+        return (v * v - self.end_speed ** 2) / (2.0 * max(self.stop_in, MIN_STOP_DISTANCE))
 
 
 @dataclass
@@ -200,15 +257,29 @@ class Expert:
 
     def act(self, ego: EgoState, actors: list[Actor], signal_states: dict[int, str]) -> ExpertDecision:
         """`signal_states` maps an index of `route.signals` to its current link state (SUMO characters)."""
-        route = self.route
+        i, s, frac = self._progress(ego, actors)
+        steer, aim = self._steer(i, ego)
+        constraints = self._constraints(i, s, frac, ego, actors, signal_states)
+        binding = min(constraints, key=lambda c: c.target)
+        if self.overtake is None and binding.cause == "follow" and ego.speed < STANDING_SPEED:
+            self._resolve_deadlock(i, ego, actors, binding, constraints)
+        target = max(0.0, binding.target)
+        throttle, brake, emergency = self._longitudinal(ego.speed, target, constraints)
+        return self._decision(i, ego.speed, Control(steer, throttle, brake), target, aim, binding, constraints,
+                              emergency)
+
+    # --- the steps of a tick ------------------------------------------------------------------------------------
+
+    def _progress(self, ego: EgoState, actors: list[Actor]) -> tuple[int, float, float]:
+        """Advances the tracker, the clock and the standing timers, and ends an overtake that is done. Returns the
+        dense index, the arc length s [m] and the offset frac [m] of the ego past that dense point."""
         i = self.tracker.update(ego.x, ego.y)
         # Careful: progress to the centimetre (the dense index alone moves distances in 1 m steps, and the
         # deceleration a stop needs with them).
-        frac = self.tracker.offset(ego.x, ego.y) if self.config.name != "paper" else 0.0
+        frac = self.tracker.offset(ego.x, ego.y) if self.config.traits.precise_progress else 0.0
         s = i * DENSE_SPACING + frac
-        v = ego.speed
         self.time += self.dt
-        self.stopped_time = self.stopped_time + self.dt if v < STANDING_SPEED else 0.0
+        self.stopped_time = self.stopped_time + self.dt if ego.speed < STANDING_SPEED else 0.0
         for a in actors:
             if a.speed < STANDING_SPEED:
                 self.standing_since.setdefault(a.id, self.time)
@@ -216,74 +287,93 @@ class Expert:
                 self.standing_since.pop(a.id, None)
         if self.overtake is not None and s > self.overtake.end:
             self.overtake = None
+        return i, s, frac
 
-        # Lateral: PID on the angle to the aim point (shifted into the next lane while overtaking), by 90 degrees.
-        aim_dist = AIM_DISTANCE_MIN + AIM_TIME * v
+    def _steer(self, i: int, ego: EgoState) -> tuple[float, np.ndarray]:
+        """Lateral: PID on the angle to the aim point (shifted into the next lane while overtaking). Returns the
+        steer and the aim point in the ego frame."""
+        route = self.route
+        aim_dist = AIM_DISTANCE_MIN + AIM_TIME * ego.speed
         aim_idx = min(len(route.dense) - 1, i + int(round(aim_dist / DENSE_SPACING)))
         aim_point = route.dense[aim_idx] + self.normals[aim_idx] * self._lateral(aim_idx)
         aim = world_to_ego(aim_point, ego.x, ego.y, ego.yaw)[0]
-        angle = math.degrees(math.atan2(aim[1], max(aim[0], 1e-3))) / 90.0
-        steer = float(np.clip(self.turn_pid.step(angle), -1.0, 1.0))
+        angle = math.degrees(math.atan2(aim[1], max(aim[0], 1e-3))) / STEER_ANGLE_SCALE
+        return float(np.clip(self.turn_pid.step(angle), -1.0, 1.0)), aim
 
+    def _constraints(self, i: int, s: float, frac: float, ego: EgoState, actors: list[Actor],
+                     signal_states: dict[int, str]) -> list[_Constraint]:
+        """Every speed bound of this tick: the lane, signals, hazards, the goal and an overtake under way."""
+        v = ego.speed
         constraints = [self._cruise(i, v)]
         constraints += self._signals(s, v, signal_states)
         constraints += self._hazards(i, ego, actors, frac)
-        goal_gap = route.length - s
-        constraints.append(_Constraint(_stop_speed(goal_gap - 1.0, 0.0), "stopping at the goal", "goal",
-                                       cause="goal", distance=max(goal_gap - EGO_LENGTH / 2, 0.0),
-                                       stop_in=goal_gap - 1.0))
+        constraints.append(self._goal(s))
         if self.overtake is not None:
             constraints.append(_Constraint(OVERTAKE_SPEED, f"overtaking {self.overtake.noun}", "cruise",
                                            self.overtake.blocker, cause="overtake"))
-        binding = min(constraints, key=lambda c: c.target)
-        if self.overtake is None and binding.cause == "follow" and v < STANDING_SPEED:
-            self._resolve_deadlock(i, ego, actors, binding, constraints)
-        target = max(0.0, binding.target)
-        emergency = False
+        return constraints
 
-        # Longitudinal: throttle PID on the clipped speed error; brake when over the target.
-        delta = float(np.clip(target - v, 0.0, 0.25))
+    def _longitudinal(self, v: float, target: float, constraints: list[_Constraint]) -> tuple[float, float, bool]:
+        """Throttle PID on the clipped speed error; brake when over the target (or a stop ahead needs it). Returns
+        throttle, brake and whether the braking is an emergency."""
+        delta = float(np.clip(target - v, 0.0, CLIP_DELTA))
         throttle = float(np.clip(self.speed_pid.step(delta), 0.0, MAX_THROTTLE))
-        brake = 0.0
-        if target < 0.05 and v < 0.3:
-            throttle, brake = 0.0, 1.0  # hold still
-            if self.config.name != "paper" and v > 0.05:  # the last of a stop, at a comfortable deceleration
-                brake = STOP_CREEP_DECEL / MAX_DECEL
-        elif self.config.name == "paper":
-            if v > target + 0.05:
-                # The planned comfortable deceleration plus a correction for being above the speed envelope.
-                throttle = 0.0
-                brake = float(np.clip((COMFORT_DECEL + BRAKE_GAIN * (v - target)) / MAX_DECEL, 0.0, 1.0))
-        elif v > target + 0.05 or max(c.required_decel(v) for c in constraints) >= self.config.start_decel:
-            # Careful: brake as soon as a stop ahead needs start_decel, at the deceleration it needs (constant
-            # from there on), or above the envelope, plus a correction for the excess; its growth bounded by
-            # max_jerk unless a stop needs more than HARSH_DECEL (an emergency, logged).
-            throttle = 0.0
+        brake, emergency = 0.0, False
+        traits = self.config.traits
+        if target < STOP_TARGET and v < STOPPED_SPEED:
+            throttle, brake = 0.0, self._hold_brake(v)
+        elif not traits.planned_braking:
+            if v > target + SPEED_TOLERANCE:
+                throttle, brake = 0.0, self._excess_brake(v, target)
+        else:
             needed = max(c.required_decel(v) for c in constraints)
-            decel = needed if needed >= self.config.start_decel or v > target + 0.05 else 0.0
-            decel += self.config.brake_gain * max(0.0, v - target - 0.05)
-            emergency = decel > HARSH_DECEL
-            resistance = ROLLING_DECEL + DRAG_COEFF * v * v  # the car slows by this much without braking
-            wanted = float(np.clip((decel - resistance) / MAX_DECEL, 0.0, 1.0))
-            step = self.config.max_jerk * self.dt / MAX_DECEL
-            brake = wanted if emergency or wanted <= self.last_brake else min(wanted, self.last_brake + step)
+            if v > target + SPEED_TOLERANCE or needed >= self.config.start_decel:
+                throttle = 0.0
+                brake, emergency = self._planned_brake(v, target, needed)
         self.last_brake = brake
+        return throttle, brake, emergency
 
-        cruise = self.config.cruise_speed or float(route.speed_limit[i]) * self.config.limit_share
-        kinds = {c.kind for c in constraints if c.target < v + 0.5 and c.target < cruise}
+    def _hold_brake(self, v: float) -> float:
+        """Standing or all but: hold still (careful: the last of a stop at a comfortable deceleration first)."""
+        if self.config.traits.creep_stop and v > CREEP_END_SPEED:
+            return STOP_CREEP_DECEL / MAX_DECEL
+        return 1.0
+
+    @staticmethod
+    def _excess_brake(v: float, target: float) -> float:
+        """Paper: the planned comfortable deceleration plus a correction for being above the target."""
+        return float(np.clip((COMFORT_DECEL + BRAKE_GAIN * (v - target)) / MAX_DECEL, 0.0, 1.0))
+
+    def _planned_brake(self, v: float, target: float, needed: float) -> tuple[float, bool]:
+        """Careful: brake as soon as a stop ahead needs start_decel, at the deceleration it needs (constant from
+        there on), or above the envelope, plus a correction for the excess; its growth bounded by max_jerk unless a
+        stop needs more than HARSH_DECEL (an emergency, logged). Returns the brake and whether it is an emergency."""
+        decel = needed + self.config.brake_gain * max(0.0, v - target - SPEED_TOLERANCE)
+        emergency = decel > HARSH_DECEL
+        resistance = ROLLING_DECEL + DRAG_COEFF * v * v  # the car slows by this much without braking
+        wanted = float(np.clip((decel - resistance) / MAX_DECEL, 0.0, 1.0))
+        step = self.config.max_jerk * self.dt / MAX_DECEL
+        brake = wanted if emergency or wanted <= self.last_brake else min(wanted, self.last_brake + step)
+        return brake, emergency
+
+    def _decision(self, i: int, v: float, control: Control, target: float, aim: np.ndarray, binding: _Constraint,
+                  constraints: list[_Constraint], emergency: bool) -> ExpertDecision:
+        """The tick's record: the control, the binding constraint's reason and cause, and the hazards near."""
+        cruise = self.config.cruise_speed or float(self.route.speed_limit[i]) * self.config.limit_share
+        kinds = {c.kind for c in constraints if c.target < v + HAZARD_SPEED_MARGIN and c.target < cruise}
         reason = binding.reason if binding.kind != "cruise" else _cruise_reason(v, target, binding.reason)
         if emergency:
             reason = f"emergency braking: {reason}"
         return ExpertDecision(
-            control=Control(steer, throttle, brake),
+            control=control,
             target_speed=target,
             reason=reason,
             hazard_vehicle="vehicle" in kinds,
             hazard_pedestrian="pedestrian" in kinds,
             hazard_red_light="red_light" in kinds,
             hazard_stop_sign="stop_sign" in kinds,
-            should_slow=target < v - 0.5,
-            should_brake=brake > 0.0,
+            should_slow=target < v - SLOW_MARGIN,
+            should_brake=control.brake > 0.0,
             blocker_id=binding.actor,
             aim=(float(aim[0]), float(aim[1])),
             cause=binding.cause,
@@ -297,7 +387,7 @@ class Expert:
         if self.config.turn_speed is None:  # careful: the precomputed envelope of limits and curves
             target = float(self.envelope[i])
             j = int(self.envelope_origin[i])
-            if j == i or target >= float(self.lane_speed[i]) - 0.05 or self.curve_sign[j] == 0:
+            if j == i or target >= float(self.lane_speed[i]) - ENVELOPE_TOLERANCE or self.curve_sign[j] == 0:
                 return _Constraint(target, "following the lane", "cruise", cause="lane")
             name = "left" if self.curve_sign[j] > 0 else "right"
             return _Constraint(target, f"slowing for the {name} turn", "cruise", cause=f"turn_{name}",
@@ -320,7 +410,7 @@ class Expert:
         front = s + EGO_LENGTH / 2
         for k, sig in enumerate(self.route.signals):
             gap = sig.s_stop - STOP_LINE_MARGIN - front
-            if sig.s_stop < front - 0.5 or gap > 60.0:
+            if sig.s_stop < front - PASSED_MARGIN or gap > SIGNAL_REACH:
                 continue  # passed, or too far to matter
             if sig.kind == "traffic_light":
                 colour = light_colour(states.get(k, "G"))
@@ -331,37 +421,47 @@ class Expert:
                 # At the first sight of yellow, decide once: go on if a comfortable stop is no longer possible.
                 if colour == "yellow" and k not in self.seen_yellow:
                     self.seen_yellow.add(k)
-                    if v * v / (2 * max(gap, 0.1)) > 1.5 * COMFORT_DECEL:
+                    if v * v / (2 * max(gap, MIN_STOP_DISTANCE)) > YELLOW_STOP_SHARE * COMFORT_DECEL:
                         self.go_on_yellow.add(k)
                 if k in self.go_on_yellow:
                     continue
                 out.append(_Constraint(_stop_speed(gap, 0.0), f"braking: {colour} light in {max(gap, 0):.0f} m",
                                        "red_light", cause=f"{colour}_light", distance=max(gap, 0.0), stop_in=gap))
             elif sig.kind == "stop_sign" and k not in self.cleared_stop_signs:
-                if gap < 1.5 and self.stopped_time >= STOP_SIGN_WAIT:
+                if gap < STOP_SIGN_REACH and self.stopped_time >= STOP_SIGN_WAIT:
                     self.cleared_stop_signs.add(k)
                     continue
                 out.append(_Constraint(_stop_speed(gap, 0.0), f"stopping at a stop sign in {max(gap, 0):.0f} m",
                                        "stop_sign", cause="stop_sign", distance=max(gap, 0.0), stop_in=gap))
         return out
 
+    def _goal(self, s: float) -> _Constraint:
+        goal_gap = self.route.length - s
+        return _Constraint(_stop_speed(goal_gap - GOAL_MARGIN, 0.0), "stopping at the goal", "goal", cause="goal",
+                           distance=max(goal_gap - EGO_LENGTH / 2, 0.0), stop_in=goal_gap - GOAL_MARGIN)
+
     def _hazards(self, i: int, ego: EgoState, actors: list[Actor], frac: float = 0.0) -> list[_Constraint]:
         if not actors:
             return []
         return self._path_hazards(i, ego, actors, frac) + self._oncoming(i, ego, actors, frac)
 
-    def _path_hazards(self, i: int, ego: EgoState, actors: list[Actor], frac: float) -> list[_Constraint]:
-        """Anyone whose box, extrapolated at constant velocity, enters the ego's path ahead."""
-        route, v = self.route, ego.speed
-        horizon = max(10.0, 3.0 * v) + EGO_LENGTH
-        if route.in_junction[i : i + int(horizon + 20)].any():
-            horizon = max(horizon, 20.0 + EGO_LENGTH)  # crossing traffic matters earlier near junctions
+    def _hazard_path(self, i: int, v: float) -> np.ndarray:
+        """The ego's path ahead that others must keep out of (shifted while overtaking): dense points (P, 2)."""
+        route = self.route
+        horizon = max(HAZARD_HORIZON_MIN, HAZARD_HORIZON_TIME * v) + EGO_LENGTH
+        if route.in_junction[i : i + int(horizon + JUNCTION_HORIZON)].any():
+            horizon = max(horizon, JUNCTION_HORIZON + EGO_LENGTH)  # crossing traffic matters earlier near junctions
         path = route.dense[i : i + int(horizon / DENSE_SPACING) + 1]
-        if len(path) < 2:
-            return []
-        if self.overtake is not None:
+        if len(path) >= 2 and self.overtake is not None:
             k = np.arange(i, i + len(path))
             path = path + self.normals[k] * np.array([self._lateral(j) for j in k])[:, None]
+        return path
+
+    def _path_hazards(self, i: int, ego: EgoState, actors: list[Actor], frac: float) -> list[_Constraint]:
+        """Anyone whose box, extrapolated at constant velocity, enters the ego's path ahead."""
+        path = self._hazard_path(i, ego.speed)
+        if len(path) < 2:
+            return []
         route_yaw = math.atan2(path[-1, 1] - path[0, 1], path[-1, 0] - path[0, 0])
         lo, hi = path.min(axis=0), path.max(axis=0)
         # Cheap rejection: actors that cannot reach the path's bounding box within the prediction horizon.
@@ -375,7 +475,8 @@ class Expert:
         # Predicted centres over the horizon, with the front and rear points of each box: (A, 3, T, 2).
         t = PREDICTION_TIMES
         state = np.array([(a.x, a.y, a.vx, a.vy, math.cos(a.yaw) * a.length / 2, math.sin(a.yaw) * a.length / 2,
-                           a.width / 2 + (0.8 if a.cls == "pedestrian" else 0.4)) for a in near])
+                           a.width / 2 + (PEDESTRIAN_MARGIN if a.cls == "pedestrian" else VEHICLE_MARGIN))
+                          for a in near])
         centres = state[:, None, 0:2] + state[:, None, 2:4] * t[None, :, None]
         pts = np.stack([centres, centres + state[:, None, 4:6], centres - state[:, None, 4:6]], axis=1)
         d2 = ((pts[:, :, :, None, :] - path[None, None, None, :, :]) ** 2).sum(axis=-1)  # (A, 3, T, P)
@@ -383,45 +484,52 @@ class Expert:
         hits = d2 < (reach * reach)[:, None, None, None]
         out = []
         for a, hit in zip(near, hits):
-            if not hit.any():
-                continue
-            pedestrian = a.cls == "pedestrian"
-            _, hit_t, hit_p = np.nonzero(hit)
-            j = int(hit_p.min())  # nearest path point touched
-            t_actor = float(t[hit_t[hit_p == j].min()])
-            dist = j * DENSE_SPACING - frac - EGO_LENGTH / 2  # [m] from the ego's front bumper
-            if dist < -1.0:
-                continue  # beside or behind the front bumper: not ours to yield to
-            aligned = abs(wrap_angle(a.yaw - route_yaw)) < math.radians(45)
-            t_ego = max(dist, 0.0) / max(v, 1.0)
-            if t_actor > 0 and not aligned and t_actor > t_ego + YIELD_TIME_MARGIN:
-                continue  # the ego is well past the shared point before the other arrives
-            gap = STOP_GAP_PEDESTRIAN if pedestrian else STOP_GAP_VEHICLE
-            # A vehicle going our way is followed at its speed, one already in the path or one cutting into it;
-            # a pedestrian is never followed: the ego stops for them, wherever they walk.
-            follow = aligned and not pedestrian
-            lead_speed = max(0.0, a.speed * math.cos(wrap_angle(a.yaw - route_yaw))) if follow else 0.0
-            target = _stop_speed(dist - gap, lead_speed)
-            stop_in, end_speed = dist - gap, lead_speed
-            # Yield to crossing traffic at the junction's entry, not inside it where the ego would block the other.
-            entry = int(self.junction_start[min(i + j, len(route.dense) - 1)])
-            if not aligned and entry > 0 and not route.in_junction[min(i + int(EGO_LENGTH / 2), len(route.dense) - 1)]:
-                to_entry = (entry - i) * DENSE_SPACING - frac - EGO_LENGTH / 2 - STOP_LINE_MARGIN
-                if to_entry > -0.5 and _stop_speed(to_entry, 0.0) < target:
-                    target, stop_in, end_speed = _stop_speed(to_entry, 0.0), to_entry, 0.0
-            kind = "pedestrian" if pedestrian else "vehicle"
-            noun = {"pedestrian": "a pedestrian", "bicycle": "a cyclist"}.get(a.cls, f"a {a.cls}")
-            if follow and t_actor == 0:
-                reason = f"following {noun} {max(dist, 0):.0f} m ahead"
-            elif follow:
-                reason = f"letting {noun} cut in {max(dist, 0):.0f} m ahead"
-            elif pedestrian:
-                reason = f"yielding to {noun} {max(dist, 0):.0f} m ahead"
-            else:
-                reason = f"yielding to {noun} crossing the path {max(dist, 0):.0f} m ahead"
-            out.append(_Constraint(target, reason, kind, a.id, cause="follow" if follow else "yield",
-                                   distance=max(dist, 0.0), stop_in=stop_in, end_speed=end_speed))
+            if hit.any():
+                c = self._hazard(i, ego.speed, frac, a, hit, route_yaw)
+                if c is not None:
+                    out.append(c)
         return out
+
+    def _hazard(self, i: int, v: float, frac: float, a: Actor, hit: np.ndarray, route_yaw: float) -> _Constraint | None:
+        """The constraint of one actor predicted in the path (`hit`: (3, T, P) box points against path points): a
+        vehicle going our way is followed, others are yielded to; None when the ego is past the shared point first."""
+        route = self.route
+        pedestrian = a.cls == "pedestrian"
+        _, hit_t, hit_p = np.nonzero(hit)
+        j = int(hit_p.min())  # nearest path point touched
+        t_actor = float(PREDICTION_TIMES[hit_t[hit_p == j].min()])
+        dist = j * DENSE_SPACING - frac - EGO_LENGTH / 2  # [m] from the ego's front bumper
+        if dist < -BEHIND_FRONT:
+            return None  # beside or behind the front bumper: not ours to yield to
+        aligned = abs(wrap_angle(a.yaw - route_yaw)) < math.radians(ALIGNED_ANGLE)
+        t_ego = max(dist, 0.0) / max(v, MIN_ARRIVAL_SPEED)
+        if t_actor > 0 and not aligned and t_actor > t_ego + YIELD_TIME_MARGIN:
+            return None  # the ego is well past the shared point before the other arrives
+        gap = STOP_GAP_PEDESTRIAN if pedestrian else STOP_GAP_VEHICLE
+        # A vehicle going our way is followed at its speed, one already in the path or one cutting into it;
+        # a pedestrian is never followed: the ego stops for them, wherever they walk.
+        follow = aligned and not pedestrian
+        lead_speed = max(0.0, a.speed * math.cos(wrap_angle(a.yaw - route_yaw))) if follow else 0.0
+        target = _stop_speed(dist - gap, lead_speed)
+        stop_in, end_speed = dist - gap, lead_speed
+        # Yield to crossing traffic at the junction's entry, not inside it where the ego would block the other.
+        entry = int(self.junction_start[min(i + j, len(route.dense) - 1)])
+        if not aligned and entry > 0 and not route.in_junction[min(i + int(EGO_LENGTH / 2), len(route.dense) - 1)]:
+            to_entry = (entry - i) * DENSE_SPACING - frac - EGO_LENGTH / 2 - STOP_LINE_MARGIN
+            if to_entry > -PASSED_MARGIN and _stop_speed(to_entry, 0.0) < target:
+                target, stop_in, end_speed = _stop_speed(to_entry, 0.0), to_entry, 0.0
+        noun = _noun(a)
+        if follow and t_actor == 0:
+            reason = f"following {noun} {max(dist, 0):.0f} m ahead"
+        elif follow:
+            reason = f"letting {noun} cut in {max(dist, 0):.0f} m ahead"
+        elif pedestrian:
+            reason = f"yielding to {noun} {max(dist, 0):.0f} m ahead"
+        else:
+            reason = f"yielding to {noun} crossing the path {max(dist, 0):.0f} m ahead"
+        return _Constraint(target, reason, "pedestrian" if pedestrian else "vehicle", a.id,
+                           cause="follow" if follow else "yield", distance=max(dist, 0.0), stop_in=stop_in,
+                           end_speed=end_speed)
 
     def _oncoming(self, i: int, ego: EgoState, actors: list[Actor], frac: float) -> list[_Constraint]:
         """Before an unprotected left turn, wait at the junction's entry for oncoming vehicles: they may turn
@@ -432,21 +540,22 @@ class Expert:
             return []
         entry = int(self.junction_start[j])
         to_entry = (entry - i) * DENSE_SPACING - frac - EGO_LENGTH / 2 - STOP_LINE_MARGIN
-        if to_entry < -0.5 or to_entry > ONCOMING_REACH:
+        if to_entry < -PASSED_MARGIN or to_entry > ONCOMING_REACH:
             return []  # inside the junction already (clear it), or too far to matter yet
         heading = float(self.route_headings[entry])
-        centre = route.dense[min(entry + 8, len(route.dense) - 1)]
+        centre = route.dense[min(entry + ONCOMING_CENTRE, len(route.dense) - 1)]
         out = []
         for a in actors:
-            if a.cls == "pedestrian" or a.speed < 1.0 or abs(wrap_angle(a.yaw - heading)) < math.radians(135):
+            if a.cls == "pedestrian" or a.speed < ONCOMING_MIN_SPEED:
                 continue
+            if abs(wrap_angle(a.yaw - heading)) < math.radians(ONCOMING_ANGLE):
+                continue  # not coming the other way
             to_centre = centre - (a.x, a.y)
             dist = float(np.hypot(*to_centre))
             if dist > ONCOMING_REACH or to_centre @ (a.vx, a.vy) <= 0.0:
                 continue  # far, or past the junction already
-            noun = {"bicycle": "a cyclist"}.get(a.cls, f"a {a.cls}")
-            out.append(_Constraint(_stop_speed(to_entry, 0.0), f"yielding to {noun} coming the other way", "vehicle",
-                                   a.id, cause="yield", distance=max(to_entry, 0.0), stop_in=to_entry))
+            out.append(_Constraint(_stop_speed(to_entry, 0.0), f"yielding to {_noun(a)} coming the other way",
+                                   "vehicle", a.id, cause="yield", distance=max(to_entry, 0.0), stop_in=to_entry))
         return out
 
     # --- deadlocks --------------------------------------------------------------------------------------------
@@ -468,7 +577,7 @@ class Expert:
         gap = binding.distance or 0.0  # [m] front bumper to the blocker's rear
         blocker_s = i * DENSE_SPACING + gap + EGO_LENGTH / 2 + blocker.length / 2
         signals = [c.distance for c in constraints if c.kind in ("red_light", "stop_sign") and c.distance is not None]
-        if any(d < gap + 30.0 for d in signals):
+        if any(d < gap + SIGNAL_QUEUE_REACH for d in signals):
             return  # a queue at a light or a sign (checked first: this runs every tick the ego stands behind someone)
         queue = self._queue(blocker, actors)
         if queue is None:
@@ -477,7 +586,7 @@ class Expert:
         head_s = blocker_s + (head.x - blocker.x) * math.cos(blocker.yaw) + (head.y - blocker.y) * math.sin(blocker.yaw)
         if len(queue) > 1 and self._stood(head) < QUEUE_WAIT:
             return  # the queue's head may yet go on
-        if any(d < gap + (head_s - blocker_s) + 30.0 for d in signals):
+        if any(d < gap + (head_s - blocker_s) + SIGNAL_QUEUE_REACH for d in signals):
             return  # a longer queue at a light or a sign
         end = head_s + head.length / 2 + OVERTAKE_CLEAR + EGO_LENGTH
         stretch = range(i, min(len(route.dense), int(end + OVERTAKE_RAMP) + 1))
@@ -499,7 +608,7 @@ class Expert:
                 continue  # the rest of a queue must be clear of the next lane too: its chain may drift towards it
             if a.speed < COMING_SPEED and (a.x - ego.x) * heading[0] + (a.y - ego.y) * heading[1] < -EGO_LENGTH / 2:
                 continue  # standing behind (queued behind the ego, waiting at the junction): not coming
-            if (((lane - (a.x, a.y)) ** 2).sum(axis=1) < (width / 2 + a.width / 2 + 0.5) ** 2).any():
+            if (((lane - (a.x, a.y)) ** 2).sum(axis=1) < (width / 2 + a.width / 2 + LANE_FREE_MARGIN) ** 2).any():
                 self._note("deadlock", blocker, "waiting: the next lane is not free")
                 return
         self.overtake = plan
@@ -520,7 +629,7 @@ class Expert:
             in_line = []
             for a in actors:
                 along, across = (a.x - last.x) * c + (a.y - last.y) * s, -(a.x - last.x) * s + (a.y - last.y) * c
-                if a.id not in ids and 0.0 < along < QUEUE_GAP and abs(across) < 2.0:
+                if a.id not in ids and 0.0 < along < QUEUE_GAP and abs(across) < QUEUE_LATERAL:
                     in_line.append((along, a))
             if not in_line:
                 return queue
@@ -569,6 +678,6 @@ def _stop_speed(distance: float, end_speed: float) -> float:
 def _cruise_reason(v: float, target: float, lane_reason: str) -> str:
     if lane_reason.startswith("slowing"):
         return lane_reason
-    if v < target - 1.0:
+    if v < target - ACCELERATING_MARGIN:
         return f"accelerating to {target:.1f} m/s"
     return f"cruising at {target:.1f} m/s"

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import gymnasium as gym
@@ -78,7 +79,6 @@ HIGHWAY_COUNT = {"low": 10, "medium": 20, "high": 35}
 INTERSECTION_COUNT = {"low": 6, "medium": 10, "high": 14}
 FILL_COUNT = {"low": 2, "medium": 4, "high": 8}
 ENTRY_RATE = {"low": 0.2, "medium": 0.4, "high": 0.6}  # [1/s]
-SPEEDS = {"highway-v0": (20.0, 26.0), "merge-v0": (16.0, 20.0), "roundabout-v0": (8.0, 12.0)}  # [m/s] new traffic
 
 ENV_CONFIG = {
     "simulation_frequency": 20,  # [Hz] only intersection-v0's reset simulates with it
@@ -443,6 +443,75 @@ def _cut(segments: list[_Segment], s0: float, s1: float) -> list[_Segment]:
     return out
 
 
+# --- the scenarios' table: what differs between the highway-env environments ------------------------------------
+
+def _windowed(path: Callable) -> Callable:
+    """A path through a junction or merge, (net, rng) -> (segments, its span), cut to a window of the route's
+    length around that span."""
+    def route(net: RoadNetwork, rng: np.random.Generator, length_m: float) -> list[_Segment]:
+        full, must = path(net, rng)
+        return _cut(full, *_window(float(_arc_starts(full)[-1]), must, length_m, rng))
+    return route
+
+
+def _highway_entry(net: RoadNetwork, rng: np.random.Generator, ego: _Ego, initial: bool):
+    # Behind the ego: highway-env lays its own traffic out ahead of it.
+    behind = rng.uniform(*HIGHWAY_FILL_BEHIND) if initial else HIGHWAY_ENTRY_BEHIND
+    index = ("0", "1", int(rng.integers(len(net.graph["0"]["1"]))))
+    return index, ego.position[0] - behind, None
+
+
+def _merge_entry(net: RoadNetwork, rng: np.random.Generator, ego: _Ego, initial: bool):
+    start, end = (("a", "b"), ("b", "c"), ("c", "d"))[int(rng.integers(3))] if initial else ("a", "b")
+    index = (start, end, int(rng.integers(2)))  # one of the two main-road lanes
+    s = rng.uniform(0.0, net.get_lane(index).length) if initial else 0.0
+    return index, s, "d"
+
+
+def _roundabout_entry(net: RoadNetwork, rng: np.random.Generator, ego: _Ego, initial: bool):
+    if initial:
+        index = _ring_lane(net, RING[int(rng.integers(len(RING)))], int(rng.integers(2)))[0]
+        s = rng.uniform(0.0, net.get_lane(index).length)
+    else:
+        arm = ARMS[int(rng.integers(len(ARMS)))]
+        index, s = (f"{arm}er", f"{arm}es", 0), 0.0
+    return index, s, f"{ARMS[int(rng.integers(len(ARMS)))]}xr"
+
+
+def _roundabout_lanes(net: RoadNetwork) -> list[Lane]:
+    """The connectors between the arms and the ring, which highway-env's network leaves out."""
+    width, limit = AbstractLane.DEFAULT_WIDTH, float(_ring_lane(net, "se")[1].speed_limit)
+    return [Lane(k, _to_world(pts), width, limit, True) for k, pts in _roundabout_connectors(net).items()]
+
+
+@dataclass(frozen=True)
+class _Scenario:
+    """One highway-env environment: how its routes are planned and its traffic is laid out and enters."""
+
+    env_id: str
+    route: Callable  # (net, rng, length_m) -> the route's segments
+    reset_config: Callable[[str], dict] = lambda density: {}  # env config for the reset, by density
+    # (net, rng, ego, initial) -> (lane index, s, destination or None) of a new vehicle; None: the environment
+    # spawns its own traffic, at reset (its config counts it) and every SPAWN_PERIOD (see `step`)
+    entry: Callable | None = None
+    speeds: tuple[float, float] | None = None  # [m/s] of new traffic
+    keeps_layout: bool = False  # reset's traffic is moved with the ego to the route's start
+    extra_lanes: Callable[[RoadNetwork], list[Lane]] = lambda net: []  # roadmap lanes its network leaves out
+
+
+SCENARIOS = {s.env_id: s for s in (
+    _Scenario("highway-v0", _highway_path,
+              reset_config=lambda density: {"vehicles_count": HIGHWAY_COUNT[density], "vehicles_density": 1.0},
+              entry=_highway_entry, speeds=(20.0, 26.0), keeps_layout=True),
+    _Scenario("merge-v0", _windowed(lambda net, rng: _merge_path(net)), entry=_merge_entry, speeds=(16.0, 20.0)),
+    _Scenario("roundabout-v0", _windowed(_roundabout_path), entry=_roundabout_entry, speeds=(8.0, 12.0),
+              extra_lanes=_roundabout_lanes),
+    _Scenario("intersection-v0", _windowed(_intersection_path),
+              reset_config=lambda density: {"initial_vehicle_count": INTERSECTION_COUNT[density],
+                                            "spawn_probability": ENTRY_RATE[density]}),
+)}
+
+
 # --- the backend ------------------------------------------------------------------------------------------------
 
 _NETWORKS: dict[str, RoadNetwork] = {}
@@ -468,7 +537,7 @@ def _make_env(env_id: str) -> gym.Env:
 
 def _network(town: TownSpec) -> RoadNetwork:
     """The town's road network, from its own environment so that building it never disturbs a running route."""
-    env_id = _env_id(town)
+    env_id = _scenario(town).env_id
     if env_id not in _NETWORKS:
         env = _make_env(env_id)
         _reset(env, NETWORK_SEED)
@@ -477,11 +546,11 @@ def _network(town: TownSpec) -> RoadNetwork:
     return _NETWORKS[env_id]
 
 
-def _env_id(town: TownSpec) -> str:
+def _scenario(town: TownSpec) -> _Scenario:
     env_id = town.params.get("env", "")
-    if env_id not in ("highway-v0", "merge-v0", "roundabout-v0", "intersection-v0"):
+    if env_id not in SCENARIOS:
         raise ValueError(f"town {town.id}: unsupported highway-env environment {env_id!r}")
-    return env_id
+    return SCENARIOS[env_id]
 
 
 class HighwayBackend(Backend):
@@ -491,7 +560,7 @@ class HighwayBackend(Backend):
     def __init__(self) -> None:
         self._envs: dict[str, gym.Env] = {}
         self._env: gym.Env | None = None
-        self._env_id = ""
+        self._scenario: _Scenario | None = None
         self._ego: _Ego | None = None
         self._ids: dict[RoadObject, str] = {}
         self._scripted: dict[str, _Scripted] = {}  # scenario vehicles by id
@@ -503,11 +572,11 @@ class HighwayBackend(Backend):
 
     def prepare(self, town: TownSpec) -> None:
         """Nothing to build: highway-env makes its roads in memory."""
-        _env_id(town)
+        _scenario(town)
 
     def roadmap(self, town: TownSpec) -> RoadMap:
         if town.id not in _ROADMAPS:
-            env_id, net = _env_id(town), _network(town)
+            net = _network(town)
             # highway-env numbers an edge's lanes from the left; the roadmap from the right (docs/design.md).
             lanes = [
                 Lane(_lane_id(idx), _to_world(_sample_lane(lane)), float(lane.width_at(0.0)), float(lane.speed_limit),
@@ -515,25 +584,12 @@ class HighwayBackend(Backend):
                      count=len(net.graph[idx[0]][idx[1]]))
                 for idx, lane in net.lanes_dict().items()
             ]
-            if env_id == "roundabout-v0":
-                width, limit = AbstractLane.DEFAULT_WIDTH, float(_ring_lane(net, "se")[1].speed_limit)
-                lanes += [Lane(k, _to_world(pts), width, limit, True) for k, pts in _roundabout_connectors(net).items()]
+            lanes += _scenario(town).extra_lanes(net)
             _ROADMAPS[town.id] = RoadMap(town.id, lanes)
         return _ROADMAPS[town.id]
 
     def sample_route(self, town: TownSpec, index: int, seed: int, length_m: float) -> Route:
-        env_id, net = _env_id(town), _network(town)
-        rng = np.random.default_rng(seed)
-        if env_id == "highway-v0":
-            segments = _highway_path(net, rng, length_m)
-        else:
-            if env_id == "merge-v0":
-                full, must = _merge_path(net)
-            elif env_id == "roundabout-v0":
-                full, must = _roundabout_path(net, rng)
-            else:
-                full, must = _intersection_path(net, rng)
-            segments = _cut(full, *_window(float(_arc_starts(full)[-1]), must, length_m, rng))
+        segments = _scenario(town).route(_network(town), np.random.default_rng(seed), length_m)
         edges = list(dict.fromkeys(e for seg in segments for e in seg.edges))
         pieces = [RoutePiece(_to_world(s.points), s.width, s.speed_limit, s.in_junction, s.command) for s in segments]
         return Route.from_pieces(index, town.id, seed, edges, pieces)
@@ -543,17 +599,13 @@ class HighwayBackend(Backend):
     def start_route(self, town: TownSpec, route: Route, seed: int, density: str) -> EgoState:
         if density not in DENSITIES:
             raise ValueError(f"unknown density {density!r}: expected one of {', '.join(DENSITIES)}")
-        env_id = _env_id(town)
+        scenario = _scenario(town)
+        env_id = scenario.env_id
         if env_id not in self._envs:
             self._envs[env_id] = _make_env(env_id)
         env = self._env = self._envs[env_id]
-        self._env_id, self._density = env_id, density
-        config = dict(ENV_CONFIG)
-        if env_id == "highway-v0":
-            config.update(vehicles_count=HIGHWAY_COUNT[density], vehicles_density=1.0)
-        elif env_id == "intersection-v0":
-            config.update(initial_vehicle_count=INTERSECTION_COUNT[density], spawn_probability=ENTRY_RATE[density])
-        env.configure(config)
+        self._scenario, self._density = scenario, density
+        env.configure({**ENV_CONFIG, **scenario.reset_config(density)})
         self._idm = _reset(env, seed % 2**31)
         road = env.road
         placed = env.vehicle  # highway-env's own ego: its traffic was laid out around it
@@ -565,7 +617,7 @@ class HighwayBackend(Backend):
         self._ego = _Ego(road, _to_world([x, y]), -yaw, 0.0)
         road.vehicles.insert(0, self._ego)
         env.controlled_vehicles = [self._ego]  # intersection-v0 clears every uncontrolled vehicle without a route
-        if env_id == "highway-v0":
+        if scenario.keeps_layout:
             # Keep highway-env's layout (traffic ahead of its ego) around the route's start.
             shift = np.array([self._ego.position[0] - placed.position[0], 0.0])
             for v in road.vehicles[1:]:
@@ -574,7 +626,7 @@ class HighwayBackend(Backend):
                          if v is self._ego or not self._too_close_to_ego(v.position, v.heading)]
         self._ids, self._tick, self._scripted = {}, 0, {}
         self._cull()
-        if env_id != "intersection-v0":  # intersection-v0's config counts its initial traffic
+        if scenario.entry is not None:  # an environment that spawns its own traffic counted it in its config
             for _ in range(FILL_COUNT[density]):
                 self._spawn(initial=True)
         self._register()
@@ -604,7 +656,7 @@ class HighwayBackend(Backend):
         road.step(self.dt)
         self._tick += 1
         if self._tick % round(SPAWN_PERIOD / self.dt) == 0:
-            if self._env_id == "intersection-v0":
+            if self._scenario.entry is None:  # intersection-v0: its own spawns
                 self._env._clear_vehicles()
                 self._env._spawn_vehicle(spawn_probability=ENTRY_RATE[self._density])
             elif self._env.np_random.uniform() < ENTRY_RATE[self._density]:
@@ -661,26 +713,8 @@ class HighwayBackend(Backend):
         """
         road, rng = self._env.road, self._env.np_random
         net = road.network
-        destination = None
-        if self._env_id == "highway-v0":
-            # Behind the ego: highway-env lays its own traffic out ahead of it.
-            behind = rng.uniform(*HIGHWAY_FILL_BEHIND) if initial else HIGHWAY_ENTRY_BEHIND
-            index = ("0", "1", int(rng.integers(len(net.graph["0"]["1"]))))
-            s = self._ego.position[0] - behind
-        elif self._env_id == "merge-v0":
-            start, end = (("a", "b"), ("b", "c"), ("c", "d"))[int(rng.integers(3))] if initial else ("a", "b")
-            index = (start, end, int(rng.integers(2)))  # one of the two main-road lanes
-            s = rng.uniform(0.0, net.get_lane(index).length) if initial else 0.0
-            destination = "d"
-        else:
-            if initial:
-                index = _ring_lane(net, RING[int(rng.integers(len(RING)))], int(rng.integers(2)))[0]
-                s = rng.uniform(0.0, net.get_lane(index).length)
-            else:
-                arm = ARMS[int(rng.integers(len(ARMS)))]
-                index, s = (f"{arm}er", f"{arm}es", 0), 0.0
-            destination = f"{ARMS[int(rng.integers(len(ARMS)))]}xr"
-        speed = float(rng.uniform(*SPEEDS[self._env_id]))
+        index, s, destination = self._scenario.entry(net, rng, self._ego, initial)
+        speed = float(rng.uniform(*self._scenario.speeds))
         lane = net.get_lane(index)
         position, heading = lane.position(s, 0.0), lane.heading_at(s)
         if s < 0.0 or self._too_close_to_ego(position, heading):
