@@ -9,6 +9,7 @@ import json
 import math
 import time as wallclock
 from collections import defaultdict
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -58,6 +59,16 @@ class StageTimes:
         self._last = now
 
 
+@dataclass(frozen=True)
+class AgentDriving:
+    """How an agent drives a route (pd-eval, DAgger mining): the options that travel together through run_route."""
+
+    agent: Agent
+    hz: float = 10.0  # calls per second; its control is held in between
+    timeout: float | None = None  # [s] per call; a call past it fails the route
+    dagger_beta: float | None = None  # DAgger: the chance per call that the expert's control is applied instead
+
+
 def run_route(backend: Backend, spec: RouteSpec, config: CollectConfig, run_name: str, log_path: Path,
               times: StageTimes | None = None, agent: Agent | None = None, agent_hz: float = 10.0,
               agent_timeout: float | None = None, traffic_seed: int | None = None,
@@ -75,105 +86,152 @@ def run_route(backend: Backend, spec: RouteSpec, config: CollectConfig, run_name
     started = wallclock.perf_counter()
     lap = (times or StageTimes()).lap
     lap("other")
-    town = TOWNS[spec.town]
-    route = backend.sample_route(town, spec.index, spec.seed, spec.length_m)
-    ego = backend.start_route(town, route, spec.seed if traffic_seed is None else traffic_seed, spec.density)
-    roadmap = backend.roadmap(town)
-    expert = Expert(route, dt=backend.dt, config=EXPERT_PRESETS[config.expert], roadmap=roadmap)
-    monitor = InfractionMonitor(route, roadmap)
-    weather = PRESETS[spec.weather]
-    model = BicycleModel(dt=backend.dt, mu=ROAD_FRICTION[weather.surface])
-    per_frame = config.ticks_per_frame
-    rig = sensor_rig(config.sensors)
-    max_ticks = int(math.ceil((monitor.timeout + 1.0) / backend.dt))
-    director = ScenarioDirector(route, roadmap, plan_events(route, roadmap, spec.simulator, spec.seed,
-                                                            scenario_rates(config.scenarios)), backend.dt)
-
-    trajectory: list[tuple[float, float, float]] = []  # ego pose at every tick, for the waypoint labels
-    frames: list[tuple[int, float, dict]] = []  # (tick, time, messages by topic)
-    events: list[Infraction] = []
-    states = backend.signal_states(route, 0.0)
-    scripted = director.update(0.0, ego, 0.0, [], states)
-    actors = _with_scripted(backend.actors(ego, OBJECT_RADIUS), scripted, ego)
-    previous = Control(0.0, 0.0, 0.0)  # the control applied at the previous tick (none before the first)
-    driver = _AgentDriver(agent, route, rig, agent_hz, agent_timeout, backend.dt) if agent is not None else None
-    dagger = driver is not None and dagger_beta is not None
-    expert_turn = False  # DAgger: the expert drives until the agent's next call
-    tick = 0
+    driving = AgentDriving(agent, agent_hz, agent_timeout, dagger_beta) if agent is not None else None
+    run = _RouteRun(backend, spec, config, spec.seed if traffic_seed is None else traffic_seed, driving, lap)
     lap("start")
-    while not monitor.done and tick < max_ticks:
-        decision = expert.act(ego, actors, states)
-        trajectory.append((ego.x, ego.y, ego.yaw))
+    while run.running and run.tick():
+        pass
+    score = run.finish(run_name, log_path)
+    lap("log")
+    return run.row(log_path, score, wallclock.perf_counter() - started)
+
+
+class _RouteRun:
+    """One route's world and what it has recorded so far, advanced one tick at a time."""
+
+    def __init__(self, backend: Backend, spec: RouteSpec, config: CollectConfig, traffic_seed: int,
+                 driving: AgentDriving | None, lap):
+        self.backend, self.spec, self.config, self.traffic_seed, self.lap = backend, spec, config, traffic_seed, lap
+        town = TOWNS[spec.town]
+        route = self.route = backend.sample_route(town, spec.index, spec.seed, spec.length_m)
+        self.ego = backend.start_route(town, route, traffic_seed, spec.density)
+        roadmap = self.roadmap = backend.roadmap(town)
+        self.expert = Expert(route, dt=backend.dt, config=EXPERT_PRESETS[config.expert], roadmap=roadmap)
+        self.monitor = InfractionMonitor(route, roadmap)
+        self.weather = PRESETS[spec.weather]
+        self.model = BicycleModel(dt=backend.dt, mu=ROAD_FRICTION[self.weather.surface])
+        self.rig = sensor_rig(config.sensors)
+        self.max_ticks = int(math.ceil((self.monitor.timeout + 1.0) / backend.dt))
+        self.director = ScenarioDirector(route, roadmap, plan_events(route, roadmap, spec.simulator, spec.seed,
+                                                                     scenario_rates(config.scenarios)), backend.dt)
+
+        self.trajectory: list[tuple[float, float, float]] = []  # ego pose at every tick, for the waypoint labels
+        self.frames: list[tuple[int, float, dict]] = []  # (tick, time, messages by topic)
+        self.events: list[Infraction] = []
+        self.states = backend.signal_states(route, 0.0)
+        self.scripted = self.director.update(0.0, self.ego, 0.0, [], self.states)
+        self.actors = _with_scripted(backend.actors(self.ego, OBJECT_RADIUS), self.scripted, self.ego)
+        self.previous = Control(0.0, 0.0, 0.0)  # the control applied at the previous tick (none before the first)
+        self.driver = (_AgentDriver(driving.agent, route, self.rig, driving.hz, driving.timeout, backend.dt)
+                       if driving is not None else None)
+        self.dagger_beta = driving.dagger_beta if driving is not None else None
+        self.dagger = self.dagger_beta is not None
+        self.expert_turn = False  # DAgger: the expert drives until the agent's next call
+        self.tick_count = 0
+
+    @property
+    def running(self) -> bool:
+        return not self.monitor.done and self.tick_count < self.max_ticks
+
+    def tick(self) -> bool:
+        """One tick: the expert's decision, the sensors, the agent, the frame, the world's step. False when the
+        agent failed (the route ends before this tick's step)."""
+        lap, driver, tick = self.lap, self.driver, self.tick_count
+        decision = self.expert.act(self.ego, self.actors, self.states)
+        self.trajectory.append((self.ego.x, self.ego.y, self.ego.yaw))
         lap("expert")
         shot = None
-        if rig.enabled and (tick % per_frame == 0 or (driver is not None and driver.due(tick))):
-            shot = rig.capture(roadmap, ego, actors, backend.light_states(roadmap, ego), weather, spec.seed,
-                               len(frames), points=config.viewable)
+        if self.rig.enabled and (tick % self.config.ticks_per_frame == 0 or (driver is not None and driver.due(tick))):
+            shot = self.rig.capture(self.roadmap, self.ego, self.actors,
+                                    self.backend.light_states(self.roadmap, self.ego), self.weather, self.spec.seed,
+                                    len(self.frames), points=self.config.viewable)
             lap("sensors")
         applied = decision.control
         if driver is not None:
-            applied = driver.control(tick, ego, previous, expert.tracker.index, shot)
+            applied = driver.control(tick, self.ego, self.previous, self.expert.tracker.index, shot)
             if driver.failure:
-                break
-            if dagger and driver.due(tick):
-                seed = spec.seed if traffic_seed is None else traffic_seed
-                expert_turn = uniform_of("dagger", seed, spec.index, tick) < dagger_beta
-            if expert_turn:
+                return False
+            if self.dagger and driver.due(tick):
+                self.expert_turn = uniform_of("dagger", self.traffic_seed, self.spec.index, tick) < self.dagger_beta
+            if self.expert_turn:
                 applied = decision.control
             lap("agent")
-        if tick % per_frame == 0:
-            t = tick * backend.dt
-            msgs = _frame_messages(len(frames), t, ego, decision, decision.control if dagger else applied,
-                                   previous, route, roadmap, expert, actors, states)
-            if dagger:
-                msgs[TOPIC_WAYPOINTS] = to_message(TOPIC_WAYPOINTS, expert_rollout(
-                    expert, model, ego, decision.control, actors, states), frame=len(frames))
-            if driver is not None:
-                msgs[TOPIC_AGENT] = driver.message(len(frames))
-            lap("frame")
-            if shot is not None:
-                msgs.update(foxglove.sensor_messages(t, shot, config.viewable))
-            frames.append((tick, t, msgs))
-        ego = model.step(ego, applied)
-        previous = applied
-        backend.mirror(scripted)
-        backend.step(ego)
-        tick += 1
-        lap("simulate")
-        actors = backend.actors(ego, OBJECT_RADIUS)
-        states = backend.signal_states(route, monitor.tracker.s)
-        scripted = director.update(tick * backend.dt, ego, expert.tracker.s, actors, states)
-        actors = _with_scripted(actors, scripted, ego)
-        lap("observe")
-        events.extend(monitor.update(tick * backend.dt, ego, actors, states))
-        lap("monitor")
-    trajectory.append((ego.x, ego.y, ego.yaw))
-    score = monitor.score()
+        if tick % self.config.ticks_per_frame == 0:
+            self._record_frame(decision, applied, shot)
+        self._advance(applied)
+        return True
 
-    meta = {
-        "run": run_name, "route": str(spec.index), "town": spec.town, "simulator": spec.simulator,
-        "seed": str(spec.seed), "density": spec.density, "weather": spec.weather,
-        "record_hz": str(config.record_hz), "tick_hz": str(round(1 / backend.dt)),
-        "config": json.dumps(config.to_dict(), sort_keys=True), "config_hash": config.digest,
-        "log_format_version": str(LOG_FORMAT_VERSION), "promptdrive_version": __version__,
-        "vehicle": json.dumps(model.parameters(), sort_keys=True),
-        "expert": json.dumps(expert.config.to_dict(), sort_keys=True),
-        "scenarios": json.dumps(director.record(), sort_keys=True),
-        "expert_events": json.dumps(expert.events, sort_keys=True),
-    }
-    if dagger:
-        meta["labels"] = json.dumps({"kind": DAGGER_LABELS, "beta": dagger_beta, "waypoints": "expert_rollout"})
-    sensors = {"calibration": json.dumps(rig.calibration(), sort_keys=True),
-               "weather": json.dumps(weather.to_dict(), sort_keys=True)}
-    _write_log(log_path, meta, sensors, route, frames, events, trajectory, backend.dt, score, tick)
-    lap("log")
-    failure = "" if score.status == "completed" else score.status.removeprefix("failed: ")
-    if driver is not None and driver.failure:
-        failure = driver.failure
-    return RouteRow.driven(spec, f"routes/{log_path.name}", failure, length_m=round(route.length, 2),
-                           frames=len(frames), ticks=tick, sim_time_s=round(tick * backend.dt, 3),
-                           wall_time_s=round(wallclock.perf_counter() - started, 3), score=score,
-                           agent=driver.stats() if driver is not None else None)
+    def _record_frame(self, decision: ExpertDecision, applied: Control, shot: SensorFrame | None) -> None:
+        """This tick's frame: its messages by topic (DAgger's label the expert's control and rollout)."""
+        index, t = len(self.frames), self.tick_count * self.backend.dt
+        msgs = _frame_messages(index, t, self.ego, decision, decision.control if self.dagger else applied,
+                               self.previous, self.route, self.roadmap, self.expert, self.actors, self.states)
+        if self.dagger:
+            msgs[TOPIC_WAYPOINTS] = to_message(TOPIC_WAYPOINTS, expert_rollout(
+                self.expert, self.model, self.ego, decision.control, self.actors, self.states), frame=index)
+        if self.driver is not None:
+            msgs[TOPIC_AGENT] = self.driver.message(index)
+        self.lap("frame")
+        if shot is not None:
+            msgs.update(foxglove.sensor_messages(t, shot, self.config.viewable))
+        self.frames.append((self.tick_count, t, msgs))
+
+    def _advance(self, applied: Control) -> None:
+        """The ego's and the world's step, what the ego then sees, and the infractions."""
+        backend, lap = self.backend, self.lap
+        self.ego = self.model.step(self.ego, applied)
+        self.previous = applied
+        backend.mirror(self.scripted)
+        backend.step(self.ego)
+        self.tick_count += 1
+        lap("simulate")
+        t = self.tick_count * backend.dt
+        actors = backend.actors(self.ego, OBJECT_RADIUS)
+        self.states = backend.signal_states(self.route, self.monitor.tracker.s)
+        self.scripted = self.director.update(t, self.ego, self.expert.tracker.s, actors, self.states)
+        self.actors = _with_scripted(actors, self.scripted, self.ego)
+        lap("observe")
+        self.events.extend(self.monitor.update(t, self.ego, self.actors, self.states))
+        lap("monitor")
+
+    def finish(self, run_name: str, log_path: Path):
+        """Ends the route: its score, and its log (the waypoint labels need the whole trajectory)."""
+        self.trajectory.append((self.ego.x, self.ego.y, self.ego.yaw))
+        score = self.monitor.score()
+        sensors = {"calibration": json.dumps(self.rig.calibration(), sort_keys=True),
+                   "weather": json.dumps(self.weather.to_dict(), sort_keys=True)}
+        _write_log(log_path, self._metadata(run_name), sensors, self.route, self.frames, self.events,
+                   self.trajectory, self.backend.dt, score, self.tick_count)
+        return score
+
+    def _metadata(self, run_name: str) -> dict:
+        spec, config = self.spec, self.config
+        meta = {
+            "run": run_name, "route": str(spec.index), "town": spec.town, "simulator": spec.simulator,
+            "seed": str(spec.seed), "density": spec.density, "weather": spec.weather,
+            "record_hz": str(config.record_hz), "tick_hz": str(round(1 / self.backend.dt)),
+            "config": json.dumps(config.to_dict(), sort_keys=True), "config_hash": config.digest,
+            "log_format_version": str(LOG_FORMAT_VERSION), "promptdrive_version": __version__,
+            "vehicle": json.dumps(self.model.parameters(), sort_keys=True),
+            "expert": json.dumps(self.expert.config.to_dict(), sort_keys=True),
+            "scenarios": json.dumps(self.director.record(), sort_keys=True),
+            "expert_events": json.dumps(self.expert.events, sort_keys=True),
+        }
+        if self.dagger:
+            meta["labels"] = json.dumps({"kind": DAGGER_LABELS, "beta": self.dagger_beta,
+                                         "waypoints": "expert_rollout"})
+        return meta
+
+    def row(self, log_path: Path, score, wall_s: float) -> RouteRow:
+        """The route's row of the run's index."""
+        driver, ticks = self.driver, self.tick_count
+        failure = "" if score.status == "completed" else score.status.removeprefix("failed: ")
+        if driver is not None and driver.failure:
+            failure = driver.failure
+        return RouteRow.driven(self.spec, f"routes/{log_path.name}", failure, length_m=round(self.route.length, 2),
+                               frames=len(self.frames), ticks=ticks, sim_time_s=round(ticks * self.backend.dt, 3),
+                               wall_time_s=round(wall_s, 3), score=score,
+                               agent=driver.stats() if driver is not None else None)
 
 
 def _with_scripted(actors: list[Actor], scripted: list[Actor], ego: EgoState) -> list[Actor]:

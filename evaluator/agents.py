@@ -6,16 +6,13 @@ prompt; evaluator/lm_agent.py), and any class `module:Class` with setup(plan) an
 from __future__ import annotations
 
 import importlib
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from promptdrive.collector.agent import Agent, AgentOutput, Observation, SparsePlan
 from promptdrive.collector.world import Control
 from promptdrive.common.controller import WaypointController
 from promptdrive.common.errors import PromptDriveError
-
-BUILTIN = ("expert", "driver", "lm", "driver+lm")
-MODELS = ("driver", "lm", "driver+lm")  # the agents that load checkpoints (once per worker)
-
 
 class AgentProblem(PromptDriveError, ValueError):
     """An --agent that cannot be made: names it and what was expected."""
@@ -37,34 +34,61 @@ class AgentSpec:
         return self.name if self.name in BUILTIN else "custom"
 
 
+def _driver(spec: AgentSpec) -> Agent:
+    return DriverAgent(spec.ckpt, spec.device)
+
+
+def _lm(spec: AgentSpec) -> Agent:
+    from .lm_agent import LMAgent
+
+    return LMAgent(spec.ckpt, spec.device, templates=spec.templates)
+
+
+def _driver_lm(spec: AgentSpec) -> Agent:
+    from .lm_agent import DriverLMAgent
+
+    return DriverLMAgent(spec.ckpt, spec.lm_ckpt, spec.device, spec.uncertainty_threshold, spec.templates)
+
+
+@dataclass(frozen=True)
+class _Kind:
+    """A built-in agent: how it is made, and what it needs from the command line."""
+
+    make: Callable[[AgentSpec], Agent | None]
+    ckpt: str | None = None  # the pd-train kind its --ckpt holds; None: it loads no checkpoint
+    lm_ckpt: bool = False  # it needs --lm-ckpt
+    templates: bool = False  # it renders prompts (--templates)
+
+
+KINDS = {
+    "expert": _Kind(lambda spec: None),  # the route runner's own
+    "driver": _Kind(_driver, ckpt="driver"),
+    "lm": _Kind(_lm, ckpt="lm", templates=True),
+    "driver+lm": _Kind(_driver_lm, ckpt="driver", lm_ckpt=True, templates=True),
+}
+BUILTIN = tuple(KINDS)
+MODELS = tuple(name for name, kind in KINDS.items() if kind.ckpt)  # the agents that load checkpoints (once per worker)
+
+
 def check_spec(spec: AgentSpec) -> None:
     """Fail early, in the parent, on an agent that cannot be built."""
-    if spec.name in MODELS and not spec.ckpt:
-        kind = "driver" if spec.name == "driver+lm" else spec.name
-        raise AgentProblem(f"--agent {spec.name} needs --ckpt (a pd-train {kind} --out folder)")
-    if spec.name == "driver+lm" and not spec.lm_ckpt:
-        raise AgentProblem("--agent driver+lm needs --lm-ckpt (a pd-train lm --out folder, trained with task 3)")
-    if spec.templates and spec.name not in ("lm", "driver+lm"):
+    kind = KINDS.get(spec.name)
+    if kind is not None and kind.ckpt and not spec.ckpt:
+        raise AgentProblem(f"--agent {spec.name} needs --ckpt (a pd-train {kind.ckpt} --out folder)")
+    if kind is not None and kind.lm_ckpt and not spec.lm_ckpt:
+        raise AgentProblem(f"--agent {spec.name} needs --lm-ckpt (a pd-train lm --out folder, trained with task 3)")
+    if spec.templates and not (kind is not None and kind.templates):
         raise AgentProblem(f"--templates {spec.templates}: only the lm and driver+lm agents render prompts")
-    if spec.name not in BUILTIN and ":" not in spec.name:
+    if kind is None and ":" not in spec.name:
         raise AgentProblem(f"--agent {spec.name!r}: expected expert, driver, lm, driver+lm or module:Class")
     make_agent(spec)
 
 
 def make_agent(spec: AgentSpec) -> Agent | None:
     """The agent for `spec`; None for the expert (the route runner's own)."""
-    if spec.name == "expert":
-        return None
-    if spec.name == "driver":
-        return DriverAgent(spec.ckpt, spec.device)
-    if spec.name == "lm":
-        from .lm_agent import LMAgent
-
-        return LMAgent(spec.ckpt, spec.device, templates=spec.templates)
-    if spec.name == "driver+lm":
-        from .lm_agent import DriverLMAgent
-
-        return DriverLMAgent(spec.ckpt, spec.lm_ckpt, spec.device, spec.uncertainty_threshold, spec.templates)
+    kind = KINDS.get(spec.name)
+    if kind is not None:
+        return kind.make(spec)
     module_name, _, class_name = spec.name.partition(":")
     try:
         cls = getattr(importlib.import_module(module_name), class_name)

@@ -461,13 +461,13 @@ def test_driver_plus_lm_asks_the_lm_only_where_the_driver_is_uncertain(tiny_lm, 
     answer("no idea")
     pid = copy.deepcopy(agent.driver.controller)  # the PID keeps state: what it would answer now
     out = agent.act(obs)
-    assert out.uncertainty_triggered and out.parse_failed and out.control == pid.control(waypoints, obs.speed)
+    assert out.uncertainty_triggered and out.parse_failed and out.control == Control(*pid.control(waypoints, obs.speed))
     agent.threshold = 1.01  # never uncertain enough
     calls = len(prompts)
     pid = copy.deepcopy(agent.driver.controller)
     out = agent.act(obs)
     assert not out.uncertainty_triggered and len(prompts) == calls
-    assert out.control == pid.control(waypoints, obs.speed)
+    assert out.control == Control(*pid.control(waypoints, obs.speed))
 
 
 @pytest.mark.slow

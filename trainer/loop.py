@@ -148,147 +148,228 @@ def train(spec: RunSpec) -> dict:
 
 
 def _train(spec: RunSpec, rank: int, world: int, local: int) -> dict:
-    cfg = spec.preset.train
-    device = torch.device(spec.device or (f"cuda:{local}" if torch.cuda.is_available() else "cpu"))
-    if device.type == "cuda":
-        torch.cuda.set_device(device)
-    spec.out = claim_output(spec.out, TRAINING_RUN, {"corpus (--data)": spec.data, "model (--lm)": spec.lm_path})
-    spec.out.mkdir(parents=True, exist_ok=True)
-    if rank == 0:
-        for name in checkpoint.remove_litter(spec.out):
-            if not spec.quiet:
-                print(f"pd-train: removed {name}, left by a run that was killed", file=sys.stderr)
-    info = require_corpus(spec.data)  # fails first on a missing or foreign corpus
-    verify_shards(spec.data, info, hashes=spec.verify_shards, splits=("train", "validation"))
-    expected = {"kind": spec.kind, "preset": spec.preset.to_dict(), "lm_path": spec.lm_path}
-    ckpt = checkpoint.latest(spec.out)
-    state = None
-    if ckpt is not None:
+    return _Training(spec, rank, world, local).run()
+
+
+class _Window:
+    """The sums over the steps since the last metrics line (this rank's batches)."""
+
+    def __init__(self) -> None:
+        self.reset(time.perf_counter())
+
+    def reset(self, now: float) -> None:
+        self.start, self.samples, self.steps, self.sums = now, 0, 0, {}
+
+    def add(self, samples: int, loss: torch.Tensor, parts: dict) -> None:
+        self.samples += samples
+        self.steps += 1
+        for key, value in {"loss": float(loss.detach()), **parts}.items():
+            self.sums[key] = self.sums.get(key, 0.0) + value
+
+
+class _Training:
+    """One pd-train run, step by step. The steps run in the order the run depends on: the seeds are set before
+    the model is built, and the random draws, torch operations and writes keep their order across resumes."""
+
+    def __init__(self, spec: RunSpec, rank: int, world: int, local: int):
+        self.spec, self.cfg, self.rank, self.world = spec, spec.preset.train, rank, world
+        self.device = torch.device(spec.device or (f"cuda:{local}" if torch.cuda.is_available() else "cpu"))
+        if self.device.type == "cuda":
+            torch.cuda.set_device(self.device)
+        self._claim_output()
+        self.info = require_corpus(spec.data)  # fails first on a missing or foreign corpus
+        verify_shards(spec.data, self.info, hashes=spec.verify_shards, splits=("train", "validation"))
+        self.ckpt, self.state = self._resume_point()
+        self._build_model()
+        self._build_optimizer()
+        self.metrics_path = spec.out / METRICS_FILE
+        if rank == 0:
+            _truncate_metrics(self.metrics_path, self.step)
+        ddp = world > 1 and not self.cfg.fsdp
+        self.net = torch.nn.parallel.DistributedDataParallel(self.model) if ddp else self.model
+        self._open_stream()
+
+    # --- setting up ---------------------------------------------------------------------------------------------
+
+    def _claim_output(self) -> None:
+        spec = self.spec
+        spec.out = claim_output(spec.out, TRAINING_RUN, {"corpus (--data)": spec.data, "model (--lm)": spec.lm_path})
+        spec.out.mkdir(parents=True, exist_ok=True)
+        if self.rank == 0:
+            for name in checkpoint.remove_litter(spec.out):
+                if not spec.quiet:
+                    print(f"pd-train: removed {name}, left by a run that was killed", file=sys.stderr)
+
+    def _resume_point(self) -> tuple[Path | None, dict | None]:
+        """The newest checkpoint in --out and its state.json (None, None for a new run)."""
+        spec = self.spec
+        ckpt = checkpoint.latest(spec.out)
+        if ckpt is None:
+            return None, None
         state = checkpoint.read_state(ckpt)
-        checkpoint.check_compatible(ckpt, state, expected)
-    torch.manual_seed(spec.seed)
-    tokenizer = lm_tokenizer(spec, rank) if spec.kind == "lm" else None
-    model, lora = build_model(spec, tokenizer)
-    model = model.to(device)
-    generator = torch.Generator().manual_seed(spec.seed + 1000 * rank)
-    step = 0
-    if rank == 0 and not spec.quiet and spec.kind == "lm":
-        print(f"pd-train: {memory_line(spec, model, world)}", file=sys.stderr)
-    if cfg.fsdp:
-        # The whole weights are loaded before sharding; the optimizer is built on the shards, then restored.
+        checkpoint.check_compatible(ckpt, state, {"kind": spec.kind, "preset": spec.preset.to_dict(),
+                                                  "lm_path": spec.lm_path})
+        return ckpt, state
+
+    def _build_model(self) -> None:
+        spec = self.spec
+        torch.manual_seed(spec.seed)
+        tokenizer = lm_tokenizer(spec, self.rank) if spec.kind == "lm" else None
+        model, self.lora = build_model(spec, tokenizer)
+        self.model = model.to(self.device)
+        self.generator = torch.Generator().manual_seed(spec.seed + 1000 * self.rank)
+        if self.rank == 0 and not spec.quiet and spec.kind == "lm":
+            print(f"pd-train: {memory_line(spec, self.model, self.world)}", file=sys.stderr)
+
+    def _build_optimizer(self) -> None:
+        """The optimiser, and on resume the checkpoint's weights, optimiser state, generator and step."""
+        cfg, ckpt, model = self.cfg, self.ckpt, self.model
+        if cfg.fsdp:
+            # The whole weights are loaded before sharding; the optimizer is built on the shards, then restored.
+            if ckpt is not None:
+                checkpoint.load(ckpt, model, None, self.generator)
+            scale.shard(model)
+            self.optimizer = make_optimizer(model, cfg)
+            if ckpt is not None:
+                scale.load_sharded_optimizer(model, self.optimizer, checkpoint.read_optimizer(ckpt))
+        else:
+            self.optimizer = make_optimizer(model, cfg)
+            if ckpt is not None:
+                checkpoint.load(ckpt, model, self.optimizer, self.generator)
+        self.step = 0
         if ckpt is not None:
-            checkpoint.load(ckpt, model, None, generator)
-        scale.shard(model)
-        optimizer = make_optimizer(model, cfg)
-        if ckpt is not None:
-            scale.load_sharded_optimizer(model, optimizer, checkpoint.read_optimizer(ckpt))
-    else:
-        optimizer = make_optimizer(model, cfg)
-        if ckpt is not None:
-            checkpoint.load(ckpt, model, optimizer, generator)
-    if ckpt is not None:
-        step = state["step"]
-        for group in optimizer.param_groups:  # training settings may change on resume
-            group["lr"], group["weight_decay"] = cfg.lr, cfg.weight_decay
-    metrics_path = spec.out / METRICS_FILE
-    if rank == 0:
-        _truncate_metrics(metrics_path, step)
-    ddp = world > 1 and not cfg.fsdp
-    net = torch.nn.parallel.DistributedDataParallel(model) if ddp else model
-    tasks = stream_tasks(spec.kind)
-    stream = CorpusStream(spec.data, "train", LM_COLUMNS if spec.kind == "lm" else DRIVER_COLUMNS, cfg.batch_size,
-                          spec.seed, cfg.augment_deg if spec.kind == "driver" else 0.0,
-                          spec.preset.encoder.lidar_input, start_batch=step, rank=rank, world=world,
-                          workers=cfg.num_workers, tasks=tasks)
-    has_val = info.counts.get("validation", 0) > 0
-    # What the stream's position depends on: a resume must keep them, or it would read other rows.
-    position = {"batch_size": cfg.batch_size, "world": world, "loader_workers": stream.workers, "seed": spec.seed,
-                "data": str(spec.data), "tasks": list(tasks) if tasks else None}
-    if state is not None:
-        # A checkpoint from before `tasks` was recorded streamed task-1 rows only: no corpus held others.
-        changed = [f"{k} {state.get(k)!r} there, {v!r} here" for k, v in position.items()
-                   if state.get(k, v if k == "tasks" else None) != v]
-        if changed:
-            raise checkpoint.CheckpointProblem(
-                f"{ckpt}: resuming needs the same data stream as the run that wrote it ({'; '.join(changed)}); "
-                "keep --data, --batch-size, --workers, --seed and the number of ranks, or start a new --out")
-    run_state = {"kind": spec.kind, "preset": spec.preset.to_dict(), "preset_name": spec.preset_name,
-                 "lm_path": spec.lm_path, **position, "corpus_version": info.version, "lora": lora,
-                 "corpus_source": info.source_run,
-                 # The geometry the model was trained on: agents decode by it and map live commands by its vocabulary.
-                 "geometry": {"sensors": info.sensors, "bev_grid": info.bev_grid, "commands": info.commands},
-                 # The templates its prompts were rendered from: an agent that renders others is refused.
-                 "templates": info.templates}
-    last: dict = {"step": step}
-    bar = tqdm(total=cfg.steps, initial=step, unit="step", desc=f"pd-train {spec.kind}", file=sys.stderr,
-               disable=spec.quiet or rank != 0, dynamic_ncols=True)
-    window_start, window_samples, window_steps, window = time.perf_counter(), 0, 0, {}
-    model.train()
-    if (rank == 0 or cfg.fsdp) and state is None:  # a sharded model's probe is a collective: every rank runs it
-        check_memory(spec, model, device, stream.lidar_input)
-    loader = iter(make_loader(stream))
-    while step < cfg.steps:
-        batch = _to(next(loader), device)
+            self.step = self.state["step"]
+            for group in self.optimizer.param_groups:  # training settings may change on resume
+                group["lr"], group["weight_decay"] = cfg.lr, cfg.weight_decay
+
+    def _open_stream(self) -> None:
+        """The train stream from the run's position, and what state.json records of the run."""
+        spec, cfg, info = self.spec, self.cfg, self.info
+        tasks = stream_tasks(spec.kind)
+        self.stream = CorpusStream(spec.data, "train", LM_COLUMNS if spec.kind == "lm" else DRIVER_COLUMNS,
+                                   cfg.batch_size, spec.seed, cfg.augment_deg if spec.kind == "driver" else 0.0,
+                                   spec.preset.encoder.lidar_input, start_batch=self.step, rank=self.rank,
+                                   world=self.world, workers=cfg.num_workers, tasks=tasks)
+        self.has_val = info.counts.get("validation", 0) > 0
+        # What the stream's position depends on: a resume must keep them, or it would read other rows.
+        position = {"batch_size": cfg.batch_size, "world": self.world, "loader_workers": self.stream.workers,
+                    "seed": spec.seed, "data": str(spec.data), "tasks": list(tasks) if tasks else None}
+        if self.state is not None:
+            # A checkpoint from before `tasks` was recorded streamed task-1 rows only: no corpus held others.
+            changed = [f"{k} {self.state.get(k)!r} there, {v!r} here" for k, v in position.items()
+                       if self.state.get(k, v if k == "tasks" else None) != v]
+            if changed:
+                raise checkpoint.CheckpointProblem(
+                    f"{self.ckpt}: resuming needs the same data stream as the run that wrote it "
+                    f"({'; '.join(changed)}); keep --data, --batch-size, --workers, --seed and the number of ranks, "
+                    "or start a new --out")
+        self.run_state = {
+            "kind": spec.kind, "preset": spec.preset.to_dict(), "preset_name": spec.preset_name,
+            "lm_path": spec.lm_path, **position, "corpus_version": info.version, "lora": self.lora,
+            "corpus_source": info.source_run,
+            # The geometry the model was trained on: agents decode by it and map live commands by its vocabulary.
+            "geometry": {"sensors": info.sensors, "bev_grid": info.bev_grid, "commands": info.commands},
+            # The templates its prompts were rendered from: an agent that renders others is refused.
+            "templates": info.templates}
+
+    # --- the loop -----------------------------------------------------------------------------------------------
+
+    def run(self) -> dict:
+        """Trains to train.steps; returns the last metrics."""
+        spec, cfg = self.spec, self.cfg
+        last: dict = {"step": self.step}
+        bar = tqdm(total=cfg.steps, initial=self.step, unit="step", desc=f"pd-train {spec.kind}", file=sys.stderr,
+                   disable=spec.quiet or self.rank != 0, dynamic_ncols=True)
+        window = _Window()
+        self.model.train()
+        if (self.rank == 0 or cfg.fsdp) and self.state is None:  # a sharded model's probe is a collective
+            check_memory(spec, self.model, self.device, self.stream.lidar_input)
+        loader = iter(make_loader(self.stream))
+        while self.step < cfg.steps:
+            batch = _to(next(loader), self.device)
+            loss, parts = self._train_step(batch)
+            self.step += 1
+            window.add(len(batch["sample_id"]) * self.world, loss, parts)
+            bar.update(1)
+            bar.set_postfix(loss=f"{float(loss.detach()):.3f}")
+            if self.step % cfg.log_every == 0 or self.step == cfg.steps:
+                last = self._log(window)
+            if self.step % cfg.checkpoint_every == 0 or self.step == cfg.steps:
+                self._checkpoint(last)
+        bar.close()
+        if self.rank == 0:
+            plot_metrics(self.metrics_path, spec.out / PLOT_FILE)
+        return last
+
+    def _train_step(self, batch: dict) -> tuple[torch.Tensor, dict]:
+        """One update on the batch (and the PPO passes after it); the loss and its parts."""
+        cfg, optimizer = self.cfg, self.optimizer
         for group in optimizer.param_groups:
-            group["lr"] = learning_rate(cfg, step)
-        rollouts = []
-        with scale.autocast(device, cfg.precision):
-            if spec.kind == "driver":
-                out = {k: v.float() for k, v in net(batch).items()}
-                loss, parts = driver_loss(out, batch, cfg.waypoint_weight, cfg.control_weight,
-                                          cfg.uncertainty_weight)
+            group["lr"] = learning_rate(cfg, self.step)
+        with scale.autocast(self.device, cfg.precision):
+            if self.spec.kind == "driver":
+                loss, parts, rollouts = self._driver_loss(batch)
             else:
-                loss, aux = net(batch)
-                parts = {"mle": float(loss.detach())}
-                if cfg.rl_weight > 0:
-                    rollouts = rl.sample_rollouts(model, batch, aux, cfg.rl_samples, cfg.rl_rollouts,
-                                                  cfg.rl_max_new_tokens, generator)
-                    if not rollouts and world > 1:
-                        rollouts = [rl.null_rollout(model, batch)]  # the other ranks' passes wait for this one's
-                    rl_term, rl_parts = rl.rollout_loss(model, rollouts, aux["joint"], [r.row for r in rollouts],
-                                                        cfg.rl_clip)
-                    loss = loss + cfg.rl_weight * rl_term
-                    rl_parts.pop("rl_clip_fraction")  # 0 on the first pass: the ratio is 1
-                    parts.update(rl_parts, rl=float(rl_term.detach()))
+                loss, parts, rollouts = self._lm_loss(batch)
         if not torch.isfinite(loss):
-            raise TrainingDiverged(f"step {step + 1}: loss is {float(loss)}; lower --lr (now {cfg.lr})")
+            raise TrainingDiverged(f"step {self.step + 1}: loss is {float(loss)}; lower --lr (now {cfg.lr})")
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
         optimizer.step()
         if rollouts and cfg.rl_epochs > 1:
-            parts.update(ppo_passes(net, model, batch, rollouts, cfg, optimizer, device))
-        step += 1
-        window_samples += len(batch["sample_id"]) * world
-        window_steps += 1
-        for key, value in {"loss": float(loss.detach()), **parts}.items():
-            window[key] = window.get(key, 0.0) + value
-        bar.update(1)
-        bar.set_postfix(loss=f"{float(loss.detach()):.3f}")
-        if step % cfg.log_every == 0 or step == cfg.steps:
-            now = time.perf_counter()
-            # Means over the steps since the last line (this rank's batches).
-            last = {"step": step, **{k: v / window_steps for k, v in window.items()},
-                    "lr": optimizer.param_groups[0]["lr"],
-                    "samples_per_s": window_samples / max(now - window_start, 1e-9)}
-            window_start, window_samples, window_steps, window = now, 0, 0, {}
-            if rank == 0:
-                _append_metrics(metrics_path, last)
-        if step % cfg.checkpoint_every == 0 or step == cfg.steps:
-            if has_val:
-                val = evaluate(spec, model, device, stream.lidar_input)
-                last.update(val)
-                if rank == 0:
-                    _append_metrics(metrics_path, {"step": step, **val})
-            gathered = scale.gather_state(model, optimizer) if cfg.fsdp else None  # a collective
-            if rank == 0:
-                checkpoint.save(spec.out, step, model, optimizer, run_state, generator, gathered)
-            if world > 1:
-                dist.barrier()
-    bar.close()
-    if rank == 0:
-        plot_metrics(metrics_path, spec.out / PLOT_FILE)
-    return last
+            parts.update(ppo_passes(self.net, self.model, batch, rollouts, cfg, optimizer, self.device))
+        return loss, parts
+
+    def _driver_loss(self, batch: dict) -> tuple[torch.Tensor, dict, list]:
+        cfg = self.cfg
+        out = {k: v.float() for k, v in self.net(batch).items()}
+        loss, parts = driver_loss(out, batch, cfg.waypoint_weight, cfg.control_weight, cfg.uncertainty_weight)
+        return loss, parts, []
+
+    def _lm_loss(self, batch: dict) -> tuple[torch.Tensor, dict, list]:
+        """L_MLE, plus λ·L_rl on sampled rollouts with train.rl_weight."""
+        cfg, model = self.cfg, self.model
+        loss, aux = self.net(batch)
+        parts = {"mle": float(loss.detach())}
+        rollouts = []
+        if cfg.rl_weight > 0:
+            rollouts = rl.sample_rollouts(model, batch, aux, cfg.rl_samples, cfg.rl_rollouts, cfg.rl_max_new_tokens,
+                                          self.generator)
+            if not rollouts and self.world > 1:
+                rollouts = [rl.null_rollout(model, batch)]  # the other ranks' passes wait for this one's
+            rl_term, rl_parts = rl.rollout_loss(model, rollouts, aux["joint"], [r.row for r in rollouts],
+                                                cfg.rl_clip)
+            loss = loss + cfg.rl_weight * rl_term
+            rl_parts.pop("rl_clip_fraction")  # 0 on the first pass: the ratio is 1
+            parts.update(rl_parts, rl=float(rl_term.detach()))
+        return loss, parts, rollouts
+
+    def _log(self, window: _Window) -> dict:
+        """The window's metrics line (written by rank 0), and a new window."""
+        now = time.perf_counter()
+        # Means over the steps since the last line (this rank's batches).
+        last = {"step": self.step, **{k: v / window.steps for k, v in window.sums.items()},
+                "lr": self.optimizer.param_groups[0]["lr"],
+                "samples_per_s": window.samples / max(now - window.start, 1e-9)}
+        window.reset(now)
+        if self.rank == 0:
+            _append_metrics(self.metrics_path, last)
+        return last
+
+    def _checkpoint(self, last: dict) -> None:
+        """Validation (into `last` and the metrics), then the checkpoint."""
+        if self.has_val:
+            val = evaluate(self.spec, self.model, self.device, self.stream.lidar_input)
+            last.update(val)
+            if self.rank == 0:
+                _append_metrics(self.metrics_path, {"step": self.step, **val})
+        gathered = scale.gather_state(self.model, self.optimizer) if self.cfg.fsdp else None  # a collective
+        if self.rank == 0:
+            checkpoint.save(self.spec.out, self.step, self.model, self.optimizer, self.run_state, self.generator,
+                            gathered)
+        if self.world > 1:
+            dist.barrier()
 
 
 def ppo_passes(net: torch.nn.Module, model: MultiModalLM, batch: dict, rollouts: list, cfg,
