@@ -195,7 +195,7 @@ def observation_batch(obs: Observation, preset, geometry, device) -> dict:
     row = {"sample_id": f"eval/{obs.time}", "camera": {"bytes": obs.camera_jpeg},
            "lidar_range_cm": obs.range_cm.astype("<u2").tobytes(), "waypoints": [[0.0, 0.0]] * 4,
            "far_target": list(obs.target_point), "waypoints_valid": 0, "speed": obs.speed,
-           "command": obs.command, "steer": 0.0, "throttle": 0.0, "brake": 0.0, "uncertainty": None,
+           "command": obs.command, "steer": 0.0, "throttle": 0.0, "brake": 0.0, "error": None,
            "prev_steer": obs.last_control.steer, "prev_throttle": obs.last_control.throttle,
            "prev_brake": obs.last_control.brake}
     batch = collate([decode_row(row, preset.encoder.lidar_input, geometry, 0.0)])

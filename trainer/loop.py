@@ -20,7 +20,7 @@ import pyarrow.parquet as pq
 import torch
 import torch.distributed as dist
 from promptdrive.common.errors import BadValue, PromptDriveError
-from promptdrive.common.outputs import OutputKind, claim_output
+from promptdrive.common.outputs import OutputKind, atomic_path, claim_output, write_atomic
 from promptdrive.datasets.format import open_corpus, verify_shards
 from tqdm import tqdm
 
@@ -127,9 +127,8 @@ def lm_tokenizer(spec: RunSpec, rank: int) -> TextTokenizer:
     path = spec.out / TOKENIZER_FILE
     if rank == 0 and not path.is_file():
         tok = train_tokenizer(corpus_texts(spec.data), spec.preset.lm.vocab_size)
-        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-        tok.save(tmp)
-        os.replace(tmp, path)
+        with atomic_path(path) as tmp:
+            tok.save(str(tmp))
     if dist.is_initialized():
         dist.barrier()
     return TextTokenizer.load(path)
@@ -498,9 +497,7 @@ def _append_metrics(path: Path, row: dict) -> None:
 def _truncate_metrics(path: Path, step: int) -> None:
     """On resume, forget what was logged after the checkpoint (those steps run again)."""
     rows = [r for r in read_metrics(path) if r["step"] <= step]
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in rows))
-    os.replace(tmp, path)
+    write_atomic(path, "".join(json.dumps(r, sort_keys=True) + "\n" for r in rows))
 
 
 def plot_metrics(path: Path, png: Path) -> None:
@@ -531,10 +528,9 @@ def plot_metrics(path: Path, png: Path) -> None:
         if ax.lines:
             ax.legend()
     fig.tight_layout()
-    tmp = png.with_name(f".{png.stem}.tmp-{os.getpid()}.png")
-    fig.savefig(tmp, dpi=90)
+    with atomic_path(png) as tmp:
+        fig.savefig(tmp, dpi=90, format="png")
     plt.close(fig)
-    os.replace(tmp, png)
 
 
 PROBE_ROWS = 2  # rows of the batch that measures what one row costs in memory
