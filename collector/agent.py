@@ -57,6 +57,15 @@ class AgentOutput:
     extra: dict = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class PrivilegedView:
+    """What only a privileged diagnostic agent (`privileged = True`, evaluator/ceilings.py) is given besides the
+    Observation: the expert's plan from the current state. No agent that is scored as a driver sees it."""
+
+    waypoints: list[tuple[float, float]]  # [m] ego frame, the expert's rollout at 0.5 s steps
+    control: Control  # the expert's control at this tick
+
+
 @runtime_checkable
 class Agent(Protocol):
     def setup(self, plan: SparsePlan) -> None: ...

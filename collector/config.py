@@ -18,6 +18,9 @@ from .towns import TOWNS, towns_of
 
 ROUTE_LENGTH_SPREAD = 0.25  # each route's length is drawn within ±25 % of the requested mean
 MIN_ROUTE_LENGTH = 50.0  # [m] shorter routes cannot be planned (a route needs a start, a goal and room to stop)
+MAX_PERTURB = 0.5  # a car perturbed more than half the time shows more drift than driving
+MAX_START_OFFSET = 2.0  # [m] about half a lane: further, the car starts in the next one
+_LATER_OPTIONS = {"perturb": 0.0, "start_offset": 0.0}  # option -> default
 
 
 class ConfigError(PromptDriveError):
@@ -49,6 +52,11 @@ class CollectConfig:
     # Scenario events (collector.scenarios): none, default, or kind=rate pairs in events per km (after default, they
     # change the default rates), e.g. "default,cut_in=2".
     scenarios: str = "default"
+    # Recovery data (collector.perturbation, DART): the share of each route's time the executed control is perturbed
+    # in seeded episodes (0: none); labels stay the expert's.
+    perturb: float = 0.0
+    # [m] each route starts up to this far to the side of its lane centre, drawn per route (0: on the centre).
+    start_offset: float = 0.0
 
     def __post_init__(self) -> None:
         if self.routes <= 0:
@@ -83,6 +91,11 @@ class CollectConfig:
             scenario_rates(self.scenarios)
         except ValueError as e:
             raise ConfigError(f"--scenarios: {e}") from None
+        if not 0.0 <= self.perturb <= MAX_PERTURB:
+            raise ConfigError(f"--perturb must be a share of the route's time in [0, {MAX_PERTURB}], got "
+                              f"{self.perturb}")
+        if not 0.0 <= self.start_offset <= MAX_START_OFFSET:
+            raise ConfigError(f"--start-offset must be in [0, {MAX_START_OFFSET}] m, got {self.start_offset}")
         if self.density not in (*DENSITIES, "mixed"):
             raise ConfigError(f"--density {self.density!r} is unknown: expected one of {', '.join(DENSITIES)}, mixed")
 
@@ -91,7 +104,8 @@ class CollectConfig:
         return int(round(TICK_HZ / self.record_hz))
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        # Options added after a release are left out at their default: older runs keep their config and its hash.
+        return {k: v for k, v in asdict(self).items() if not (k in _LATER_OPTIONS and v == _LATER_OPTIONS[k])}
 
     @property
     def digest(self) -> str:

@@ -61,10 +61,13 @@ class RouteRow(Mapping):
     log_bytes: int | None = None
     log_sha256: str | None = None
     log_format_version: int | None = None
+    # Recovery data (pd-collect --perturb): the infractions that fell inside a perturbation episode; None without.
+    perturbed_infractions: int | None = None
 
     @classmethod
     def driven(cls, spec: RouteSpec, log: str, failure: str, length_m: float, frames: int, ticks: int,
-               sim_time_s: float, wall_time_s: float, score: RouteScore, agent: AgentStats | None = None) -> RouteRow:
+               sim_time_s: float, wall_time_s: float, score: RouteScore, agent: AgentStats | None = None,
+               perturbed_infractions: int | None = None) -> RouteRow:
         """The row of a route that ran to its end (completed or failed) and wrote its log."""
         return cls(route=spec.index, name=spec.name, log=log, status="ok" if not failure else "failed",
                    failure=failure, simulator=spec.simulator, town=spec.town, seed=spec.seed, density=spec.density,
@@ -72,7 +75,8 @@ class RouteRow(Mapping):
                    wall_time_s=wall_time_s, route_completion=score.route_completion,
                    infraction_penalty=score.infraction_penalty, driving_score=score.driving_score,
                    driven_m=score.driven_m, outside_lanes_m=score.outside_lanes_m,
-                   infractions={k: score.counts[k] for k in INFRACTION_KINDS}, agent=agent)
+                   infractions={k: score.counts[k] for k in INFRACTION_KINDS}, agent=agent,
+                   perturbed_infractions=perturbed_infractions)
 
     @classmethod
     def crashed(cls, spec: RouteSpec, error: str, wall_time_s: float) -> RouteRow:
@@ -109,7 +113,8 @@ class RouteRow(Mapping):
     def from_columns(cls, columns: Mapping) -> RouteRow:
         """A collection's row read back (a row file's JSON: it has every column but the agent's); KeyError when a
         column is missing."""
-        plain = {f.name: columns[f.name] for f in fields(cls) if f.name not in ("infractions", "agent")}
+        plain = {f.name: columns[f.name] if f.name not in _OPTIONAL else columns.get(f.name)
+                 for f in fields(cls) if f.name not in ("infractions", "agent")}
         agent = AgentStats(**{k: columns[k] for k in _AGENT_COLUMNS}) if _AGENT_COLUMNS[0] in columns else None
         return cls(**plain, infractions={k: columns[f"{COUNT_PREFIX}{k}"] for k in INFRACTION_KINDS}, agent=agent)
 
@@ -124,4 +129,4 @@ class RouteRow(Mapping):
         return len(self.columns())
 
 
-_OPTIONAL = frozenset({"log_bytes", "log_sha256", "log_format_version"})
+_OPTIONAL = frozenset({"log_bytes", "log_sha256", "log_format_version", "perturbed_infractions"})

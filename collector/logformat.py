@@ -34,6 +34,9 @@ METADATA_SENSORS = "promptdrive.sensors"  # calibration of every sensor and the 
 # The route metadata's `labels` (JSON) of DAgger logs, whose labels are the expert's where an agent drove:
 # {"kind": DAGGER_LABELS, "beta", "waypoints": "expert_rollout"}; absent in logs whose labels are the driven ones.
 DAGGER_LABELS = "dagger"
+# Recovery data (pd-collect --perturb): {"kind": RECOVERY_LABELS, "waypoints": "expert_rollout"}; the control and
+# the waypoints are the expert's from the state reached, not the perturbed control that was applied.
+RECOVERY_LABELS = "recovery"
 WORLD_FRAME = "map"
 EGO_FRAME = "ego"
 
@@ -482,3 +485,6 @@ class Frame:
     infractions: list[dict] = field(default_factory=list)  # infractions from this frame until the next one
     camera_jpeg: bytes | None = None  # the 160×704 front camera (three 60° views side by side), JPEG
     range_cm: np.ndarray | None = None  # (beams, azimuths) uint16 LiDAR ranges [cm], 0 = no return
+    # Recovery data: the frame lies inside a perturbation episode (the route's `perturbation` metadata), so the
+    # control applied from it was not its label.
+    perturbed: bool = False

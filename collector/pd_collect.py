@@ -50,6 +50,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenarios", default=d.scenarios, help="scenario events: none | default | kind=rate,... in "
                    f"events per km (after default, they change its rates); kinds: {', '.join(SCENARIO_KINDS)}; "
                    f"default rates: {', '.join(f'{k}={v:g}' for k, v in DEFAULT_RATES.items())}")
+    p.add_argument("--perturb", type=float, default=d.perturb, help="recovery data (DART): the share of each "
+                   "route's time the executed control is perturbed in seeded 0.5-2 s episodes of steer and pedal "
+                   "offsets; every label stays the expert's at the state reached")
+    p.add_argument("--start-offset", type=float, default=d.start_offset, help="[m] each route starts up to this "
+                   "far to the side of its lane centre (drawn per route)")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no table")
     return p
 
@@ -70,6 +75,7 @@ def main(argv: list[str] | None = None) -> int:
             routes=args.routes, simulator=args.sim, towns=[t for t in args.towns.split(",") if t],
             seed=args.seed, route_length=args.route_length, record_hz=args.record_hz, density=args.density,
             sensors=args.sensors, viewable=args.viewable, expert=args.expert, scenarios=args.scenarios,
+            perturb=args.perturb, start_offset=args.start_offset,
         )
         from .collect import collect, format_table, summarise
 

@@ -88,6 +88,9 @@ class RouteLog:
         if self.tick_hz != TICK_HZ:
             raise LogError(self.path, f"recorded at {self.tick_hz} Hz; this reader's stages tick at {TICK_HZ} Hz")
         self.route = Route.from_dict(json.loads(meta[METADATA_PLAN]["route"]))
+        # Recovery data: the perturbation episodes ([start, end, steer, pedal]) of pd-collect --perturb; [] without.
+        self.perturbation = json.loads(self.metadata.get("perturbation", "{}"))
+        self.episodes = [tuple(e) for e in self.perturbation.get("episodes", [])]
 
     def frames(self, sensors: bool = True) -> Iterator[Frame]:
         """Every recorded frame in order; all messages of a frame share its timestamp. With `sensors=False` the
@@ -106,7 +109,7 @@ class RouteLog:
                         pending_infractions.append(_as_written(TOPIC_INFRACTION, json.loads(data)))
                         continue
                     if current is not None and log_time != current:
-                        yield _frame(ids, parts, pending_infractions, current)
+                        yield self._marked(_frame(ids, parts, pending_infractions, current))
                         parts, pending_infractions = {}, []
                     current = log_time
                     if topic in SENSOR_TOPICS:
@@ -116,7 +119,12 @@ class RouteLog:
         except _CUT as e:
             raise LogError(self.path, f"unreadable MCAP ({type(e).__name__}: {e})") from e
         if current is not None:
-            yield _frame(ids, parts, pending_infractions, current)
+            yield self._marked(_frame(ids, parts, pending_infractions, current))
+
+    def _marked(self, frame: Frame) -> Frame:
+        """The frame, marked perturbed where it lies inside a perturbation episode."""
+        frame.perturbed = any(start <= frame.time < end for start, end, *_ in self.episodes)
+        return frame
 
     def sensor_frames(self) -> Iterator[tuple[int, bytes | None, np.ndarray | None]]:
         """(log time [ns], camera JPEG, range image) of every frame that has either, in frame order: what `frames()`

@@ -9,16 +9,19 @@ import json
 import math
 import time as wallclock
 from collections import defaultdict
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-from . import __version__, foxglove
-from .agent import Agent, AgentOutput, Observation, SparsePlan, as_output
+from promptdrive.common.definitions import COMMAND_NAMES
 from promptdrive.common.errors import TimeLimitExceeded, time_limit
-from .backends.base import Backend
 from promptdrive.common.hashing import uniform_of
+
+from . import __version__, foxglove
+from .agent import Agent, AgentOutput, Observation, PrivilegedView, SparsePlan, as_output
+from .backends.base import Backend
 from .config import CollectConfig, RouteSpec
 from .expert import EXPERT_PRESETS, Expert, ExpertDecision
 from .geometry import gps_of, world_to_ego
@@ -26,16 +29,17 @@ from .index import AgentStats, RouteRow
 from .infractions import Infraction, InfractionMonitor
 from .labels import expert_rollout, waypoint_labels
 from .logformat import (
-    DAGGER_LABELS, LOG_FORMAT_VERSION, METADATA_PLAN, METADATA_ROUTE, METADATA_SENSORS, TOPIC_AFFORDANCES, TOPIC_AGENT,
-    TOPIC_EGO, TOPIC_EXPERT, TOPIC_INFRACTION, TOPIC_OBJECTS, TOPIC_ROUTE, TOPIC_ROUTE_MAP, TOPIC_SUMMARY,
-    TOPIC_WAYPOINTS, AgentFrame, EgoFrame, ExpertFrame, ObjectsFrame, RouteFrame, RouteSummary, rounded, to_message,
+    DAGGER_LABELS, LOG_FORMAT_VERSION, METADATA_PLAN, METADATA_ROUTE, METADATA_SENSORS, RECOVERY_LABELS,
+    TOPIC_AFFORDANCES, TOPIC_AGENT, TOPIC_EGO, TOPIC_EXPERT, TOPIC_INFRACTION, TOPIC_OBJECTS, TOPIC_ROUTE,
+    TOPIC_ROUTE_MAP, TOPIC_SUMMARY, TOPIC_WAYPOINTS, AgentFrame, EgoFrame, ExpertFrame, ObjectsFrame, RouteFrame,
+    RouteSummary, rounded, to_message,
 )
 from .perception import OBJECT_RADIUS, affordances, object_record
+from .perturbation import episode_at, perturbed, plan_episodes, shifted, start_offset
 from .roadmap import RoadMap
 from .scenarios import ScenarioDirector, plan_events, scenario_rates
 from .sensors.rig import SensorFrame, SensorRig
 from .sensors.weather import PRESETS
-from promptdrive.common.definitions import COMMAND_NAMES
 from .routes import DENSE_SPACING, Route
 from .towns import TOWNS
 from .vehicle_model import ROAD_FRICTION, BicycleModel
@@ -127,6 +131,16 @@ class _RouteRun:
         self.dagger_beta = driving.dagger_beta if driving is not None else None
         self.dagger = self.dagger_beta is not None
         self.expert_turn = False  # DAgger: the expert drives until the agent's next call
+        # Recovery data (expert collection only): perturbed episodes, a start beside the lane centre.
+        recovery = driving is None and (config.perturb > 0 or config.start_offset > 0)
+        self.episodes = plan_episodes(spec.seed, config.perturb, self.monitor.timeout) if recovery else []
+        self.offset = start_offset(spec.seed, config.start_offset) if recovery else 0.0
+        self.recovery = recovery
+        if self.offset:
+            x, y = shifted(self.ego.x, self.ego.y, self.ego.yaw, self.offset)
+            self.ego = replace(self.ego, x=x, y=y)
+        # Whose control labels a frame: the expert's where it is not what was applied (DAgger, recovery data).
+        self.expert_labels = self.dagger or recovery
         self.tick_count = 0
 
     @property
@@ -148,7 +162,8 @@ class _RouteRun:
             lap("sensors")
         applied = decision.control
         if driver is not None:
-            applied = driver.control(tick, self.ego, self.previous, self.expert.tracker.index, shot)
+            applied = driver.control(tick, self.ego, self.previous, self.expert.tracker.index, shot,
+                                     lambda: self._expert_plan(decision))
             if driver.failure:
                 return False
             if self.dagger and driver.due(tick):
@@ -156,17 +171,26 @@ class _RouteRun:
             if self.expert_turn:
                 applied = decision.control
             lap("agent")
+        elif self.episodes:
+            episode = episode_at(self.episodes, tick * self.backend.dt)
+            if episode is not None:
+                applied = perturbed(decision.control, episode, self.ego.speed)
         if tick % self.config.ticks_per_frame == 0:
             self._record_frame(decision, applied, shot)
         self._advance(applied)
         return True
 
+    def _expert_plan(self, decision: ExpertDecision) -> PrivilegedView:
+        """What a privileged diagnostic agent is given: the expert's plan from this tick's state."""
+        plan = expert_rollout(self.expert, self.model, self.ego, decision.control, self.actors, self.states)
+        return PrivilegedView(waypoints=[tuple(p) for p in plan.points], control=decision.control)
+
     def _record_frame(self, decision: ExpertDecision, applied: Control, shot: SensorFrame | None) -> None:
         """This tick's frame: its messages by topic (DAgger's label the expert's control and rollout)."""
         index, t = len(self.frames), self.tick_count * self.backend.dt
-        msgs = _frame_messages(index, t, self.ego, decision, decision.control if self.dagger else applied,
+        msgs = _frame_messages(index, t, self.ego, decision, decision.control if self.expert_labels else applied,
                                self.previous, self.route, self.roadmap, self.expert, self.actors, self.states)
-        if self.dagger:
+        if self.expert_labels:
             msgs[TOPIC_WAYPOINTS] = to_message(TOPIC_WAYPOINTS, expert_rollout(
                 self.expert, self.model, self.ego, decision.control, self.actors, self.states), frame=index)
         if self.driver is not None:
@@ -220,7 +244,17 @@ class _RouteRun:
         if self.dagger:
             meta["labels"] = json.dumps({"kind": DAGGER_LABELS, "beta": self.dagger_beta,
                                          "waypoints": "expert_rollout"})
+        if self.recovery:
+            meta["labels"] = json.dumps({"kind": RECOVERY_LABELS, "waypoints": "expert_rollout"})
+            meta["perturbation"] = json.dumps({
+                "share": self.config.perturb, "start_offset_m": round(self.offset, 3),
+                "episodes": [e.to_list() for e in self.episodes if e.start < self.tick_count * self.backend.dt],
+                "infractions": self.perturbed_infractions()}, sort_keys=True)
         return meta
+
+    def perturbed_infractions(self) -> list[str]:
+        """The kinds of the infractions that happened inside a perturbation episode (in order)."""
+        return [e.kind for e in self.events if episode_at(self.episodes, e.time) is not None]
 
     def row(self, log_path: Path, score, wall_s: float) -> RouteRow:
         """The route's row of the run's index."""
@@ -231,7 +265,8 @@ class _RouteRun:
         return RouteRow.driven(self.spec, f"routes/{log_path.name}", failure, length_m=round(self.route.length, 2),
                                frames=len(self.frames), ticks=ticks, sim_time_s=round(ticks * self.backend.dt, 3),
                                wall_time_s=round(wall_s, 3), score=score,
-                               agent=driver.stats() if driver is not None else None)
+                               agent=driver.stats() if driver is not None else None,
+                               perturbed_infractions=len(self.perturbed_infractions()) if self.recovery else None)
 
 
 def _with_scripted(actors: list[Actor], scripted: list[Actor], ego: EgoState) -> list[Actor]:
@@ -277,7 +312,8 @@ class _AgentDriver:
             self.latencies.append(wallclock.perf_counter() - started)
         return result
 
-    def control(self, tick: int, ego: EgoState, previous: Control, index: int, shot: SensorFrame | None) -> Control:
+    def control(self, tick: int, ego: EgoState, previous: Control, index: int, shot: SensorFrame | None,
+                privileged: Callable[[], PrivilegedView] | None = None) -> Control:
         if self.failure or not self.due(tick):
             return self.held
         lat, lon = gps_of(ego.x, ego.y)
@@ -288,7 +324,10 @@ class _AgentDriver:
                           gps=(lat, lon), compass=ego.yaw,
                           camera_jpeg=shot.jpeg if shot is not None else None,
                           range_cm=shot.range_cm if shot is not None else None)
-        result = self._call("act", lambda: self.agent.act(obs))
+        if getattr(self.agent, "privileged", False) and privileged is not None:  # a diagnostic, never a driver
+            result = self._call("act", lambda: self.agent.act(obs, privileged()))
+        else:
+            result = self._call("act", lambda: self.agent.act(obs))
         if result is None:
             return self.held
         try:

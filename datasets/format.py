@@ -30,7 +30,7 @@ from promptdrive.common.hashing import sha256_of
 # 3.0: tasks 2 and 3 from the base model's error data: a frame may have several rows (one per task; sample_id is
 #      the frame's, (sample_id, task) the row's); `uncertainty` became `error`, with `error_rule`, `proposal` and
 #      `deviations` beside it.
-CORPUS_VERSION = "3.1"
+CORPUS_VERSION = "3.2"
 CORPUS_FORMAT = "promptdrive-corpus"  # info.json's "format": what marks a folder as a corpus
 INFO_FILE = "info.json"
 CARD_FILE = "README.md"
@@ -75,6 +75,7 @@ SCHEMA = pa.schema([
     ("log", pa.string()),  # the frame's MCAP log, relative to source_run; its messages at log_time_ns are the frame
     ("split", pa.string()), ("task", pa.int8()),
     ("weather", pa.string()),
+    ("perturbed", pa.bool_()),  # recovery data: inside a perturbation episode (the applied control was not the label)
     # The camera as Hugging Face's Image struct: JPEG bytes (path unused).
     ("camera", pa.struct([("bytes", pa.binary()), ("path", pa.string())])),
     ("lidar_range_cm", pa.binary()),  # (beams, azimuths) uint16 little-endian cm, 0 = no return (info.json sensors)
@@ -127,6 +128,9 @@ COLUMN_DOCS: dict[str, ColumnDoc] = {
     "split": ColumnDoc("", "", "", "train, validation or test (the split rule: every frame of a route in one)"),
     "task": ColumnDoc("", "", "", "1 drive, 2 re-query, 3 correction"),
     "weather": ColumnDoc("", "", "", "the weather and lighting preset"),
+    "perturbed": ColumnDoc("", "", "", "recovery data (pd-collect --perturb): the frame lies inside a perturbation "
+                           "episode: the car applied a perturbed control, not its label; the labels are the "
+                           "expert's from the state reached"),
     "camera": ColumnDoc("(image_height, image_width, 3) JPEG (info.json `sensors.camera`)", "px",
                         "the views' optical frames, side by side", "Hugging Face's Image struct: {bytes: the JPEG, "
                         "path: null}; null without a camera"),
@@ -295,6 +299,8 @@ class CorpusInfo:
     cruise_keep: float = 1.0  # share of repetitive cruising frames kept (pd-describe --cruise-keep)
     cruise_seed: int = 0  # the seed of that down-sampling
     cruise_dropped: int = 0  # cruising frames left out
+    perturbed: str = "keep"  # 3.2: the frames inside perturbation episodes kept or dropped (pd-describe --perturbed)
+    perturbed_frames: int = 0  # 3.2: such frames in the logs described
     skipped_logs: list = field(default_factory=list)  # [{"path", "problem"}]
     shards: list = field(default_factory=list)  # [{"path", "split", "rows", "bytes", "sha256"}]
     # 2.1: what decoding the rows needs (None in a 2.0 corpus). The logs' calibration as their promptdrive.sensors
@@ -727,6 +733,8 @@ def card_text(info: CorpusInfo, name: str, statistics: list[str] | None = None) 
                                          for k, v in sorted(info.templates.items())),
              f"- sampling: cruise_keep {info.cruise_keep} (seed {info.cruise_seed}): {info.cruise_dropped} repetitive "
              "cruising frames left out" if info.cruise_keep < 1 else "- sampling: every frame kept (cruise_keep 1.0)",
+             f"- recovery data: {info.perturbed_frames} frames inside perturbation episodes (pd-collect --perturb), "
+             f"{'kept, marked in the perturbed column' if info.perturbed == 'keep' else 'dropped'}",
              f"- lidar_bev: {'filled (--bev)' if info.bev else 'null (build with --bev to fill it)'}", "",
              *statistics, "", *CONVENTIONS, "", *sensors_text(info), "", *tasks_text(info),
              "## Load it", "", "```python",

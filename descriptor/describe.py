@@ -101,10 +101,13 @@ class Sampling:
     mix: TaskMix = TaskMix()  # the tasks built, and how error frames become task-2/3 rows (descriptor/tasks.py)
     errors: tuple[Path, ...] = ()  # pd-mine folders (--errors)
     rule: ErrorRule = ErrorRule()  # which mined frames are errors
+    perturbed: str = "keep"  # recovery data's perturbed frames: keep (marked in their column) or drop
 
     def __post_init__(self) -> None:
         if not 0.0 < self.cruise_keep <= 1.0:
             raise BadValue(f"--cruise-keep must be in (0, 1], got {self.cruise_keep}")
+        if self.perturbed not in ("keep", "drop"):
+            raise BadValue(f"--perturbed {self.perturbed!r}: expected keep or drop")
         if self.mix.errors_needed and not self.errors:
             raise BadValue(f"--tasks {','.join(map(str, self.mix.tasks))}: tasks 2 and 3 are made of the base "
                            "model's error data; give --errors MINED (a pd-mine --out folder)")
@@ -203,6 +206,7 @@ def _build(run, out, logs, renderer, templates, test_towns, key, work, quiet, wo
                       templates={n: {"id": t.id, "version": t.version, "sha256": t.sha256}
                                  for n, t in renderer.templates.items()},
                       bev=sampling.bev, cruise_keep=sampling.cruise_keep, cruise_seed=sampling.cruise_seed,
+                      perturbed=sampling.perturbed,
                       sensors=calibration, bev_grid=asdict(BEV_GRID) if "lidar" in calibration else None,
                       commands={str(i): name for i, name in sorted(COMMAND_NAMES.items())},
                       waypoints={"count": N_WAYPOINTS, "dt": WAYPOINT_DT})
@@ -226,6 +230,7 @@ def _build(run, out, logs, renderer, templates, test_towns, key, work, quiet, wo
             else:
                 info.source_config_hash = part["config_hash"]
                 info.cruise_dropped += part["dropped"]
+                info.perturbed_frames += part.get("perturbed", 0)
                 for t, n in part["task_rows"].items():
                     task_rows[t] += n
                 if info.error_data is not None:
@@ -326,7 +331,7 @@ def part_key(renderer: Renderer, test_towns: tuple[str, ...], sampling: Sampling
             "schema": hashlib.sha256(PART_SCHEMA.serialize().to_pybytes()).hexdigest(),
             "template_hash": _combined_hash({n: t.sha256 for n, t in renderer.templates.items()}),
             "test_towns": sorted(test_towns), "code": _CODE_HASH[0],
-            "cruise_keep": sampling.cruise_keep, "cruise_seed": sampling.cruise_seed,
+            "cruise_keep": sampling.cruise_keep, "cruise_seed": sampling.cruise_seed, "perturbed": sampling.perturbed,
             "tasks": sampling.mix.to_dict(), "errors": errors.content_hash() if errors is not None else None}
 
 
@@ -366,7 +371,7 @@ def describe_log(job: tuple) -> dict:
         renderer = _RENDERERS[templates] = Renderer(templates)
     errors = error_data(sampling)
     record = {"key": key, "log": path.name, "log_sha256": log_sha, "split": "", "rows": 0, "sensor_frames": 0,
-              "dropped": 0, "bytes": 0, "config_hash": "", "problem": "",
+              "dropped": 0, "perturbed": 0, "bytes": 0, "config_hash": "", "problem": "",
               "task_rows": {str(t): 0 for t in sampling.mix.tasks},
               "error_counts": {"frames": 0, "error_frames": 0, "error_rows": 0, "keep_rows": 0}}
     tmp = temporary_name(part)
@@ -380,6 +385,9 @@ def describe_log(job: tuple) -> dict:
             rows = []
             for frame in log.frames(sensors=False):  # the parent copies them from the log (full_batches)
                 facts = facts_of(frame)
+                record["perturbed"] += frame.perturbed
+                if frame.perturbed and sampling.perturbed == "drop":
+                    continue
                 if not sampling.keeps(facts):
                     record["dropped"] += 1
                     continue
@@ -490,7 +498,7 @@ def corpus_row(frame: Frame, facts: Facts, text: Rendered, split: str, has_senso
     return {
         "sample_id": facts.sample_id, "run": frame.run, "route": frame.route, "town": frame.town,
         "frame": frame.index, "log_time_ns": frame.log_time_ns, "log": log, "split": split, "task": task,
-        "weather": frame.weather,
+        "weather": frame.weather, "perturbed": frame.perturbed,
         "has_sensors": has_sensors,
         "speed": e.speed, "accel": e.accel, "yaw_rate": e.yaw_rate, "x": e.x, "y": e.y, "yaw": e.yaw,
         "latitude": e.latitude, "longitude": e.longitude, "speed_limit": e.speed_limit, "target_speed": e.target_speed,

@@ -37,6 +37,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cruise-keep", type=float, default=1.0, help="share of repetitive cruising frames kept, "
                    "drawn from --cruise-seed and the sample id (1: keep every frame)")
     p.add_argument("--cruise-seed", type=int, default=0, help="seed of the --cruise-keep down-sampling")
+    p.add_argument("--perturbed", default="keep", help="recovery data (pd-collect --perturb): keep the frames inside "
+                   "perturbation episodes (marked in the perturbed column) or drop them")
     p.add_argument("--tasks", default="1", help="tasks to build: 1 (drive), 2 (re-query), 3 (correction); 2 and 3 "
                    "need --errors (docs/corpus.md, Tasks 2 and 3)")
     p.add_argument("--errors", action="append", type=Path, default=[], metavar="MINED",
@@ -101,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
             raise BadValue(f"--tasks {args.tasks}: expected task numbers like 1,2,3") from None
         mix = TaskMix(tasks, parse_mix(args.mix), args.error_share, args.keep_share, args.task_seed)
         sampling = Sampling(args.bev, args.cruise_keep, args.cruise_seed, mix, tuple(p.resolve() for p in args.errors),
-                            parse_rule(args.error_rule))
+                            parse_rule(args.error_rule), args.perturbed)
         from promptdrive.common.engine import check_engine
 
         check_engine(args.engine, args.ray_address)

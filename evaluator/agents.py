@@ -22,7 +22,7 @@ class AgentProblem(PromptDriveError, ValueError):
 class AgentSpec:
     """What pd-eval was asked to run; recorded in the results, and used to resume."""
 
-    name: str  # expert | driver | lm | driver+lm | module:Class
+    name: str  # a KINDS name (expert, rule, rule+lights, expert-waypoints, driver, lm, driver+lm) | module:Class
     ckpt: str | None = None  # driver, driver+lm: the driver's; lm: the LM's
     device: str = "cpu"
     lm_ckpt: str | None = None  # driver+lm: the LM that corrects the driver
@@ -58,15 +58,38 @@ class _Kind:
     ckpt: str | None = None  # the pd-train kind its --ckpt holds; None: it loads no checkpoint
     lm_ckpt: bool = False  # it needs --lm-ckpt
     templates: bool = False  # it renders prompts (--templates)
+    privileged: bool = False  # a diagnostic given the expert's plan (evaluator/ceilings.py), never a driver
+
+
+def _rule(spec: AgentSpec) -> Agent:
+    from .rule_agents import RuleAgent
+
+    return RuleAgent()
+
+
+def _rule_lights(spec: AgentSpec) -> Agent:
+    from .rule_agents import RuleLightsAgent
+
+    return RuleLightsAgent()
+
+
+def _expert_waypoints(spec: AgentSpec) -> Agent:
+    from .ceilings import ExpertWaypointsAgent
+
+    return ExpertWaypointsAgent()
 
 
 KINDS = {
     "expert": _Kind(lambda spec: None),  # the route runner's own
+    "rule": _Kind(_rule),
+    "rule+lights": _Kind(_rule_lights),
+    "expert-waypoints": _Kind(_expert_waypoints, privileged=True),
     "driver": _Kind(_driver, ckpt="driver"),
     "lm": _Kind(_lm, ckpt="lm", templates=True),
     "driver+lm": _Kind(_driver_lm, ckpt="driver", lm_ckpt=True, templates=True),
 }
 BUILTIN = tuple(KINDS)
+PRIVILEGED = tuple(name for name, kind in KINDS.items() if kind.privileged)
 MODELS = tuple(name for name, kind in KINDS.items() if kind.ckpt)  # the agents that load checkpoints (once per worker)
 
 
@@ -80,7 +103,7 @@ def check_spec(spec: AgentSpec) -> None:
     if spec.templates and not (kind is not None and kind.templates):
         raise AgentProblem(f"--templates {spec.templates}: only the lm and driver+lm agents render prompts")
     if kind is None and ":" not in spec.name:
-        raise AgentProblem(f"--agent {spec.name!r}: expected expert, driver, lm, driver+lm or module:Class")
+        raise AgentProblem(f"--agent {spec.name!r}: expected {', '.join(KINDS)} or module:Class")
     make_agent(spec)
 
 

@@ -11,6 +11,7 @@ from pathlib import Path
 from promptdrive.common.definitions import INFRACTIONS
 from promptdrive.common.errors import PromptDriveError
 
+from .agents import PRIVILEGED
 from .run import RESULTS_FILE
 
 COLLISIONS = tuple(k.leaderboard for k in INFRACTIONS.values() if k.name.startswith("collision_"))
@@ -37,6 +38,8 @@ def _load(evals: list[Path]) -> list[dict]:
 def _method(meta: dict) -> str:
     """The agent's name, with the expert's version where the results record it."""
     name = meta["agent"]["name"]
+    if name in PRIVILEGED:
+        return f"{name} (privileged)"
     return f"{name} v{meta['expert_version']}" if name == "expert" and "expert_version" in meta else name
 
 

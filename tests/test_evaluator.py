@@ -175,7 +175,8 @@ def test_table_prints_one_row_per_evaluation_and_saves_plots(expert_eval, tmp_pa
 @pytest.mark.parametrize("argv, needle", [
     (["run", "--agent", "expert", "--bench", "nope"], "--bench 'nope': expected one of"),
     (["run", "--agent", "expert", "--seeds", "0"], "--seeds must be at least 1"),
-    (["run", "--agent", "nope"], "--agent 'nope': expected expert, driver, lm, driver+lm or module:Class"),
+    (["run", "--agent", "nope"], "--agent 'nope': expected expert, rule, rule+lights, expert-waypoints, driver, "
+                                 "lm, driver+lm or module:Class"),
     (["table", "garbled"], "results.json: unreadable"),
 ])
 def test_bad_input_exits_2_and_names_it(tmp_path, capsys, argv, needle):
@@ -484,3 +485,25 @@ def test_driver_plus_lm_drives_closed_loop_and_counts_its_corrections(tiny_lm, t
     assert main(["run", "--agent", "driver+lm", "--ckpt", str(tiny_driver), "--bench", "smoke",
                  "--out", str(tmp_path / "x")]) == 2
     assert "needs --lm-ckpt" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_the_rule_floors_and_the_controller_ceiling_run_through_pd_eval(tmp_path, capsys):
+    # smoke's grid-v1 route: its first light is red when the car comes; the plain rule knows no lights.
+    from dataclasses import replace
+
+    from promptdrive.evaluator.agents import AgentSpec
+    from promptdrive.evaluator.run import evaluate
+    from promptdrive.evaluator.table import table
+
+    bench = replace(SMOKE, routes=SMOKE.routes[1:2])
+    scored = {}
+    for name in ("rule", "rule+lights", "expert-waypoints"):
+        results = evaluate(bench, AgentSpec(name), [0], tmp_path / name, workers=1, quiet=True)
+        record = results["_checkpoint"]["records"][0]
+        scored[name] = record
+        assert record["scores"]["score_route"] == 100.0, (name, record["status"])
+    assert scored["rule"]["infractions"]["red_light"] and not scored["rule+lights"]["infractions"]["red_light"]
+    assert scored["expert-waypoints"]["scores"]["score_composed"] >= 90.0  # the controller is not what fails
+    text = table([tmp_path / n for n in scored])
+    assert "expert-waypoints (privileged)" in text and "rule+lights" in text

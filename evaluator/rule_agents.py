@@ -1,0 +1,126 @@
+"""Closed-loop floors: hand-written agents that read only an Observation, as a learned one does (docs/evaluation.md).
+
+`rule`: pure pursuit towards the observation's target point at a cruise speed (slower where the command turns),
+braking for LiDAR returns in the corridor the car is about to sweep. It knows no traffic light.
+`rule+lights`: the same, and it stops for a red or yellow lamp that the camera shows on the right of its lane ahead:
+the lamp's pixels are found by colour, wholly above the horizon (a head hangs higher than the camera; a stop
+sign's plate, a lane marking or a car's light reach below it), and its place in the ego frame follows from the
+recorded camera calibration and the head's known height (its top's row, by a pinhole's similar triangles), as a
+person reading the image would judge it. Both drive through the waypoint controller the driver uses, so they
+share its dynamics.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from promptdrive.collector.agent import AgentOutput, Observation, SparsePlan
+from promptdrive.collector.sensors.codecs import (
+    CameraLayout, LidarSpec, decode_jpeg, decode_ranges, points_from_ranges,
+)
+from promptdrive.collector.world import Control
+from promptdrive.common.controller import WaypointController
+from promptdrive.common.definitions import N_WAYPOINTS, WAYPOINT_DT
+
+CRUISE_SPEED = 6.5  # [m/s] the paper's CARLA expert's
+TURN_SPEED = 4.0  # [m/s] while the command is a turn
+TURN_COMMANDS = ("left", "right")
+STOP_GAP = 4.0  # [m] from the front bumper to what it stops for
+DECEL = 2.5  # [m/s^2] the speed it may still have at a gap: sqrt(2 · DECEL · (gap − STOP_GAP))
+FRONT = 2.4  # [m] the front bumper ahead of the ego's centre
+CORRIDOR_HALF_WIDTH = 1.3  # [m] the car's half width and a margin
+CORRIDOR_LENGTH = 30.0  # [m] ahead of the front bumper
+OBSTACLE_HEIGHTS = (0.3, 2.2)  # [m] above the ground: not the road, not a sign overhead
+LAMP_TOP_ABOVE_CAMERA = 1.0  # [m] a light head's top (3.3 m, the renderer's LIGHT_HEAD) above the camera (2.3 m)
+LAMP_MIN_PIXELS = 6  # a lamp blob smaller than this is too far to judge
+LAMP_RIGHT = (-9.0, 0.5)  # [m] lateral band (ego frame, y left) where the ego's own light stands: its kerb side
+LAMP_REACH = 40.0  # [m] ahead, farther lamps are not stopped for yet
+LAMP_STOP_BEFORE = 1.5  # [m] the stop line lies about this far before the light's pole
+
+
+class RuleAgent:
+    """Target-point pursuit with LiDAR braking (module docstring)."""
+
+    lights = False
+
+    def setup(self, plan: SparsePlan) -> None:
+        self.lidar = LidarSpec.from_calibration(plan.calibration["lidar"]) if "lidar" in plan.calibration else None
+        camera = plan.calibration.get("camera")
+        self.camera = (CameraLayout.from_calibration(camera), camera["cameras"]) if camera and self.lights else None
+        self.controller = WaypointController()
+
+    def act(self, obs: Observation) -> AgentOutput:
+        tx, ty = obs.target_point
+        # Pure pursuit: the arc through the ego and the target point, of curvature 2·y / d².
+        curvature = 2.0 * ty / max(tx * tx + ty * ty, 1.0)
+        speed = TURN_SPEED if obs.command in TURN_COMMANDS else CRUISE_SPEED
+        gaps = [self._obstacle_gap(obs, curvature)]
+        if self.camera is not None:
+            gaps.append(self._lamp_gap(obs))
+        gap = min(g for g in gaps if g is not None) if any(g is not None for g in gaps) else None
+        if gap is not None:
+            speed = min(speed, math.sqrt(2.0 * DECEL * max(gap - STOP_GAP, 0.0)))
+        step = speed * WAYPOINT_DT
+        waypoints = [_on_arc(step * (k + 1), curvature) for k in range(N_WAYPOINTS)]
+        if speed < 0.5:  # hold: zero-length waypoints make the controller brake
+            waypoints = [(0.0, 0.0)] * N_WAYPOINTS
+        return AgentOutput(Control(*self.controller.control(waypoints, obs.speed)), waypoints=waypoints,
+                           extra={"gap_m": None if gap is None else round(gap, 2)})
+
+    def _obstacle_gap(self, obs: Observation, curvature: float) -> float | None:
+        """The gap [m] from the front bumper to the nearest LiDAR return in the corridor along the arc."""
+        if self.lidar is None or obs.range_cm is None:
+            return None
+        p = points_from_ranges(self.lidar, decode_ranges(obs.range_cm))
+        low, high = OBSTACLE_HEIGHTS
+        ahead = p[(p[:, 0] > FRONT) & (p[:, 0] < FRONT + CORRIDOR_LENGTH) & (p[:, 2] > low) & (p[:, 2] < high)]
+        if not len(ahead):
+            return None
+        offset = ahead[:, 1] - 0.5 * curvature * ahead[:, 0] ** 2  # lateral distance from the arc (small angles)
+        inside = ahead[np.abs(offset) < CORRIDOR_HALF_WIDTH]
+        return float(inside[:, 0].min() - FRONT) if len(inside) else None
+
+    def _lamp_gap(self, obs: Observation) -> float | None:
+        """The gap [m] from the front bumper to the stop line of a red or yellow lamp on the ego's kerb side."""
+        if obs.camera_jpeg is None:
+            return None
+        layout, cameras = self.camera
+        image = decode_jpeg(obs.camera_jpeg, layout)
+        if image is None:
+            return None
+        hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
+        hue, sat, val = hsv[..., 0], hsv[..., 1], hsv[..., 2]
+        lit = (sat > 150) & (val > 150) & ((hue < 8) | (hue > 172) | ((hue > 15) & (hue < 35)))  # red or amber
+        n, _, stats, _ = cv2.connectedComponentsWithStats(lit.astype(np.uint8))
+        nearest = None
+        for left, top, width, height, area in stats[1:n]:
+            u = left + width / 2.0
+            view = next(c for c in cameras if c["column_offset"] <= u < c["column_offset"] + c["width"])
+            if area < LAMP_MIN_PIXELS or top + height > view["cy"] + 1 or view["cy"] - top < 2:
+                continue  # too small, or reaching below the horizon: not a light head
+            forward = view["fy"] * LAMP_TOP_ABOVE_CAMERA / (view["cy"] - top)  # along the view's axis
+            left_m = (view["cx"] - (u - view["column_offset"])) * forward / view["fx"]
+            yaw = math.radians(view["yaw_deg"])
+            x = view["position"][0] + math.cos(yaw) * forward - math.sin(yaw) * left_m
+            y = view["position"][1] + math.sin(yaw) * forward + math.cos(yaw) * left_m
+            if LAMP_RIGHT[0] < y < LAMP_RIGHT[1] and FRONT < x < LAMP_REACH:
+                gap = x - LAMP_STOP_BEFORE - FRONT + STOP_GAP  # stop at the line, not STOP_GAP before it
+                nearest = gap if nearest is None else min(nearest, gap)
+        return nearest
+
+
+class RuleLightsAgent(RuleAgent):
+    """`rule` that also stops for the red and yellow lamps its camera shows (module docstring)."""
+
+    lights = True
+
+
+def _on_arc(s: float, curvature: float) -> tuple[float, float]:
+    """The point at arc length s [m] along a circle of `curvature` [1/m] tangent to the ego's heading."""
+    if abs(curvature) < 1e-6:
+        return (s, 0.0)
+    angle = s * curvature
+    return (math.sin(angle) / curvature, (1.0 - math.cos(angle)) / curvature)
