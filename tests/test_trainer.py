@@ -595,3 +595,53 @@ def test_cached_generation_is_the_greedy_continuation(corpus):
             logits = model.logits(torch.tensor([ctx + cont]), joint[i:i + 1])[0]
         logits[:, model.banned] = -math.inf
         assert logits[len(ctx) - 1:-1].argmax(-1).tolist() == cont
+
+
+def test_keyframes_are_where_the_experts_action_changes():
+    from promptdrive.trainer.data import is_keyframe
+
+    assert is_keyframe(0.0, 0.4, 0.0, 1.0)  # drives off from a stop
+    assert is_keyframe(5.0, 0.0, 0.6, 0.0)  # starts braking
+    assert is_keyframe(5.0, 0.3, 0.0, 0.5)  # stops braking
+    assert not is_keyframe(0.0, 0.0, 1.0, 1.0)  # a held stop
+    assert not is_keyframe(6.0, 0.4, 0.0, 0.0)  # cruising
+
+
+def test_the_keyframe_weight_counts_keyframe_rows_that_many_times():
+    from promptdrive.trainer.driver import driver_loss
+
+    gen = torch.Generator().manual_seed(0)
+    out = {"waypoints": torch.rand(4, 4, 2, generator=gen), "controls": torch.rand(4, 3, generator=gen),
+           "uncertainty_logit": torch.zeros(4)}
+    batch = {"waypoints": torch.rand(4, 4, 2, generator=gen), "controls": torch.rand(4, 3, generator=gen),
+             "waypoints_valid": torch.tensor([4, 4, 4, 0]), "uncertainty": -torch.ones(4),
+             "keyframe": torch.tensor([1.0, 0.0, 0.0, 1.0])}
+    plain, parts = driver_loss(out, batch)
+    assert driver_loss(out, batch, keyframe_weight=1.0)[0] == plain  # 1: the loss as it was
+    _, weighted = driver_loss(out, batch, keyframe_weight=5.0)
+    wp = (out["waypoints"] - batch["waypoints"]).abs().mean((1, 2))
+    ctl = (out["controls"] - batch["controls"]).abs().mean(1)
+    # Row 0 is a valid keyframe (5x), rows 1, 2 count once, row 3's waypoints are not valid; its controls count 5x.
+    assert weighted["waypoint_l1"] == pytest.approx(float((5 * wp[0] + wp[1] + wp[2]) / 7))
+    assert weighted["control_l1"] == pytest.approx(float((5 * ctl[0] + ctl[1] + ctl[2] + 5 * ctl[3]) / 12))
+    assert parts["waypoint_l1"] == pytest.approx(float(wp[:3].mean()))
+
+
+def test_a_driver_with_the_last_control_hidden_does_not_read_it(corpus):
+    from dataclasses import replace
+
+    from promptdrive.trainer.data import DRIVER_COLUMNS, CorpusStream
+
+    cfg = replace(PRESETS["tiny"].encoder, last_control_input=False)
+    torch.manual_seed(0)
+    model = DrivingModel(cfg).eval()
+    batch = next(iter(CorpusStream(corpus, "train", DRIVER_COLUMNS, 2, 0, 0.0, cfg.lidar_input, infinite=False,
+                                   workers=0)))
+    other = dict(batch, last_control=torch.tensor([[0.5, 0.0, 1.0], [-0.3, 1.0, 0.0]]))
+    with torch.no_grad():
+        a, b = model(batch), model(other)
+        seeing = DrivingModel(replace(cfg, last_control_input=True)).eval()
+        seeing.load_state_dict(model.state_dict())
+        c, d = seeing(batch), seeing(other)
+    assert torch.equal(a["waypoints"], b["waypoints"]) and torch.equal(a["controls"], b["controls"])
+    assert not torch.equal(c["waypoints"], d["waypoints"])  # the same weights, reading it

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import torch
-from promptdrive.common.definitions import N_WAYPOINTS, WAYPOINT_DT
+from promptdrive.common.definitions import N_WAYPOINTS, STOPPED_SPEED, WAYPOINT_DT
 from promptdrive.common.errors import PromptDriveError
 from promptdrive.collector.sensors.codecs import (
     BevGrid, CalibrationError, CameraLayout, LidarSpec, bev, decode_jpeg, decode_ranges, points_from_ranges,
@@ -231,6 +231,12 @@ def pillarize(points: np.ndarray, grid: BevGrid) -> tuple[np.ndarray, np.ndarray
     return feats, idx
 
 
+def is_keyframe(speed: float, throttle: float, brake: float, prev_brake: float) -> bool:
+    """Where the expert's action changes, which a model reading its last control cannot learn from that control
+    alone (the copycat problem): it drives off from a stop, or it starts or stops braking."""
+    return (speed < STOPPED_SPEED and throttle > 0.0) or ((brake > 0.0) != (prev_brake > 0.0))
+
+
 def target_prior(far_target: np.ndarray, speed: float) -> np.ndarray:
     """(4, 2) float32: the current speed held towards the target point (straight ahead when it is within 1 m)."""
     distance = float(np.hypot(*far_target))
@@ -288,6 +294,8 @@ def decode_row(row: dict, lidar_input: str, geometry: CorpusGeometry, degrees: f
     # The control applied at the previous tick: what the car knows before it acts (the steer turns with the ego).
     out["last_control"] = np.array([row.get("prev_steer", 0.0), row.get("prev_throttle", 0.0),
                                     row.get("prev_brake", 0.0)], dtype=np.float32)
+    out["keyframe"] = np.float32(is_keyframe(float(row["speed"]), row["throttle"], row["brake"],
+                                             row.get("prev_brake", 0.0)))
     # The uncertainty label (the base model's error data), -1 where the frame was not mined.
     out["uncertainty"] = np.float32(-1 if row.get("error") is None else row["error"])
     for key in ("system", "prompt", "target", "facts"):

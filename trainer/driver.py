@@ -33,6 +33,7 @@ class DrivingModel(nn.Module):
         self.uncertainty_head = nn.Linear(d, 1)
         nn.init.trunc_normal_(self.queries, std=0.02)
         self.residual_prior = cfg.residual_prior
+        self.last_control_input = cfg.last_control_input
         if self.residual_prior:
             # The kinematic path: the residual over the prior that speed, last control, target point and command
             # alone explain (most of the waypoints' error is how the car speeds up or slows down), learned fast;
@@ -48,8 +49,9 @@ class DrivingModel(nn.Module):
         normalised speed, target point and the last control."""
         if not self.residual_prior:
             return torch.stack([batch["speed"], batch["far_target"][:, 0] / 50, batch["far_target"][:, 1] / 50], 1)
+        last = batch["last_control"] if self.last_control_input else torch.zeros_like(batch["last_control"])
         return torch.cat([torch.stack([batch["speed"] / SPEED_SCALE, batch["far_target"][:, 0] / 50,
-                                       batch["far_target"][:, 1] / 50], 1), batch["last_control"]], 1)
+                                       batch["far_target"][:, 1] / 50], 1), last], 1)
 
     def condition(self, batch: dict) -> torch.Tensor:
         return self.command(batch["command"]) + self.measurements(self.measured(batch))
@@ -70,13 +72,18 @@ class DrivingModel(nn.Module):
 
 
 def driver_loss(out: dict, batch: dict, waypoint_weight: float = 1.0, control_weight: float = 0.5,
-                uncertainty_weight: float = 0.1) -> tuple[torch.Tensor, dict[str, float]]:
+                uncertainty_weight: float = 0.1, keyframe_weight: float = 1.0) -> tuple[torch.Tensor, dict[str, float]]:
     """L1 on the valid waypoints and on the controls, binary cross-entropy on the uncertainty label where the row
-    has one (task 1 rows do not)."""
+    has one (task 1 rows do not). A keyframe row (data.is_keyframe) counts `keyframe_weight` times in the L1s."""
     valid = batch["waypoints_valid"] > 0
     wp = (out["waypoints"] - batch["waypoints"]).abs().mean((1, 2))
-    wp_l1 = wp[valid].mean() if valid.any() else wp.sum() * 0
-    ctl_l1 = (out["controls"] - batch["controls"]).abs().mean()
+    if keyframe_weight == 1.0:
+        wp_l1 = wp[valid].mean() if valid.any() else wp.sum() * 0
+        ctl_l1 = (out["controls"] - batch["controls"]).abs().mean()
+    else:
+        weight = 1.0 + (keyframe_weight - 1.0) * batch["keyframe"]
+        wp_l1 = (wp * weight)[valid].sum() / weight[valid].sum() if valid.any() else wp.sum() * 0
+        ctl_l1 = ((out["controls"] - batch["controls"]).abs().mean(1) * weight).sum() / weight.sum()
     labelled = batch["uncertainty"] >= 0
     unc = (F.binary_cross_entropy_with_logits(out["uncertainty_logit"][labelled], batch["uncertainty"][labelled])
            if labelled.any() else out["uncertainty_logit"].sum() * 0)

@@ -323,7 +323,8 @@ class _Training:
     def _driver_loss(self, batch: dict) -> tuple[torch.Tensor, dict, list]:
         cfg = self.cfg
         out = {k: v.float() for k, v in self.net(batch).items()}
-        loss, parts = driver_loss(out, batch, cfg.waypoint_weight, cfg.control_weight, cfg.uncertainty_weight)
+        loss, parts = driver_loss(out, batch, cfg.waypoint_weight, cfg.control_weight, cfg.uncertainty_weight,
+                                  cfg.keyframe_weight)
         return loss, parts, []
 
     def _lm_loss(self, batch: dict) -> tuple[torch.Tensor, dict, list]:
@@ -437,6 +438,7 @@ def evaluate(spec: RunSpec, model: torch.nn.Module, device: torch.device, lidar_
         if spec.kind == "driver":
             with scale.autocast(device, cfg.precision):
                 out = {k: v.float() for k, v in model(batch).items()}
+            # Unweighted: validation figures compare across keyframe weights.
             loss, parts = driver_loss(out, batch, cfg.waypoint_weight, cfg.control_weight, cfg.uncertainty_weight)
             labelled = batch["uncertainty"] >= 0
             said, truth = out["uncertainty_logit"][labelled] > 0, batch["uncertainty"][labelled] > 0.5  # p >= 0.5
@@ -573,7 +575,8 @@ def check_memory(spec: RunSpec, model: torch.nn.Module, device: torch.device, li
     with scale.autocast(device, t.precision):
         if spec.kind == "driver":
             out = {k: v.float() for k, v in model(batch).items()}
-            loss, _ = driver_loss(out, batch, t.waypoint_weight, t.control_weight, t.uncertainty_weight)
+            loss, _ = driver_loss(out, batch, t.waypoint_weight, t.control_weight, t.uncertainty_weight,
+                                  t.keyframe_weight)
         else:
             loss, _ = model(batch)
     loss.backward()

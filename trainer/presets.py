@@ -38,6 +38,8 @@ class EncoderConfig:
     # The driver predicts waypoints as residuals over the speed held towards the target point, from normalised
     # measurements (False: absolute waypoints, raw speed, as checkpoints made before it).
     residual_prior: bool = False
+    # The driver reads the last applied control (with residual_prior); false hides it (zeros): the copycat ablation.
+    last_control_input: bool = True
 
 
 @dataclass(frozen=True)
@@ -77,6 +79,9 @@ class TrainConfig:
     waypoint_weight: float = 1.0  # the driver's loss: this × L1 of the valid waypoints
     control_weight: float = 0.5  # the driver's loss: + this × L1 of steer, throttle and brake
     uncertainty_weight: float = 0.1  # the driver's loss: + this × BCE of the uncertainty label, where a row has one
+    # The driver's L1s count a keyframe row (the expert drives off from a stop, or starts or stops braking) this
+    # many times (1: every row alike), against the copycat problem
+    keyframe_weight: float = 1.0
     # fp32, or bf16 autocast (the trained weights, their gradients and AdamW stay fp32; a LoRA run holds its frozen
     # LM in bf16)
     precision: str = "fp32"
@@ -147,7 +152,7 @@ class Preset:
         for name, low, high in (("lr", 0.0, 10.0), ("weight_decay", 0.0, 10.0), ("lr_final_share", 0.0, 1.0),
                                 ("grad_clip", 0.0, 1e6), ("augment_deg", 0.0, 180.0), ("rl_weight", 0.0, 1e6),
                                 ("rl_clip", 0.0, 10.0), ("waypoint_weight", 0.0, 1e6), ("control_weight", 0.0, 1e6),
-                                ("uncertainty_weight", 0.0, 1e6)):
+                                ("uncertainty_weight", 0.0, 1e6), ("keyframe_weight", 1.0, 1e6)):
             v = getattr(t, name)
             strict = name in ("lr", "grad_clip", "rl_clip")
             ok = math.isfinite(v) and (v > low if strict else v >= low) and v <= high
