@@ -7,7 +7,7 @@ Version 2 plays the default scenario events on every route (version 1 had none: 
 from __future__ import annotations
 
 import hashlib
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -15,6 +15,7 @@ from promptdrive.collector.backends.base import DENSITIES
 from promptdrive.collector.config import RouteSpec
 from promptdrive.collector.sensors.weather import PRESETS
 from promptdrive.collector.towns import TOWNS, towns_of
+from promptdrive.common.errors import BadValue
 from promptdrive.common.hashing import json_digest
 
 BENCH_SALT = 0x5EED_BE7C  # the seed sequence benchmark routes are drawn from (pd-collect's is [run seed, k])
@@ -66,6 +67,19 @@ BENCHMARKS = {
     "highway": Benchmark("highway", 2, "the highway-env scenarios, 300 m each", _routes("highway", [
         (town, 300.0, "medium", "clear_noon") for town in towns_of("highway")])),
 }
+
+
+def benchmark(text: str, flag: str = "--bench") -> Benchmark:
+    """A benchmark by name, or its first K routes as `NAME:K` (a quick check; its checksum is its own)."""
+    name, _, count = text.partition(":")
+    if name not in BENCHMARKS:
+        raise BadValue(f"{flag} {text!r}: expected one of {', '.join(BENCHMARKS)} (or NAME:K, its first K routes)")
+    bench = BENCHMARKS[name]
+    if not count:
+        return bench
+    if not count.isdigit() or not 1 <= int(count) <= len(bench.routes):
+        raise BadValue(f"{flag} {text!r}: K must be 1 to {len(bench.routes)}, the routes of {name}")
+    return replace(bench, name=text, routes=bench.routes[:int(count)])
 
 
 def traffic_seed(route: RouteSpec, eval_seed: int) -> int:

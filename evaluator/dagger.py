@@ -34,9 +34,12 @@ EVAL_DIR = "eval"
 
 
 def mine_closed_loop(bench, ckpt: str, out: Path, seeds: list[int], beta: float = 0.5, workers: int = 1,
-                     agent_hz: float = 10.0, device: str = "cpu", quiet: bool = False) -> dict:
+                     agent_hz: float = 10.0, device: str = "cpu", quiet: bool = False,
+                     eval_name: str = EVAL_DIR) -> dict:
     """Drive `bench` with the driver checkpoint under DAgger mixing `beta`, then mine the logs; returns mined.json.
-    Resumes: the evaluation resumes route by route, and the table is made again from the logs."""
+    Resumes: the evaluation resumes route by route, and the table is made again from the logs. `eval_name`: the
+    evaluation's folder in `out`, which names its runs (`<eval_name>-seedN`): DAgger iterations name theirs apart,
+    so that their sample ids differ."""
     from promptdrive.common.hashing import sha256_of
 
     from .agents import AgentSpec, trained_checkpoint
@@ -49,16 +52,16 @@ def mine_closed_loop(bench, ckpt: str, out: Path, seeds: list[int], beta: float 
     out.mkdir(parents=True, exist_ok=True)
     (out / CLOSED_LOOP_KEY).write_text(json.dumps({"checkpoint": str(path), "benchmark": bench.name, "seeds": seeds,
                                                    "beta": beta, "agent_hz": agent_hz}, sort_keys=True))
-    results = evaluate(bench, AgentSpec("driver", ckpt, device), seeds, out / EVAL_DIR, workers,
+    results = evaluate(bench, AgentSpec("driver", ckpt, device), seeds, out / eval_name, workers,
                        agent_hz=agent_hz, quiet=quiet, dagger_beta=beta)
-    table = mined_table(sorted((out / EVAL_DIR / LOGS_DIR).glob("*.mcap")))
+    table = mined_table(sorted((out / eval_name / LOGS_DIR).glob("*.mcap")))
     g = results["_checkpoint"]["global_record"]
     write_mined(out, table, {
         "kind": "closed-loop", "benchmark": bench.name, "benchmark_checksum": bench.checksum, "seeds": seeds,
         "beta": beta, "agent_hz": agent_hz, "before_infraction": int(np.sum(table.column("before_infraction"))),
         "driving_score": g.get("scores_mean", {}).get("score_composed"), "split": "closed-loop",
         "checkpoint": str(path), "checkpoint_sha256": sha256_of(Path(path) / "model.safetensors"),
-        "corpus": None, "corpus_info_sha256": None, "eval": str(out / EVAL_DIR)})
+        "corpus": None, "corpus_info_sha256": None, "eval": str(out / eval_name)})
     return read_mined(out)[0]
 
 

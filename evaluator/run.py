@@ -43,10 +43,16 @@ STATUS = {  # the route row's failure -> the leaderboard's status
 
 def _is_evaluation(folder: Path) -> bool:
     data = read_json_object(folder / RESULTS_FILE)
-    return data is not None and "_checkpoint" in data
+    if data is not None:
+        return "_checkpoint" in data
+    # One killed before its first route ended: only its logs folder, holding route logs or their temporary files.
+    logs = folder / LOGS_DIR
+    return ({p.name for p in folder.iterdir()} == {LOGS_DIR} and logs.is_dir() and not logs.is_symlink()
+            and all(p.is_file() and (p.suffix == ".mcap" or ".tmp-" in p.name) for p in logs.iterdir()))
 
 
-EVALUATION = OutputKind("evaluation", f"one holds the {RESULTS_FILE} of pd-eval", _is_evaluation)
+EVALUATION = OutputKind("evaluation", f"one holds the {RESULTS_FILE} of pd-eval (or only its logs/, of one killed "
+                        "before its first route ended)", _is_evaluation)
 
 _workers: dict = {}  # per worker process: backends by simulator, the driver agent
 

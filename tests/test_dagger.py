@@ -135,3 +135,50 @@ def test_closed_loop_mining_writes_error_data_that_describes_into_tasks(tiny_dri
     assert pd_mine(["--closed-loop", "--ckpt", ck, "--out", str(tmp_path / "x"),
                     "--beta", "1.5"]) == 2
     assert "--beta 1.5: must be in [0, 1)" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_the_dagger_loop_runs_its_iterations_and_resumes_after_a_kill(tiny_corpus, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "loop"
+    argv = [sys.executable, "-m", "promptdrive.evaluator.dagger_loop", "--run", str(tiny_corpus / "run"), "--out",
+            str(out), "--iterations", "1", "--bench", "smoke:1", "--eval-bench", "smoke:1", "--preset", "tiny",
+            "--steps", "2", "--iteration-steps", "1", "--agent-hz", "2", "--workers", "1", "--quiet"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    loop = out / "loop.json"
+    deadline = time.time() + 600
+    while time.time() < deadline and "train-0" not in (json.loads(loop.read_text())["stages"]
+                                                         if loop.is_file() else {}):
+        time.sleep(0.5)
+    proc.send_signal(signal.SIGKILL)  # mid-way: the base driver trained, its evaluation under way
+    proc.wait()
+    before = json.loads(loop.read_text())["stages"]
+    assert "train-0" in before and "mine-1" not in before
+    done = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-2000:]
+    stages = json.loads(loop.read_text())["stages"]
+    assert set(stages) == {"describe-0", "train-0", "eval-0", "mine-1", "aggregate-1", "describe-1", "train-1",
+                           "eval-1"}
+    assert all(stages[k] == v for k, v in before.items())  # what ended was not done again
+    # The aggregate holds the run's logs and the iteration's closed-loop logs, which describe into its corpus.
+    links = sorted(p.name for p in (out / "aggregate-1" / "routes").iterdir())
+    assert links == sorted([p.name for p in (tiny_corpus / "run" / "routes").glob("*.mcap")]
+                           + ["dagger1-RouteScenario_0_rep0.mcap"])
+    from promptdrive.datasets.format import open_corpus
+
+    rows0, rows1 = (sum(open_corpus(out / f"corpus-{i}").counts.values()) for i in (0, 1))
+    assert rows1 > rows0
+    state = json.loads((next((out / "driver-1").glob("step-*")) / "state.json").read_text())
+    assert state["init_from"]["path"].startswith(str(out / "driver-0"))  # fine-tuned from the last driver
+    table = (out / "dagger.md").read_text()
+    assert "| 0 | — | 2 |" in table and "| 1 | 0.5 | 3 |" in table and (out / "dagger.png").stat().st_size > 1000
+    again = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0 and json.loads(loop.read_text())["stages"] == stages  # nothing left to do
+    other = subprocess.run([*argv, "--beta", "0.3"], env=env, capture_output=True, text=True, timeout=300)
+    assert other.returncode == 2 and "a loop of other settings (beta)" in other.stderr

@@ -64,6 +64,7 @@ class RunSpec:
     device: str | None = None
     quiet: bool = False
     verify_shards: bool = True  # sha256 of every shard against info.json before training (sizes are always checked)
+    init_from: Path | None = None  # a driver's pd-train --out (or step folder) whose weights a new run starts from
 
 
 def _dist(fsdp: bool = False) -> tuple[int, int, int]:
@@ -217,8 +218,26 @@ class _Training:
         model, self.lora = build_model(spec, tokenizer)
         self.model = model.to(self.device)
         self.generator = torch.Generator().manual_seed(spec.seed + 1000 * self.rank)
+        self.init_from = self._initial_weights() if self.ckpt is None and spec.init_from is not None else None
         if self.rank == 0 and not spec.quiet and spec.kind == "lm":
             print(f"pd-train: {memory_line(spec, self.model, self.world)}", file=sys.stderr)
+
+    def _initial_weights(self) -> dict:
+        """A new run's weights from another driver's checkpoint (DAgger's next iteration fine-tunes the last);
+        the model sizes must be this run's. Returns what state.json records of it."""
+        spec = self.spec
+        if spec.kind != "driver":
+            raise checkpoint.CheckpointProblem(f"--init-from {spec.init_from}: only a driver starts from a checkpoint")
+        path = checkpoint.latest(spec.init_from) or Path(spec.init_from)
+        if not (path / "state.json").is_file():
+            raise checkpoint.CheckpointProblem(f"--init-from {spec.init_from}: no pd-train checkpoint there")
+        state = checkpoint.read_state(path)
+        checkpoint.check_compatible(path, state, {"kind": spec.kind, "preset": spec.preset.to_dict(),
+                                                  "lm_path": spec.lm_path})
+        rng = torch.get_rng_state()
+        checkpoint.load(path, self.model, None, None)
+        torch.set_rng_state(rng)  # the run's own draws, not the checkpoint's
+        return {"path": str(path), "model_sha256": state["files"]["model.safetensors"], "step": state["step"]}
 
     def _build_optimizer(self) -> None:
         """The optimiser, and on resume the checkpoint's weights, optimiser state, generator and step."""
@@ -270,6 +289,10 @@ class _Training:
             "geometry": {"sensors": info.sensors, "bev_grid": info.bev_grid, "commands": info.commands},
             # The templates its prompts were rendered from: an agent that renders others is refused.
             "templates": info.templates}
+        if self.state is not None and "init_from" in self.state:
+            self.run_state["init_from"] = self.state["init_from"]  # a resumed run started from it too
+        elif self.init_from is not None:
+            self.run_state["init_from"] = self.init_from
 
     # --- the loop -----------------------------------------------------------------------------------------------
 

@@ -36,6 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-verify-shards", action="store_true", help="skip the sha256 of every shard against "
                    "info.json at the start (for huge corpora; each shard's size is still checked)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--init-from", type=Path, default=None, help="driver: start a new run from this pd-train driver "
+                   "checkpoint's weights (its --out folder or a step folder; the same model sizes), e.g. DAgger's "
+                   "next iteration; recorded in state.json")
     p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 ... (default: the local GPU if any)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_preset_flags(p)  # --encoder.c1, --train.lr (--lr), --train.steps (--steps), ...: one per preset field
@@ -83,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
 
             require_safetensors(Path(args.lm_path))
         spec = RunSpec(args.model, args.data, args.out, preset, args.preset, args.seed, args.lm_path, args.device,
-                       args.quiet, verify_shards=not args.no_verify_shards)
+                       args.quiet, verify_shards=not args.no_verify_shards, init_from=args.init_from)
         if args.no_verify_shards and not args.quiet:
             print("pd-train: --no-verify-shards: the shards' sha256 are not checked against info.json (their sizes "
                   "are)", file=sys.stderr)
