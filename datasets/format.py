@@ -30,7 +30,7 @@ from promptdrive.common.hashing import sha256_of
 # 3.0: tasks 2 and 3 from the base model's error data: a frame may have several rows (one per task; sample_id is
 #      the frame's, (sample_id, task) the row's); `uncertainty` became `error`, with `error_rule`, `proposal` and
 #      `deviations` beside it.
-CORPUS_VERSION = "3.2"
+CORPUS_VERSION = "4.0"
 CORPUS_FORMAT = "promptdrive-corpus"  # info.json's "format": what marks a folder as a corpus
 INFO_FILE = "info.json"
 CARD_FILE = "README.md"
@@ -299,8 +299,8 @@ class CorpusInfo:
     cruise_keep: float = 1.0  # share of repetitive cruising frames kept (pd-describe --cruise-keep)
     cruise_seed: int = 0  # the seed of that down-sampling
     cruise_dropped: int = 0  # cruising frames left out
-    perturbed: str = "keep"  # 3.2: the frames inside perturbation episodes kept or dropped (pd-describe --perturbed)
-    perturbed_frames: int = 0  # 3.2: such frames in the logs described
+    perturbed: str = "keep"  # 4.0: the frames inside perturbation episodes kept or dropped (pd-describe --perturbed)
+    perturbed_frames: int = 0  # 4.0: such frames in the logs described
     skipped_logs: list = field(default_factory=list)  # [{"path", "problem"}]
     shards: list = field(default_factory=list)  # [{"path", "split", "rows", "bytes", "sha256"}]
     # 2.1: what decoding the rows needs (None in a 2.0 corpus). The logs' calibration as their promptdrive.sensors

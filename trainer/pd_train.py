@@ -30,7 +30,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", type=Path, required=True, help="a corpus folder (pd-describe --out)")
     p.add_argument("--out", type=Path, required=True, help="checkpoints, metrics.jsonl and loss.png go here")
     p.add_argument("--preset", default="tiny", help="model and training sizes: tiny (a CPU, minutes), quick (the "
-                   "tiny network's documented 15-minute CPU recipe) or paper; the settings below start from it")
+                   "tiny network's documented 15-minute CPU recipe), cpu (the driver's 40-minute two-core recipe: "
+                   "more rows, keyframes weighted; train it on recovery data) or paper; the settings below start "
+                   "from it")
     p.add_argument("--lm", dest="lm_path", default=None, help="lm: a local Hugging Face causal LM folder instead "
                    "of the small decoder")
     p.add_argument("--no-verify-shards", action="store_true", help="skip the sha256 of every shard against "

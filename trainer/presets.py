@@ -177,6 +177,14 @@ PRESETS = {
         train=TrainConfig(batch_size=16, lr=1e-3, warmup_steps=50, lr_schedule="cosine", steps=1000,
                           checkpoint_every=200, log_every=25, val_rows=1024),
     ),
+    # The CPU recipe for a driver that drives (docs/evaluation.md, issue 22): the tiny network on recovery data
+    # (pd-collect --perturb), keyframes weighted against the copycat problem, more rows than quick, one loader
+    # process beside the training one; sized for about 40 minutes on two cores.
+    "cpu": Preset(
+        encoder=_TINY_ENCODER, lm=_TINY_LM,
+        train=TrainConfig(batch_size=32, lr=1e-3, warmup_steps=50, lr_schedule="cosine", steps=1500,
+                          checkpoint_every=250, log_every=25, val_rows=1024, keyframe_weight=3.0),
+    ),
     "tiny": Preset(
         encoder=_TINY_ENCODER, lm=_TINY_LM,
         train=TrainConfig(batch_size=4, lr=1e-3, warmup_steps=5, steps=200, checkpoint_every=50, log_every=5),
