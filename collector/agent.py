@@ -59,8 +59,9 @@ class AgentOutput:
 
 @dataclass(frozen=True)
 class PrivilegedView:
-    """What only a privileged diagnostic agent (`privileged = True`, evaluator/ceilings.py) is given besides the
-    Observation: the expert's plan from the current state. No agent that is scored as a driver sees it."""
+    """What only a privileged diagnostic agent (run_route's agent_privileged, which pd-eval sets for the kinds it
+    marks privileged: evaluator/ceilings.py) is given besides the Observation: the expert's plan from the current
+    state. No agent scored as a driver sees it."""
 
     waypoints: list[tuple[float, float]]  # [m] ego frame, the expert's rollout at 0.5 s steps
     control: Control  # the expert's control at this tick

@@ -19,7 +19,7 @@ from .towns import TOWNS, towns_of
 ROUTE_LENGTH_SPREAD = 0.25  # each route's length is drawn within ±25 % of the requested mean
 MIN_ROUTE_LENGTH = 50.0  # [m] shorter routes cannot be planned (a route needs a start, a goal and room to stop)
 MAX_PERTURB = 0.5  # a car perturbed more than half the time shows more drift than driving
-MAX_START_OFFSET = 2.0  # [m] about half a lane: further, the car starts in the next one
+MAX_START_OFFSET = 1.5  # [m] a 1.9 m car this far off a 3.2 m lane's centre has a wheel over its line
 _LATER_OPTIONS = {"perturb": 0.0, "start_offset": 0.0}  # option -> default
 
 

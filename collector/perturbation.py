@@ -4,9 +4,10 @@ states off the expert's own path, while every label stays the expert's correctiv
 
 `pd-collect --perturb SHARE` plans, per route from (route seed, PERTURB_SALT), episodes of 0.5-2 s that hold a
 steer offset and a pedal offset (throttle added, or brake) until a share SHARE of the route's time limit is covered;
-`--start-offset M` starts each route up to M metres to the side of the lane centre (drawn per route). An episode
-pauses while the car stands (a stop is not a drift) and never starts in the first seconds. The plan is in the log's
-`perturbation` metadata, and a frame inside an episode is a perturbed frame (reader: `Frame.perturbation`).
+`--start-offset M` starts each route up to M metres to the side of the lane centre (drawn per route). While the
+car stands an episode applies nothing (its time runs on: a stop is not a drift), and none starts in the first
+seconds. The plan is in the log's
+`perturbation` metadata with the frames whose applied control was perturbed (reader: `Frame.perturbed`).
 """
 
 from __future__ import annotations

@@ -88,9 +88,11 @@ class RouteLog:
         if self.tick_hz != TICK_HZ:
             raise LogError(self.path, f"recorded at {self.tick_hz} Hz; this reader's stages tick at {TICK_HZ} Hz")
         self.route = Route.from_dict(json.loads(meta[METADATA_PLAN]["route"]))
-        # Recovery data: the perturbation episodes ([start, end, steer, pedal]) of pd-collect --perturb; [] without.
+        # Recovery data (pd-collect --perturb): the episodes planned ([start, end, steer, pedal]) and the frames whose
+        # applied control was a perturbed one, with that control; {} without.
         self.perturbation = json.loads(self.metadata.get("perturbation", "{}"))
         self.episodes = [tuple(e) for e in self.perturbation.get("episodes", [])]
+        self.perturbed_frames = {int(k): v for k, v in self.perturbation.get("frames", {}).items()}
 
     def frames(self, sensors: bool = True) -> Iterator[Frame]:
         """Every recorded frame in order; all messages of a frame share its timestamp. With `sensors=False` the
@@ -122,8 +124,8 @@ class RouteLog:
             yield self._marked(_frame(ids, parts, pending_infractions, current))
 
     def _marked(self, frame: Frame) -> Frame:
-        """The frame, marked perturbed where it lies inside a perturbation episode."""
-        frame.perturbed = any(start <= frame.time < end for start, end, *_ in self.episodes)
+        """The frame, marked perturbed where the control applied at its tick was a perturbed one."""
+        frame.perturbed = frame.index in self.perturbed_frames
         return frame
 
     def sensor_frames(self) -> Iterator[tuple[int, bytes | None, np.ndarray | None]]:

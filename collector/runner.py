@@ -71,12 +71,13 @@ class AgentDriving:
     hz: float = 10.0  # calls per second; its control is held in between
     timeout: float | None = None  # [s] per call; a call past it fails the route
     dagger_beta: float | None = None  # DAgger: the chance per call that the expert's control is applied instead
+    privileged: bool = False  # a diagnostic the evaluator marks as such: its act() is also given the expert's plan
 
 
 def run_route(backend: Backend, spec: RouteSpec, config: CollectConfig, run_name: str, log_path: Path,
               times: StageTimes | None = None, agent: Agent | None = None, agent_hz: float = 10.0,
               agent_timeout: float | None = None, traffic_seed: int | None = None,
-              dagger_beta: float | None = None) -> RouteRow:
+              dagger_beta: float | None = None, agent_privileged: bool = False) -> RouteRow:
     """Drive the route, write its log at `log_path` and return its row of the run's index.
 
     Without `agent` the expert drives. With one (pd-eval), the agent drives at `agent_hz` (its control held in
@@ -90,7 +91,8 @@ def run_route(backend: Backend, spec: RouteSpec, config: CollectConfig, run_name
     started = wallclock.perf_counter()
     lap = (times or StageTimes()).lap
     lap("other")
-    driving = AgentDriving(agent, agent_hz, agent_timeout, dagger_beta) if agent is not None else None
+    driving = (AgentDriving(agent, agent_hz, agent_timeout, dagger_beta, agent_privileged) if agent is not None
+               else None)
     run = _RouteRun(backend, spec, config, spec.seed if traffic_seed is None else traffic_seed, driving, lap)
     lap("start")
     while run.running and run.tick():
@@ -109,6 +111,13 @@ class _RouteRun:
         town = TOWNS[spec.town]
         route = self.route = backend.sample_route(town, spec.index, spec.seed, spec.length_m)
         self.ego = backend.start_route(town, route, traffic_seed, spec.density)
+        # Recovery data (expert collection only): perturbed episodes, a start beside the lane centre (before the
+        # first look at the world, so that frame 0 sees the car where it is).
+        recovery = self.recovery = driving is None and (config.perturb > 0 or config.start_offset > 0)
+        self.offset = start_offset(spec.seed, config.start_offset) if recovery else 0.0
+        if self.offset:
+            x, y = shifted(self.ego.x, self.ego.y, self.ego.yaw, self.offset)
+            self.ego = replace(self.ego, x=x, y=y)
         roadmap = self.roadmap = backend.roadmap(town)
         self.expert = Expert(route, dt=backend.dt, config=EXPERT_PRESETS[config.expert], roadmap=roadmap)
         self.monitor = InfractionMonitor(route, roadmap)
@@ -126,19 +135,15 @@ class _RouteRun:
         self.scripted = self.director.update(0.0, self.ego, 0.0, [], self.states)
         self.actors = _with_scripted(backend.actors(self.ego, OBJECT_RADIUS), self.scripted, self.ego)
         self.previous = Control(0.0, 0.0, 0.0)  # the control applied at the previous tick (none before the first)
-        self.driver = (_AgentDriver(driving.agent, route, self.rig, driving.hz, driving.timeout, backend.dt)
-                       if driving is not None else None)
+        self.driver = (_AgentDriver(driving.agent, route, self.rig, driving.hz, driving.timeout, backend.dt,
+                                    driving.privileged) if driving is not None else None)
         self.dagger_beta = driving.dagger_beta if driving is not None else None
         self.dagger = self.dagger_beta is not None
         self.expert_turn = False  # DAgger: the expert drives until the agent's next call
-        # Recovery data (expert collection only): perturbed episodes, a start beside the lane centre.
-        recovery = driving is None and (config.perturb > 0 or config.start_offset > 0)
         self.episodes = plan_episodes(spec.seed, config.perturb, self.monitor.timeout) if recovery else []
-        self.offset = start_offset(spec.seed, config.start_offset) if recovery else 0.0
-        self.recovery = recovery
-        if self.offset:
-            x, y = shifted(self.ego.x, self.ego.y, self.ego.yaw, self.offset)
-            self.ego = replace(self.ego, x=x, y=y)
+        self.perturbing = False  # this tick's applied control is a perturbed one
+        self.perturbed_frames: dict[int, list[float]] = {}  # frame index -> the control applied there
+        self.perturbed_events: list[str] = []  # the kinds of the infractions of perturbed ticks
         # Whose control labels a frame: the expert's where it is not what was applied (DAgger, recovery data).
         self.expert_labels = self.dagger or recovery
         self.tick_count = 0
@@ -175,6 +180,7 @@ class _RouteRun:
             episode = episode_at(self.episodes, tick * self.backend.dt)
             if episode is not None:
                 applied = perturbed(decision.control, episode, self.ego.speed)
+            self.perturbing = applied != decision.control
         if tick % self.config.ticks_per_frame == 0:
             self._record_frame(decision, applied, shot)
         self._advance(applied)
@@ -195,6 +201,8 @@ class _RouteRun:
                 self.expert, self.model, self.ego, decision.control, self.actors, self.states), frame=index)
         if self.driver is not None:
             msgs[TOPIC_AGENT] = self.driver.message(index)
+        if self.perturbing:
+            self.perturbed_frames[index] = [rounded(v, 5) for v in (applied.steer, applied.throttle, applied.brake)]
         self.lap("frame")
         if shot is not None:
             msgs.update(foxglove.sensor_messages(t, shot, self.config.viewable))
@@ -215,7 +223,10 @@ class _RouteRun:
         self.scripted = self.director.update(t, self.ego, self.expert.tracker.s, actors, self.states)
         self.actors = _with_scripted(actors, self.scripted, self.ego)
         lap("observe")
-        self.events.extend(self.monitor.update(t, self.ego, self.actors, self.states))
+        events = self.monitor.update(t, self.ego, self.actors, self.states)
+        if self.perturbing:
+            self.perturbed_events += [e.kind for e in events]
+        self.events.extend(events)
         lap("monitor")
 
     def finish(self, run_name: str, log_path: Path):
@@ -249,12 +260,9 @@ class _RouteRun:
             meta["perturbation"] = json.dumps({
                 "share": self.config.perturb, "start_offset_m": round(self.offset, 3),
                 "episodes": [e.to_list() for e in self.episodes if e.start < self.tick_count * self.backend.dt],
-                "infractions": self.perturbed_infractions()}, sort_keys=True)
+                "frames": {str(k): v for k, v in self.perturbed_frames.items()},
+                "infractions": self.perturbed_events}, sort_keys=True)
         return meta
-
-    def perturbed_infractions(self) -> list[str]:
-        """The kinds of the infractions that happened inside a perturbation episode (in order)."""
-        return [e.kind for e in self.events if episode_at(self.episodes, e.time) is not None]
 
     def row(self, log_path: Path, score, wall_s: float) -> RouteRow:
         """The route's row of the run's index."""
@@ -266,7 +274,7 @@ class _RouteRun:
                                frames=len(self.frames), ticks=ticks, sim_time_s=round(ticks * self.backend.dt, 3),
                                wall_time_s=round(wall_s, 3), score=score,
                                agent=driver.stats() if driver is not None else None,
-                               perturbed_infractions=len(self.perturbed_infractions()) if self.recovery else None)
+                               perturbed_infractions=len(self.perturbed_events) if self.recovery else None)
 
 
 def _with_scripted(actors: list[Actor], scripted: list[Actor], ego: EgoState) -> list[Actor]:
@@ -281,8 +289,9 @@ class _AgentDriver:
     """Calls an agent at its rate with what a real car has, holds its control in between, times its calls, and
     turns an exception or a timeout into the route's failure."""
 
-    def __init__(self, agent: Agent, route: Route, rig: SensorRig, hz: float, timeout: float | None, dt: float):
-        self.agent, self.route, self.timeout, self.dt = agent, route, timeout, dt
+    def __init__(self, agent: Agent, route: Route, rig: SensorRig, hz: float, timeout: float | None, dt: float,
+                 privileged: bool = False):
+        self.agent, self.route, self.timeout, self.dt, self.privileged = agent, route, timeout, dt, privileged
         self.every = max(1, int(round(1.0 / (hz * dt))))
         self.held = Control(0.0, 0.0, 1.0)  # braking until the first answer
         self.last: AgentOutput | None = None
@@ -324,7 +333,7 @@ class _AgentDriver:
                           gps=(lat, lon), compass=ego.yaw,
                           camera_jpeg=shot.jpeg if shot is not None else None,
                           range_cm=shot.range_cm if shot is not None else None)
-        if getattr(self.agent, "privileged", False) and privileged is not None:  # a diagnostic, never a driver
+        if self.privileged and privileged is not None:  # a diagnostic the evaluator marks, never a scored driver
             result = self._call("act", lambda: self.agent.act(obs, privileged()))
         else:
             result = self._call("act", lambda: self.agent.act(obs))

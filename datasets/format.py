@@ -572,8 +572,9 @@ def tasks_text(info: CorpusInfo) -> list[str]:
            "pedal, |d_steer| > steer or the 2 s waypoint's L2 > waypoint_m; with target_share, that share of the "
            "mined frames with the largest deviations)",
            f"- the paper's 20/80, read as the task of each error frame: task 2 with probability {t['task2']}, task 3 "
-           f"with {t['task3']}, drawn from the seed {t['seed']} and the sample id; read as the shares of all error "
-           f"rows, the same in expectation (here: {e.get('error_rows', 0)} error rows)",
+           f"with {t['task3']}, drawn from the seed {t['seed']} and the sample id, among the frames that can be "
+           f"re-queried (next line); the others are task 3, so task 2's share of the "
+           f"{e.get('error_rows', 0)} error rows is at most {t['task2']} (task counts above)",
            f"- a task-2 (re-query) row only where the proposal's controls and waypoints disagree by more than "
            f"{t.get('requery_above')} (Σ |own − PID|), the trigger the lm agent re-queries on; other error frames "
            "are task 3",

@@ -120,8 +120,10 @@ def write_mined(folder: Path, table: pa.Table, info: dict) -> None:
         raise ValueError(f"mined rows of schema {table.schema}, expected datasets/mined.py MINED_SCHEMA")
     info = {"format": MINED_FORMAT, "version": MINED_VERSION, **info, "rows": table.num_rows}
     missing = [k for k in INFO_KEYS if k not in info]
-    if missing or info["kind"] not in KINDS:
-        raise ValueError(f"{MINED_INFO} without {', '.join(missing)} or of kind {info.get('kind')!r}")
+    if missing:
+        raise ValueError(f"{MINED_INFO} without {', '.join(missing)}")
+    if info["kind"] not in KINDS:
+        raise ValueError(f"{MINED_INFO} of kind {info['kind']!r}, expected one of {', '.join(KINDS)}")
     with atomic_path(Path(folder) / MINED_FILE) as tmp:
         pq.write_table(table, tmp)
     write_json_atomic(Path(folder) / MINED_INFO, info)

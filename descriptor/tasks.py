@@ -4,7 +4,9 @@
 (datasets/mined.py) flags its error frames. A corpus build with `--tasks 1,2,3 --errors mined/X` then gives every
 mined frame its labels (`error`, `error_rule`, `proposal`, `deviations` on all of its rows) and renders extra rows:
 
-- an error frame becomes a task-2 row (re-query) with probability `task2` and a task-3 row (correction) otherwise,
+- an error frame becomes a task-2 row (re-query) with probability `task2` and a task-3 row (correction) otherwise
+  (a frame whose proposal's controls and waypoints agree within REQUERY_DISAGREEMENT is always task 3, or no row
+  when only task 2 is built: the lm agent would not re-query there),
   the paper's 20 % / 80 % (one reading of its "20/80"; the other, a mix of task-2 and task-3 rows at those shares
   of all error rows, is the same thing in expectation), when drawn in by `error_share`;
 - a non-error frame becomes a task-3 row whose answer keeps the proposal with probability `keep_share`, so the LM
@@ -41,7 +43,9 @@ class TaskMix:
     """Which rows a build makes of the error data; recorded in info.json and the card."""
 
     tasks: tuple[int, ...] = (TASK_DRIVE,)
-    task2: float = 0.2  # share of the error rows that are task 2 (the rest are task 3)
+    # Share of the error rows that are task 2, among the error frames whose proposal disagrees past the re-query
+    # trigger (the others are task 3): the realised task-2 share is lower, counted in info.json's task_counts
+    task2: float = 0.2
     error_share: float = 1.0  # share of the error frames that get an error row
     keep_share: float = 0.1  # share of the non-error mined frames that get a task-3 "keep it" row
     seed: int = 0

@@ -15,7 +15,7 @@ from promptdrive.common.controller import WaypointController
 
 
 class ExpertWaypointsAgent:
-    privileged = True
+    """Given the PrivilegedView only when pd-eval runs it as `--agent expert-waypoints` (agents.KINDS)."""
 
     def setup(self, plan: SparsePlan) -> None:
         self.controller = WaypointController()

@@ -89,17 +89,22 @@ class Loop:
         self.state = state
         write_json_atomic(self.out / LOOP_FILE, self.state)
 
-    def stage(self, name: str, run) -> None:
-        """Runs `run()` unless stage `name` ended before; records its wall time once it has."""
+    def stage(self, name: str, run, again: bool = False) -> None:
+        """Runs `run()` unless stage `name` ended before; records its wall time once it has. `again`: run it every
+        time (an evaluation resumes in no time, and drives again the routes the simulation crashed on)."""
         done = self.state["stages"].get(name)
-        if done is not None:
+        if done is not None and not again:
             self.say(f"{name}: done")
             return
         self.say(f"{name} ...")
         started = time.perf_counter()
         status = run()
+        if status in (130, 143):  # the stage's command was interrupted: so is the loop
+            raise KeyboardInterrupt
         if status not in (None, 0):
             raise PromptDriveError(f"stage {name} failed (exit status {status}); the same command resumes it")
+        if done is not None:
+            return
         self.state["stages"][name] = {"wall_s": round(time.perf_counter() - started, 1)}
         write_json_atomic(self.out / LOOP_FILE, self.state)
 
@@ -123,7 +128,7 @@ class Loop:
                 beta = a.beta * a.beta_decay ** (i - 1)
                 self.stage(f"mine-{i}", lambda i=i, beta=beta: mine_closed_loop(
                     self.bench, str(out / f"driver-{i - 1}"), out / f"mined-{i}", list(range(a.seeds)), beta,
-                    a.workers, a.agent_hz, quiet=a.quiet, eval_name=f"dagger{i}") and None)
+                    a.workers, a.agent_hz, quiet=a.quiet, eval_name=f"dagger{i}") and None, again=True)
                 self.stage(f"aggregate-{i}", lambda i=i: self.aggregate(i))
             self.stage(f"describe-{i}", lambda source=source, i=i: describe(
                 [str(source), "--out", str(out / f"corpus-{i}"), "--workers", str(a.workers), *quiet,
@@ -134,7 +139,7 @@ class Loop:
                  a.preset, "--steps", str(steps), "--workers", "0", *init, *quiet, *a.train_args.split()]))
             self.stage(f"eval-{i}", lambda i=i: evaluate(
                 self.eval_bench, AgentSpec("driver", str(out / f"driver-{i}")), list(range(a.eval_seeds)),
-                out / f"eval-{i}", a.workers, agent_hz=a.agent_hz, quiet=a.quiet) and None)
+                out / f"eval-{i}", a.workers, agent_hz=a.agent_hz, quiet=a.quiet) and None, again=True)
         return self.report()
 
     def aggregate(self, i: int) -> None:

@@ -92,7 +92,8 @@ def mine(data: Path, out: Path, predict, split: str = "train", batch_size: int =
     if not quiet:
         print(file=sys.stderr)
     table = pa.concat_tables([pq.read_table(p) for p in sorted(parts.glob("part-*.parquet"))])
-    info = {"kind": "offline", "corpus": str(data), "corpus_version": corpus.version,
+    info = {"kind": "offline", "checkpoint": None, "checkpoint_sha256": None, "corpus": str(data),
+            "corpus_version": corpus.version,
             "corpus_info_sha256": key["corpus_info_sha256"], "split": split,
             "frames_per_second": round(seen / max(time.perf_counter() - started, 1e-9), 1), **(source or {})}
     write_mined(out, table, info)

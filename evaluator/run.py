@@ -27,7 +27,7 @@ from promptdrive.common.outputs import OutputKind, OutputRefused, claim_output, 
 from promptdrive.collector.reader import LogError, RouteLog
 from promptdrive.common.definitions import INFRACTION_KINDS, LEADERBOARD_NAMES
 
-from .agents import MODELS, AgentSpec, make_agent
+from .agents import MODELS, PRIVILEGED, AgentSpec, make_agent
 from .benchmarks import Benchmark, traffic_seed
 
 RESULTS_FILE = "results.json"
@@ -84,7 +84,8 @@ def _eval_one(job: tuple) -> dict:
         # DAgger logs are described into a corpus: each seed's frames need their own sample ids (run/route/frame).
         run_name = Path(out).name if dagger_beta is None else f"{Path(out).name}-seed{seed}"
         row = run_route(backend, route, config, run_name, log, agent=agent, agent_hz=agent_hz,
-                        agent_timeout=agent_timeout, traffic_seed=traffic_seed(route, seed), dagger_beta=dagger_beta)
+                        agent_timeout=agent_timeout, traffic_seed=traffic_seed(route, seed), dagger_beta=dagger_beta,
+                        agent_privileged=spec.name in PRIVILEGED)
     except Exception as e:  # noqa: BLE001 - a crash of one route is recorded and the run goes on
         row = crash_row(route, e, started, _workers)
     return record_of(route, seed, spec, row, log if log.is_file() else None)

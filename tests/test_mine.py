@@ -146,10 +146,12 @@ def test_a_mined_folder_is_read_through_its_schema(tmp_path):
                        np.zeros(n), wp, np.zeros((n, 3), np.float32))
     assert table.schema == MINED_SCHEMA
     assert table.column("pid_disagreement").to_pylist() == pytest.approx([0.6] * n)
-    with pytest.raises(ValueError, match="kind"):
-        write_mined(tmp_path, table, {"kind": "guess"})
-    write_mined(tmp_path, table, {k: None for k in INFO_KEYS if k not in ("format", "version", "rows")}
-                | {"kind": "offline", "split": "train"})
+    info = {k: None for k in INFO_KEYS if k not in ("format", "version", "rows")} | {"split": "train"}
+    with pytest.raises(ValueError, match="of kind 'guess', expected one of offline, closed-loop"):
+        write_mined(tmp_path, table, info | {"kind": "guess"})
+    with pytest.raises(ValueError, match="without checkpoint_sha256"):
+        write_mined(tmp_path, table, {k: v for k, v in info.items() if k != "checkpoint_sha256"} | {"kind": "offline"})
+    write_mined(tmp_path, table, info | {"kind": "offline"})
     info, back = read_mined(tmp_path)
     assert back.equals(table) and info["rows"] == n and set(INFO_KEYS) <= set(info)
     pq.write_table(table.drop(["d_brake"]).append_column("d_brake", pa.array(["x"] * n)), tmp_path / MINED_FILE)

@@ -14,7 +14,7 @@ from promptdrive.collector.perturbation import episode_at, plan_episodes
 from promptdrive.collector.reader import RouteLog
 
 CONFIG = CollectConfig(routes=2, towns=["grid-small-v1", "grid-v1"], route_length=200.0, seed=4, sensors="none",
-                       perturb=0.3, start_offset=1.0)
+                       perturb=0.5, start_offset=1.0)
 
 
 @pytest.fixture(scope="module")
@@ -38,32 +38,31 @@ def test_the_plan_covers_the_share_and_is_seeded():
 
 
 def test_perturbed_frames_are_marked_and_carry_the_experts_labels(run):
+    from promptdrive.collector.perturbation import MOVING_SPEED, Episode, perturbed
+    from promptdrive.collector.world import Control
+
     marked = 0
     for path in logs(run):
         log = RouteLog(path)
         assert log.labels == {"kind": RECOVERY_LABELS, "waypoints": "expert_rollout"}
         with open(path, "rb") as f:
             decisions = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=[TOPIC_EXPERT])]
-        frames = list(log.frames(sensors=False))
-        episodes = log.episodes
+        episodes = [Episode(*e) for e in log.episodes]
         assert episodes and abs(log.perturbation["start_offset_m"]) <= 1.0
-        applied_differs = 0
-        for frame, nxt, decision in zip(frames, frames[1:], decisions):
-            inside = any(s <= frame.time < e for s, e, *_ in episodes)
-            assert frame.perturbed == inside
+        for frame, decision in zip(log.frames(sensors=False), decisions):
+            label = [frame.ego.steer, frame.ego.throttle, frame.ego.brake]
             # The label is the expert's control at the state reached, never the perturbed one applied.
-            assert [frame.ego.steer, frame.ego.throttle, frame.ego.brake] == pytest.approx(decision["control"],
-                                                                                          abs=1e-5)
-            ahead = [e for e in episodes if e[0] <= nxt.time - 0.05 < e[1]]
-            if ahead and nxt.ego.speed > 1.5:  # the tick before the next frame was perturbed, and the car moved
-                applied_differs += abs(nxt.ego.prev_steer - decision_steer(decisions, nxt)) > 0.04
-        marked += sum(f.perturbed for f in frames)
-        assert applied_differs > 0  # the car did drive the perturbed control
+            assert label == pytest.approx(decision["control"], abs=1e-5)
+            episode = episode_at(episodes, frame.time)
+            if frame.perturbed:
+                applied = log.perturbed_frames[frame.index]
+                want = perturbed(Control(*decision["control"]), episode, frame.ego.speed)
+                assert applied == pytest.approx([want.steer, want.throttle, want.brake], abs=2e-3)
+                assert applied != pytest.approx(label, abs=1e-3)
+            elif episode is not None:  # inside an episode the car that stands gets the expert's control
+                assert frame.ego.speed < MOVING_SPEED + 0.05
+        marked += sum(f.perturbed for f in log.frames(sensors=False))
     assert marked > 10
-
-
-def decision_steer(decisions, frame):
-    return decisions[frame.index]["control"][0]
 
 
 def test_the_same_seed_gives_the_same_logs(run, tmp_path):
@@ -76,16 +75,23 @@ def test_the_same_seed_gives_the_same_logs(run, tmp_path):
 def test_the_monitor_says_which_infractions_fell_inside_perturbations(run):
     import pyarrow.parquet as pq
 
+    from promptdrive.collector.perturbation import Episode
+
     index = {r["route"]: r for r in pq.read_table(run / "routes.parquet").to_pylist()}
+    perturbed_kinds = 0
     for path in logs(run):
         log = RouteLog(path)
-        episodes = [e for e in plan_episodes(int(log.metadata["seed"]), CONFIG.perturb, 600.0)
-                    if e.to_list() in log.perturbation["episodes"]]
-        assert len(episodes) == len(log.episodes)  # the logged plan is the seeded one, as far as the route went
-        kinds = [i["kind"] for f in log.frames(sensors=False) for i in f.infractions
-                 if episode_at(episodes, float(i["time"])) is not None]
-        assert log.perturbation["infractions"] == kinds
+        episodes = [Episode(*e) for e in log.episodes]
+        planned = [e.to_list() for e in plan_episodes(int(log.metadata["seed"]), CONFIG.perturb, 600.0)]
+        assert planned[:len(episodes)] == log.perturbation["episodes"]  # the logged plan is the seeded one
+        infractions = [i for f in log.frames(sensors=False) for i in f.infractions]
+        inside = [i["kind"] for i in infractions if episode_at(episodes, float(i["time"]) - 0.05) is not None
+                  or episode_at(episodes, float(i["time"])) is not None]
+        kinds = log.perturbation["infractions"]
+        assert all(kinds.count(k) <= inside.count(k) for k in set(kinds))  # each of them in an episode
         assert index[int(log.metadata["route"])]["perturbed_infractions"] == len(kinds)
+        perturbed_kinds += len(kinds)
+    assert perturbed_kinds > 0  # the check saw infractions of a perturbed car
 
 
 def test_an_unperturbed_config_keeps_its_hash_and_bad_values_are_refused():
@@ -94,7 +100,7 @@ def test_an_unperturbed_config_keeps_its_hash_and_bad_values_are_refused():
     assert CollectConfig(routes=2, seed=4, perturb=0.2).digest != plain.digest
     with pytest.raises(ConfigError, match=r"--perturb must be a share of the route's time in \[0, 0.5\]"):
         CollectConfig(perturb=0.9)
-    with pytest.raises(ConfigError, match=r"--start-offset must be in \[0, 2.0\] m"):
+    with pytest.raises(ConfigError, match=r"--start-offset must be in \[0, 1.5\] m"):
         CollectConfig(start_offset=-1.0)
 
 

@@ -491,8 +491,9 @@ def test_help_lists_every_preset_field_with_its_comment_type_and_the_presets_val
             assert comments[f.name], f"{section}.{f.name} has no comment to be its help"
             assert f"--{section}.{f.name} " in text and comments[f.name] in text, f.name
     assert "--encoder.c1 INT" in text and "channels after the first conv block" in text
-    assert "[int; paper 72, quick 16, tiny 16]" in text
-    assert "--train.lr FLOAT, --lr FLOAT" in text and "[float; paper 0.0003, quick 0.001, tiny 0.001]" in text
+    assert "[int; paper 72, quick 16, cpu 16, tiny 16]" in text
+    assert "--train.lr FLOAT, --lr FLOAT" in text
+    assert "[float; paper 0.0003, quick 0.001, cpu 0.001, tiny 0.001]" in text
     assert "--encoder.fusion_anchors INT INT INT INT" in text and "[4 ints; paper 5 22 8 8," in text
 
 
@@ -605,6 +606,7 @@ def test_keyframes_are_where_the_experts_action_changes():
     assert is_keyframe(5.0, 0.3, 0.0, 0.5)  # stops braking
     assert not is_keyframe(0.0, 0.0, 1.0, 1.0)  # a held stop
     assert not is_keyframe(6.0, 0.4, 0.0, 0.0)  # cruising
+    assert not is_keyframe(5.0, 0.3, 0.0, 0.5, perturbed=True)  # the brake was the perturbation's
 
 
 def test_the_keyframe_weight_counts_keyframe_rows_that_many_times():

@@ -140,7 +140,9 @@ def check_compatible(path: Path, state: dict, expected: dict) -> None:
     for section in ("encoder", "lm", "lora"):
         # A checkpoint from before a section existed had its defaults.
         default = asdict(SECTIONS[section]())
-        have, want = state["preset"].get(section, default), expected["preset"].get(section, default)
+        # Fields added later have their defaults in an older checkpoint.
+        have = {**default, **state["preset"].get(section, {})}
+        want = {**default, **expected["preset"].get(section, {})}
         diff = sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))
         if diff and (section == "encoder" or state["kind"] == "lm"):
             raise CheckpointProblem(f"{path}: model sizes differ from this run's in {section}: "

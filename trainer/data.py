@@ -38,7 +38,7 @@ PILLAR_FEATURES = 9  # x, y, z, offsets from the pillar's mean (3) and from its 
 
 DRIVER_COLUMNS = ["sample_id", "camera", "lidar_range_cm", "speed", "command", "far_target", "route_ahead",
                   "waypoints", "waypoints_valid", "steer", "throttle", "brake", "prev_steer", "prev_throttle",
-                  "prev_brake", "error", "task"]
+                  "prev_brake", "error", "task", "perturbed"]
 LM_COLUMNS = DRIVER_COLUMNS + ["system", "prompt", "target", "facts"]
 # The rows the driver trains on: task 1 (drive). A frame's re-query and correction rows (tasks 2, 3) repeat its
 # sensors and labels with another text, which only the LM reads.
@@ -231,9 +231,13 @@ def pillarize(points: np.ndarray, grid: BevGrid) -> tuple[np.ndarray, np.ndarray
     return feats, idx
 
 
-def is_keyframe(speed: float, throttle: float, brake: float, prev_brake: float) -> bool:
+def is_keyframe(speed: float, throttle: float, brake: float, prev_brake: float, perturbed: bool = False) -> bool:
     """Where the expert's action changes, which a model reading its last control cannot learn from that control
-    alone (the copycat problem): it drives off from a stop, or it starts or stops braking."""
+    alone (the copycat problem): it drives off from a stop, or it starts or stops braking. Not a perturbed frame of
+    recovery data: its last control was the perturbation's, not the expert's. (In DAgger rows the last control is
+    the driver's: a keyframe there is where the expert would brake otherwise than the driver did.)"""
+    if perturbed:
+        return False
     return (speed < STOPPED_SPEED and throttle > 0.0) or ((brake > 0.0) != (prev_brake > 0.0))
 
 
@@ -295,7 +299,7 @@ def decode_row(row: dict, lidar_input: str, geometry: CorpusGeometry, degrees: f
     out["last_control"] = np.array([row.get("prev_steer", 0.0), row.get("prev_throttle", 0.0),
                                     row.get("prev_brake", 0.0)], dtype=np.float32)
     out["keyframe"] = np.float32(is_keyframe(float(row["speed"]), row["throttle"], row["brake"],
-                                             row.get("prev_brake", 0.0)))
+                                             row.get("prev_brake", 0.0), bool(row.get("perturbed"))))
     # The uncertainty label (the base model's error data), -1 where the frame was not mined.
     out["uncertainty"] = np.float32(-1 if row.get("error") is None else row["error"])
     for key in ("system", "prompt", "target", "facts"):

@@ -139,6 +139,8 @@ class Preset:
         need(e.lidar_input in ("pillars", "bev"), "encoder.lidar_input", e.lidar_input, "expected pillars or bev")
         need(t.lr_schedule in ("constant", "cosine"), "train.lr_schedule", t.lr_schedule, "expected constant or cosine")
         need(0.0 <= e.dropout < 1.0, "encoder.dropout", e.dropout, "must be in [0, 1)")
+        need(e.last_control_input or e.residual_prior, "encoder.last_control_input", e.last_control_input,
+             f"the last control is read only with {flag_of('encoder.residual_prior')} true: nothing to hide")
         for name in ("vocab_size", "width", "layers", "heads", "max_len"):
             need(getattr(lm, name) >= 1, f"lm.{name}", getattr(lm, name), "must be at least 1")
         need(lm.width % lm.heads == 0, "lm.heads", lm.heads, f"must divide {flag_of('lm.width')} ({lm.width})")
