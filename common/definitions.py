@@ -74,6 +74,11 @@ def sample_id(run: str, route: int, index: int) -> str:
     return f"{run}/{route:05d}/{index:05d}"
 
 
+def live_sample_id(time: float) -> str:
+    """The id of what a car sees while it drives (pd-eval): it picks the template phrasings as a row's id does."""
+    return f"eval/{time:.2f}"
+
+
 # A model's own controls against the controls TransFuser's PID makes of its waypoints: the corpus's re-query prompt
 # states this sum, and the lm agent re-queries when it exceeds REQUERY_DISAGREEMENT.
 REQUERY_DISAGREEMENT = 0.3  # Σ|own − PID| over steer, throttle, brake

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from promptdrive.collector.agent import Agent, AgentOutput, Observation, SparsePlan
 from promptdrive.collector.world import Control
 from promptdrive.common.controller import WaypointController
+from promptdrive.common.definitions import live_sample_id
 from promptdrive.common.errors import PromptDriveError
 
 class AgentProblem(PromptDriveError, ValueError):
@@ -215,7 +216,7 @@ def observation_batch(obs: Observation, preset, geometry, device) -> dict:
         raise AgentProblem("the checkpoint records no sensor geometry: set the agent up with a route's plan first")
     if obs.camera_jpeg is None or obs.range_cm is None:
         raise AgentProblem("the agent needs the camera and the LiDAR (evaluate with --sensors all)")
-    row = {"sample_id": f"eval/{obs.time}", "camera": {"bytes": obs.camera_jpeg},
+    row = {"sample_id": live_sample_id(obs.time), "camera": {"bytes": obs.camera_jpeg},
            "lidar_range_cm": obs.range_cm.astype("<u2").tobytes(), "waypoints": [[0.0, 0.0]] * 4,
            "far_target": list(obs.target_point), "waypoints_valid": 0, "speed": obs.speed,
            "command": obs.command, "steer": 0.0, "throttle": 0.0, "brake": 0.0, "error": None,

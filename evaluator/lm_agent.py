@@ -22,7 +22,7 @@ from types import SimpleNamespace
 from promptdrive.collector.agent import AgentOutput, Observation, SparsePlan
 from promptdrive.collector.world import Control
 from promptdrive.common.controller import WaypointController
-from promptdrive.common.definitions import REQUERY_DISAGREEMENT, disagreement
+from promptdrive.common.definitions import REQUERY_DISAGREEMENT, disagreement, live_sample_id
 
 from .agents import AgentProblem, agent_geometry, observation_batch, trained_checkpoint
 
@@ -48,7 +48,7 @@ def context_of(obs: Observation):
     from promptdrive.descriptor.facts import f32
 
     return SimpleNamespace(
-        sample_id=f"eval/{obs.time:.2f}", speed=f32(obs.speed), prev_steer=f32(obs.last_control.steer),
+        sample_id=live_sample_id(obs.time), speed=f32(obs.speed), prev_steer=f32(obs.last_control.steer),
         prev_throttle=f32(obs.last_control.throttle), prev_brake=f32(obs.last_control.brake),
         target_x=f32(obs.target_point[0]), target_y=f32(obs.target_point[1]), command=obs.command)
 
