@@ -113,7 +113,7 @@ class RouteRow(Mapping):
     def from_columns(cls, columns: Mapping) -> RouteRow:
         """A collection's row read back (a row file's JSON: it has every column but the agent's); KeyError when a
         column is missing."""
-        plain = {f.name: columns[f.name] if f.name not in _OPTIONAL else columns.get(f.name)
+        plain = {f.name: columns[f.name] if f.name not in _LATER else columns.get(f.name)
                  for f in fields(cls) if f.name not in ("infractions", "agent")}
         agent = AgentStats(**{k: columns[k] for k in _AGENT_COLUMNS}) if _AGENT_COLUMNS[0] in columns else None
         return cls(**plain, infractions={k: columns[f"{COUNT_PREFIX}{k}"] for k in INFRACTION_KINDS}, agent=agent)
@@ -130,3 +130,4 @@ class RouteRow(Mapping):
 
 
 _OPTIONAL = frozenset({"log_bytes", "log_sha256", "log_format_version", "perturbed_infractions"})
+_LATER = frozenset({"perturbed_infractions"})  # columns a row written before they existed lacks

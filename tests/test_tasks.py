@@ -154,7 +154,8 @@ def test_error_frames_become_task_2_or_3_and_info_counts_them(tasks_corpus):
     assert info.error_data["rule"] == {"pedal": 0.2, "steer": 0.1, "waypoint_m": 1.0, "target_share": None,
                                        "infraction": True}
     card = (tasks_corpus / "README.md").read_text()
-    assert "## Tasks 2 and 3" in card and "probability 0.2" in card and "shares of all error rows" in card
+    assert "## Tasks 2 and 3" in card and "probability 0.2" in card and "share of the" in card
+    assert f"disagree by more than {REQUERY_DISAGREEMENT}" in card
 
 
 def test_every_task_2_and_3_target_parses_back_to_the_expert_action(tasks_corpus):
