@@ -12,7 +12,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from promptdrive.common.controller import CLIP_DELTA, MAX_THROTTLE, PID, SPEED_GAINS, TURN_GAINS
+from promptdrive.common.controller import (
+    AIM_DISTANCE_MIN, AIM_TIME, CLIP_DELTA, MAX_THROTTLE, MIN_STOP_DISTANCE, PID, SPEED_GAINS, TURN_GAINS, aim_angle,
+)
 from promptdrive.common.definitions import COMMANDS, STANDING_SPEED, STOPPED_SPEED, TICK_DT, light_colour
 
 from .geometry import polyline_headings, world_to_ego, wrap_angle
@@ -29,12 +31,9 @@ EXPERT_VERSION = 3
 TURN_SPEED = 4.0  # [m/s] through junction turns
 CRUISE_SPEED = 6.5  # [m/s] elsewhere, capped by the lane's limit
 COMFORT_DECEL = 2.5  # [m/s^2] planned deceleration towards a stop point
-MIN_STOP_DISTANCE = 0.1  # [m] a stop point closer than this is planned over this (no division by zero)
 
-# Lateral control: TURN_GAINS on the angle to the aim point, as a share of a right angle (InterFuser's).
-AIM_DISTANCE_MIN = 2.0  # [m] look-ahead of the aim point at rest
-AIM_TIME = 0.3  # [s] look-ahead grows with speed
-STEER_ANGLE_SCALE = 90.0  # [deg] the aim angle that steers fully
+# Lateral control: TURN_GAINS on the angle to the aim point AIM_DISTANCE_MIN + AIM_TIME × speed ahead, as a share
+# of a right angle (InterFuser's); the waypoint controller looks ahead the same way.
 
 # Longitudinal control: SPEED_GAINS on the speed error (clipped to CLIP_DELTA), at most MAX_THROTTLE.
 STOP_TARGET = 0.05  # [m/s] a target speed under this is a stop: once STOPPED_SPEED is reached, the brake holds
@@ -297,8 +296,7 @@ class Expert:
         aim_idx = min(len(route.dense) - 1, i + int(round(aim_dist / DENSE_SPACING)))
         aim_point = route.dense[aim_idx] + self.normals[aim_idx] * self._lateral(aim_idx)
         aim = world_to_ego(aim_point, ego.x, ego.y, ego.yaw)[0]
-        angle = math.degrees(math.atan2(aim[1], max(aim[0], 1e-3))) / STEER_ANGLE_SCALE
-        return float(np.clip(self.turn_pid.step(angle), -1.0, 1.0)), aim
+        return float(np.clip(self.turn_pid.step(aim_angle(aim)), -1.0, 1.0)), aim
 
     def _constraints(self, i: int, s: float, frac: float, ego: EgoState, actors: list[Actor],
                      signal_states: dict[int, str]) -> list[_Constraint]:

@@ -1,9 +1,18 @@
-"""Waypoints to controls: TransFuser's PID controller (docs/design.md, section 7), in this project's frame (x
-forward, y left, steer positive to the left), and the windowed PID it and the expert steer with.
+"""Waypoints to controls, in this project's frame (x forward, y left, steer positive to the left), and the windowed
+PID that it and the expert steer with (docs/design.md, section 7).
 
-Aim at the mean of the first two waypoints; the desired speed is |w0 − w1| / WAYPOINT_DT; brake when it is under
-0.4 m/s or the car is more than 1.1× faster; a turn PID(1.25, 0.75, 0.3) on the aim angle / 90° and a speed
-PID(5, 0.5, 1) on the clipped speed error, throttle at most 0.75.
+TransFuser's PID controller aims at the mean of the first two waypoints and brakes fully whenever the car is 1.1×
+faster than |w0 − w1| / WAYPOINT_DT. Driving the expert's own plan through it scored DS 84 on `long` against the
+expert's 93 (docs/evaluation.md): at walking pace its aim point collapses onto the car, so turns out of a stop
+start late, and its all-or-nothing brake makes creeping behind a queue a series of lurches. This one reads the
+plan the way the expert reads its route:
+
+- lateral: the aim point lies AIM_DISTANCE_MIN + AIM_TIME × speed along the polyline car → w0 → … → w3 (extended
+  along its last segment when the plan is shorter), the turn PID(1.25, 0.75, 0.3) on its angle / 90°;
+- longitudinal: the desired speed is still |w0 − w1| / WAYPOINT_DT. The throttle (at most 0.75) and, above
+  BRAKE_RATIO × desired, the brake ask for the acceleration that reaches it in BRAKE_HORIZON; where the plan stops
+  (desired under BRAKE_SPEED) the brake asks for the deceleration that stops within the plan's length, and holds
+  fully once the car is all but standing. The car's pedal figures are vehicle_model's (a test ties them).
 """
 
 from __future__ import annotations
@@ -13,7 +22,7 @@ from collections import deque
 
 import numpy as np
 
-from .definitions import WAYPOINT_DT
+from .definitions import STOPPED_SPEED, WAYPOINT_DT
 
 TURN_GAINS = (1.25, 0.75, 0.3)  # InterFuser's lateral PID (k_p, k_i, k_d), the expert's too
 SPEED_GAINS = (5.0, 0.5, 1.0)  # its speed PID
@@ -22,6 +31,16 @@ BRAKE_SPEED = 0.4  # [m/s] desired speeds under this brake
 BRAKE_RATIO = 1.1  # brake when the car is this much faster than desired
 CLIP_DELTA = 0.25  # [m/s] speed error the speed PID sees at most
 MAX_THROTTLE = 0.75
+AIM_DISTANCE_MIN = 2.0  # [m] look-ahead of the aim point at rest (the expert's too)
+AIM_TIME = 0.3  # [s] the look-ahead grows with speed
+STEER_ANGLE_SCALE = 90.0  # [deg] the aim angle that steers fully
+MIN_PLAN_LENGTH = 0.3  # [m] a plan shorter than this has no direction: steer straight
+BRAKE_HORIZON = 0.75  # [s] the brake reaches the desired speed in this (the time of |w0 − w1|'s midpoint)
+FULL_BRAKE_DECEL = 8.0  # [m/s^2] the car's deceleration at full brake (collector/vehicle_model.MAX_DECEL; tested)
+FULL_THROTTLE_ACCEL = 3.5  # [m/s^2] its acceleration from rest at full throttle (vehicle_model.MAX_ACCEL; tested)
+COAST_DECEL = 0.15  # [m/s^2] its rolling resistance (vehicle_model.ROLLING_DECEL; tested)
+MIN_STOP_DISTANCE = 0.1  # [m] a stop planned closer than this is planned over this (no division by zero)
+MIN_BRAKE = 0.05  # a brake the controller asks for is at least this (braking is never a zero pedal)
 
 
 class PID:
@@ -43,18 +62,59 @@ class WaypointController:
 
     def __init__(self) -> None:
         self.turn = PID(*TURN_GAINS)
-        self.speed = PID(*SPEED_GAINS)
 
     def control(self, waypoints, speed: float) -> tuple[float, float, float]:
         wp = np.asarray(waypoints, dtype=np.float64).reshape(-1, 2)
-        desired = float(np.linalg.norm(wp[0] - wp[1])) / WAYPOINT_DT
-        brake = desired < BRAKE_SPEED or speed / max(desired, 1e-6) > BRAKE_RATIO
-        aim = wp[:2].mean(axis=0)
-        angle = math.degrees(math.atan2(aim[1], max(aim[0], 1e-3))) / 90.0
-        steer = float(np.clip(self.turn.step(angle), -1.0, 1.0))
-        delta = float(np.clip(desired - speed, 0.0, CLIP_DELTA))
-        throttle = 0.0 if brake else float(np.clip(self.speed.step(delta), 0.0, MAX_THROTTLE))
-        return steer, throttle, 1.0 if brake else 0.0
+        path = np.vstack([np.zeros((1, 2)), wp])
+        steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
+        steer = float(np.clip(self.turn.step(_aim_angle(path, steps, speed)), -1.0, 1.0))
+        desired = float(steps[1]) / WAYPOINT_DT
+        brake = _brake(speed, desired, float(steps.sum()))
+        return steer, 0.0 if brake > 0.0 else _throttle(speed, desired), brake
+
+
+def aim_point(path: np.ndarray, steps: np.ndarray, distance: float) -> np.ndarray | None:
+    """The point `distance` along the polyline `path` (its segment lengths `steps`), extended along its last
+    segment of some length; None where the whole polyline is too short to have a direction."""
+    total = float(steps.sum())
+    if total < MIN_PLAN_LENGTH:
+        return None
+    ends = np.cumsum(steps)
+    k = int(np.searchsorted(ends, distance))
+    if k >= len(steps):  # beyond the plan: along its last segment that has a length
+        k = int(np.flatnonzero(steps > 1e-6)[-1])
+    start = ends[k] - steps[k]
+    share = (distance - start) / max(float(steps[k]), 1e-6)
+    return path[k] + share * (path[k + 1] - path[k])
+
+
+def aim_angle(aim) -> float:
+    """The turn PID's error: the angle to an aim point in the ego frame, as a share of STEER_ANGLE_SCALE."""
+    return math.degrees(math.atan2(aim[1], max(aim[0], 1e-3))) / STEER_ANGLE_SCALE
+
+
+def _aim_angle(path: np.ndarray, steps: np.ndarray, speed: float) -> float:
+    aim = aim_point(path, steps, AIM_DISTANCE_MIN + AIM_TIME * speed)
+    return 0.0 if aim is None else aim_angle(aim)
+
+
+def _throttle(speed: float, desired: float) -> float:
+    """The throttle that reaches the desired speed in BRAKE_HORIZON, against the coasting resistance."""
+    accel = (desired - speed) / BRAKE_HORIZON + COAST_DECEL
+    return float(np.clip(accel / FULL_THROTTLE_ACCEL, 0.0, MAX_THROTTLE))
+
+
+def _brake(speed: float, desired: float, plan_length: float) -> float:
+    """0 (drive), or the brake the plan asks for: its stop within its length, or its slower speed in
+    BRAKE_HORIZON."""
+    if desired < BRAKE_SPEED:
+        if speed < STOPPED_SPEED:
+            return 1.0
+        decel = speed * speed / (2.0 * max(plan_length, MIN_STOP_DISTANCE))
+        return float(np.clip(decel / FULL_BRAKE_DECEL, MIN_BRAKE, 1.0))
+    if speed > BRAKE_RATIO * desired:
+        return float(np.clip((speed - desired) / BRAKE_HORIZON / FULL_BRAKE_DECEL, MIN_BRAKE, 1.0))
+    return 0.0
 
 
 def pid_controls(waypoints: np.ndarray, speeds: np.ndarray) -> np.ndarray:

@@ -507,3 +507,19 @@ def test_the_rule_floors_and_the_controller_ceiling_run_through_pd_eval(tmp_path
     assert scored["expert-waypoints"]["scores"]["score_composed"] >= 90.0  # the controller is not what fails
     text = table([tmp_path / n for n in scored])
     assert "expert-waypoints (privileged)" in text and "rule+lights" in text
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(BENCHMARKS))
+def test_the_expert_drives_every_route_of_every_shipped_benchmark(name, tmp_path):
+    """A benchmark whose routes the expert cannot finish caps every agent's score (the highway benchmark's
+    intersection route once crashed for every agent, the expert's 75.0 its ceiling)."""
+    from promptdrive.evaluator.agents import AgentSpec
+    from promptdrive.evaluator.run import evaluate
+
+    results = evaluate(BENCHMARKS[name], AgentSpec("expert"), [0], tmp_path, workers=2, sensors="none", quiet=True)
+    records = results["_checkpoint"]["records"]
+    assert len(records) == len(BENCHMARKS[name].routes)
+    for record in records:
+        assert not record["failure"], (record["route_id"], record["town"], record["failure"])
+        assert record["scores"]["score_route"] == 100.0, (record["route_id"], record["status"])

@@ -156,6 +156,9 @@ class _Scripted(_Placed):
     def __init__(self, road, actor: Actor):
         super().__init__(road, _to_world([actor.x, actor.y]), -actor.yaw, actor.speed)
         self.LENGTH, self.WIDTH = actor.length, actor.width
+        # intersection-v0 reads every vehicle's route each step and clears those whose route is None: a scripted
+        # vehicle has none of highway-env's, and stays until its script ends.
+        self.route: list = []
 
 
 class _Traffic(IDMVehicle):

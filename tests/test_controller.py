@@ -1,0 +1,113 @@
+"""The waypoint controller (common/controller.py): its look-ahead geometry, its brake, and a closed loop through the
+real bicycle model that every backend moves the ego with."""
+
+import math
+
+import numpy as np
+import pytest
+
+from promptdrive.collector import expert, vehicle_model
+from promptdrive.collector.vehicle_model import BicycleModel
+from promptdrive.collector.world import Control, EgoState
+from promptdrive.common import controller
+from promptdrive.common.controller import WaypointController, aim_point
+from promptdrive.common.definitions import N_WAYPOINTS, WAYPOINT_DT
+
+TICKS_PER_CALL = 2  # the agent's 10 Hz against the simulation's 20 Hz (pd-eval run --agent-hz)
+
+
+def straight(speed: float) -> list[tuple[float, float]]:
+    return [(speed * WAYPOINT_DT * (k + 1), 0.0) for k in range(N_WAYPOINTS)]
+
+
+def test_the_controller_shares_the_cars_brake_and_the_experts_look_ahead():
+    assert controller.FULL_BRAKE_DECEL == vehicle_model.MAX_DECEL
+    assert controller.FULL_THROTTLE_ACCEL == vehicle_model.MAX_ACCEL
+    assert controller.COAST_DECEL == vehicle_model.ROLLING_DECEL
+    assert expert.AIM_DISTANCE_MIN is controller.AIM_DISTANCE_MIN and expert.AIM_TIME is controller.AIM_TIME
+
+
+def test_the_aim_point_lies_along_the_plan_and_beyond_its_end():
+    path = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [1.0, 2.0]])
+    steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    assert aim_point(path, steps, 0.5) == pytest.approx([0.5, 0.0])
+    assert aim_point(path, steps, 1.5) == pytest.approx([1.0, 0.5])  # round the corner, not across it
+    assert aim_point(path, steps, 4.0) == pytest.approx([1.0, 3.0])  # extended along the last segment
+    standing = np.zeros((5, 2))
+    assert aim_point(standing, np.zeros(4), 2.0) is None
+
+
+def test_a_turn_out_of_a_stop_steers_before_the_car_moves():
+    """Creeping into a left turn: the first waypoints lie within a metre, the turn after them. TransFuser's aim
+    (the mean of w0 and w1) is straight ahead; this one reads the turn."""
+    creeping_left = [(0.2, 0.0), (0.8, 0.05), (1.8, 0.5), (2.6, 1.6)]
+    steer, throttle, brake = WaypointController().control(creeping_left, 0.0)
+    assert steer > 0.1 and throttle > 0.0 and brake == 0.0
+    steer, _, _ = WaypointController().control([(x, -y) for x, y in creeping_left], 0.0)
+    assert steer < -0.1
+
+
+@pytest.mark.parametrize("speed, plan, expected", [
+    (6.0, straight(6.0), 0.0),  # on the plan: no brake
+    (6.0, straight(5.0), (6.0 - 5.0) / controller.BRAKE_HORIZON / vehicle_model.MAX_DECEL),  # its slower speed
+    (6.0, [(2.8, 0.0), (2.95, 0.0), (3.0, 0.0), (3.0, 0.0)], 6.0 ** 2 / (2 * 3.0) / vehicle_model.MAX_DECEL),  # a stop
+    (0.2, [(0.0, 0.0)] * 4, 1.0),  # standing: held
+])
+def test_the_brake_asks_for_the_deceleration_the_plan_needs(speed, plan, expected):
+    _, throttle, brake = WaypointController().control(plan, speed)
+    assert brake == pytest.approx(expected, abs=1e-9)
+    assert throttle == 0.0 or brake == 0.0
+
+
+def drive(plan_of, ticks: int) -> list[EgoState]:
+    """The controller at 10 Hz on a plan made from the car's state each call, through the bicycle model."""
+    model, pid = BicycleModel(), WaypointController()
+    ego, states, held = EgoState(0.0, 0.0, 0.0, 6.0), [], Control(0.0, 0.0, 0.0)
+    for tick in range(ticks):
+        if tick % TICKS_PER_CALL == 0:
+            held = Control(*pid.control(plan_of(ego), ego.speed))
+        ego = model.step(ego, held)
+        states.append(ego)
+    return states
+
+
+def stop_plan(stop_x: float, decel: float = 2.5):
+    """The expert's kind of plan towards a stop line at x = stop_x on the x axis (the car drives along it)."""
+    def plan(ego: EgoState) -> list[tuple[float, float]]:
+        gap = max(0.0, stop_x - ego.x)
+        v = min(ego.speed, math.sqrt(2 * decel * gap))
+        a = v * v / (2 * gap) if gap > 1e-3 else 0.0
+        points = []
+        for k in range(1, N_WAYPOINTS + 1):
+            t = min(k * WAYPOINT_DT, v / a if a > 0 else 0.0)
+            points.append((v * t - a * t * t / 2, 0.0))
+        return points
+    return plan
+
+
+def test_a_planned_stop_is_driven_to_the_line_without_passing_it():
+    states = drive(stop_plan(20.0), 200)
+    assert states[-1].speed == 0.0
+    assert 18.5 < states[-1].x <= 20.0
+    braking = [-s.accel for s in states if s.speed > 0.5]  # the last of it is the hold (STOPPED_SPEED)
+    assert max(braking) < 0.4 * vehicle_model.MAX_DECEL  # a stop, not an emergency stop
+
+
+def test_a_bend_is_tracked_within_its_lane():
+    """A circle of 25 m radius to the left at 6 m/s, the plan its next 4 × 0.5 s: the car stays within 0.5 m."""
+    radius = 25.0
+
+    def plan(ego: EgoState) -> list[tuple[float, float]]:
+        here = math.atan2(ego.x, radius - ego.y)  # the car's angle round the centre (0, radius)
+        points = []
+        for k in range(1, N_WAYPOINTS + 1):
+            a = here + 6.0 * k * WAYPOINT_DT / radius
+            wx, wy = radius * math.sin(a), radius - radius * math.cos(a)
+            dx, dy = wx - ego.x, wy - ego.y
+            c, s = math.cos(ego.yaw), math.sin(ego.yaw)
+            points.append((c * dx + s * dy, -s * dx + c * dy))
+        return points
+
+    states = drive(plan, 300)
+    off = [abs(math.hypot(s.x, s.y - radius) - radius) for s in states[40:]]
+    assert max(off) < 0.5
