@@ -10,11 +10,14 @@ Any class with `setup(plan)` and `act(observation)` is an agent (`pd-eval run --
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from .logformat import Affordances, ObjectFrame, RouteFrame
 from .world import Control
 
 
@@ -58,13 +61,34 @@ class AgentOutput:
 
 
 @dataclass(frozen=True)
+class Perception:
+    """The perception ground truth of the current tick, exactly as a log's frame records it (/perception/objects,
+    /route/plan, /perception/affordances): what an object-level planner is trained on and driven with."""
+
+    objects: list[ObjectFrame]
+    plan: RouteFrame
+    affordances: Affordances
+
+
 class PrivilegedView:
     """What only a privileged diagnostic agent (run_route's agent_privileged, which pd-eval sets for the kinds it
     marks privileged: evaluator/ceilings.py) is given besides the Observation: the expert's plan from the current
-    state. No agent scored as a driver sees it."""
+    state and the perception ground truth. No agent scored as a driver sees it. Each part is made when first read
+    (the plan drives a twin of the expert 2 s ahead)."""
 
-    waypoints: list[tuple[float, float]]  # [m] ego frame, the expert's rollout at 0.5 s steps
-    control: Control  # the expert's control at this tick
+    def __init__(self, control: Control, plan: Callable[[], list[tuple[float, float]]],
+                 perception: Callable[[], Perception]):
+        self.control = control  # the expert's control at this tick
+        self._plan, self._perception = plan, perception
+
+    @cached_property
+    def waypoints(self) -> list[tuple[float, float]]:
+        """[m] ego frame, the expert's rollout at 0.5 s steps."""
+        return self._plan()
+
+    @cached_property
+    def perception(self) -> Perception:
+        return self._perception()
 
 
 @runtime_checkable

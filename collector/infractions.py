@@ -34,6 +34,9 @@ GOAL_RADIUS = 10.0  # [m]
 COMPLETION_RADIUS = 10.0  # [m] route points count as completed only when passed this close (as CARLA's)
 LANE_CHANGE_COMMANDS = (COMMANDS["change_lane_left"], COMMANDS["change_lane_right"])
 COMPLETE_FRACTION = 0.99
+# [m] of the route's 1 m samples left unreached that still count as arrived: the expert stops its centre 1 m short
+# of the end (expert.GOAL_MARGIN), which on a route under 100 m is less than 99 % of it.
+ARRIVAL_SLACK = 1.5
 
 
 @dataclass
@@ -149,7 +152,9 @@ class InfractionMonitor:
         else:
             self._slow_since = None
         near_goal = math.hypot(ego.x - self.route.goal[0], ego.y - self.route.goal[1]) <= GOAL_RADIUS
-        if not self.done and self.completion > COMPLETE_FRACTION * 100 and near_goal:
+        unreached = len(self.route.dense) - 1 - self.max_index  # [m]
+        arrived = self.completion > COMPLETE_FRACTION * 100 or unreached <= ARRIVAL_SLACK
+        if not self.done and arrived and near_goal:
             self.status = "completed"
         if not self.done and time >= self.timeout:
             add("timeout", detail=f"{self.timeout:.0f} s allowed")

@@ -20,7 +20,7 @@ from promptdrive.common.errors import TimeLimitExceeded, time_limit
 from promptdrive.common.hashing import uniform_of
 
 from . import __version__, foxglove
-from .agent import Agent, AgentOutput, Observation, PrivilegedView, SparsePlan, as_output
+from .agent import Agent, AgentOutput, Observation, Perception, PrivilegedView, SparsePlan, as_output
 from .backends.base import Backend
 from .config import CollectConfig, RouteSpec
 from .expert import EXPERT_PRESETS, Expert, ExpertDecision
@@ -31,8 +31,8 @@ from .labels import expert_rollout, waypoint_labels
 from .logformat import (
     DAGGER_LABELS, LOG_FORMAT_VERSION, METADATA_PLAN, METADATA_ROUTE, METADATA_SENSORS, RECOVERY_LABELS,
     TOPIC_AFFORDANCES, TOPIC_AGENT, TOPIC_EGO, TOPIC_EXPERT, TOPIC_INFRACTION, TOPIC_OBJECTS, TOPIC_ROUTE,
-    TOPIC_ROUTE_MAP, TOPIC_SUMMARY, TOPIC_WAYPOINTS, AgentFrame, EgoFrame, ExpertFrame, ObjectsFrame, RouteFrame,
-    RouteSummary, rounded, to_message,
+    TOPIC_ROUTE_MAP, TOPIC_SUMMARY, TOPIC_WAYPOINTS, AgentFrame, Affordances, EgoFrame, ExpertFrame, ObjectFrame,
+    ObjectsFrame, RouteFrame, RouteSummary, from_message, rounded, to_message,
 )
 from .perception import OBJECT_RADIUS, affordances, object_record
 from .perturbation import episode_at, perturbed, plan_episodes, shifted, start_offset
@@ -168,7 +168,7 @@ class _RouteRun:
         applied = decision.control
         if driver is not None:
             applied = driver.control(tick, self.ego, self.previous, self.expert.tracker.index, shot,
-                                     lambda: self._expert_plan(decision))
+                                     lambda: self._privileged_view(decision))
             if driver.failure:
                 return False
             if self.dagger and driver.due(tick):
@@ -186,10 +186,24 @@ class _RouteRun:
         self._advance(applied)
         return True
 
-    def _expert_plan(self, decision: ExpertDecision) -> PrivilegedView:
-        """What a privileged diagnostic agent is given: the expert's plan from this tick's state."""
-        plan = expert_rollout(self.expert, self.model, self.ego, decision.control, self.actors, self.states)
-        return PrivilegedView(waypoints=[tuple(p) for p in plan.points], control=decision.control)
+    def _privileged_view(self, decision: ExpertDecision) -> PrivilegedView:
+        """What a privileged diagnostic agent is given: the expert's plan from this tick's state, and this tick's
+        perception as the frame recorded now would hold it (through the log's own encoding)."""
+        def plan() -> list[tuple[float, float]]:
+            rollout = expert_rollout(self.expert, self.model, self.ego, decision.control, self.actors, self.states)
+            return [tuple(p) for p in rollout.points]
+
+        def perception() -> Perception:
+            objects, seen = _perception_records(self.ego, decision, self.route, self.roadmap, self.expert,
+                                                self.actors, self.states)
+            return Perception(
+                objects=from_message(TOPIC_OBJECTS, to_message(TOPIC_OBJECTS, ObjectsFrame(objects), frame=0)).objects,
+                plan=from_message(TOPIC_ROUTE, to_message(TOPIC_ROUTE, _route_frame(self.ego, self.route,
+                                                                                     self.expert.tracker.index),
+                                                           frame=0)),
+                affordances=from_message(TOPIC_AFFORDANCES, to_message(TOPIC_AFFORDANCES, seen, frame=0)))
+
+        return PrivilegedView(decision.control, plan, perception)
 
     def _record_frame(self, decision: ExpertDecision, applied: Control, shot: SensorFrame | None) -> None:
         """This tick's frame: its messages by topic (DAgger's label the expert's control and rollout)."""
@@ -388,8 +402,7 @@ def _frame_messages(index: int, t: float, ego: EgoState, decision: ExpertDecisio
     agent's in an evaluation; /expert/decision keeps the expert's own)."""
     i = expert.tracker.index
     lat, lon = gps_of(ego.x, ego.y)
-    objects = [object_record(a, ego, route, expert.route_headings, roadmap, i) for a in actors]
-    seen = affordances(ego, decision, route, roadmap, i, objects, states, expert.cleared_stop_signs)
+    objects, seen = _perception_records(ego, decision, route, roadmap, expert, actors, states)
     return {
         TOPIC_EGO: to_message(TOPIC_EGO, _ego_frame(ego, lat, lon, applied, previous, decision, route, i),
                               frame=index, time=rounded(t, 3)),
@@ -399,6 +412,14 @@ def _frame_messages(index: int, t: float, ego: EgoState, decision: ExpertDecisio
         TOPIC_EXPERT: to_message(TOPIC_EXPERT, _expert_frame(decision), frame=index),
         **foxglove.frame_views(t, ego, lat, lon, actors),
     }
+
+
+def _perception_records(ego: EgoState, decision: ExpertDecision, route: Route, roadmap: RoadMap, expert: Expert,
+                        actors: list[Actor], states: dict[int, str]) -> tuple[list[ObjectFrame], Affordances]:
+    """/perception/objects' records and /perception/affordances of this tick."""
+    i = expert.tracker.index
+    objects = [object_record(a, ego, route, expert.route_headings, roadmap, i) for a in actors]
+    return objects, affordances(ego, decision, route, roadmap, i, objects, states, expert.cleared_stop_signs)
 
 
 def _ego_frame(ego: EgoState, lat: float, lon: float, applied: Control, previous: Control,

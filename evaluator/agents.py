@@ -23,7 +23,8 @@ class AgentProblem(PromptDriveError, ValueError):
 class AgentSpec:
     """What pd-eval was asked to run; recorded in the results, and used to resume."""
 
-    name: str  # a KINDS name (expert, rule, rule+lights, expert-waypoints, driver, lm, driver+lm) | module:Class
+    name: str  # a KINDS name (expert, rule, rule+lights, expert-waypoints, planner, driver, lm, driver+lm) or
+    # module:Class
     ckpt: str | None = None  # driver, driver+lm: the driver's; lm: the LM's
     device: str = "cpu"
     lm_ckpt: str | None = None  # driver+lm: the LM that corrects the driver
@@ -80,11 +81,18 @@ def _expert_waypoints(spec: AgentSpec) -> Agent:
     return ExpertWaypointsAgent()
 
 
+def _planner(spec: AgentSpec) -> Agent:
+    from .ceilings import PlannerAgent
+
+    return PlannerAgent(spec.ckpt, spec.device)
+
+
 KINDS = {
     "expert": _Kind(lambda spec: None),  # the route runner's own
     "rule": _Kind(_rule),
     "rule+lights": _Kind(_rule_lights),
     "expert-waypoints": _Kind(_expert_waypoints, privileged=True),
+    "planner": _Kind(_planner, ckpt="planner", privileged=True),
     "driver": _Kind(_driver, ckpt="driver"),
     "lm": _Kind(_lm, ckpt="lm", templates=True),
     "driver+lm": _Kind(_driver_lm, ckpt="driver", lm_ckpt=True, templates=True),

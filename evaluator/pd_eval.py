@@ -6,6 +6,7 @@
     pd-eval run --agent mylab.agents:MyAgent --bench short --out evals/mine              # any class
     pd-eval run --agent rule --bench long --out evals/rule              # a sensor-only floor (rule+lights: lights)
     pd-eval run --agent expert-waypoints --bench long --out evals/ceil  # privileged: the controller's ceiling
+    pd-eval run --agent planner --ckpt ckpt/planner --bench long --out evals/plant  # privileged: the learning ceiling
     pd-eval table evals/*                                                                # Table I shaped
     pd-eval offline --data corpora/x --ckpt ckpt/driver                                  # open-loop metrics
     pd-eval offline --data corpora/x --ckpt ckpt/lm                                      # the LM's parse rate
@@ -33,9 +34,10 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="evaluate an agent closed-loop",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     r.add_argument("--agent", required=True, help="expert | rule | rule+lights (sensor-only floors) | expert-waypoints "
-                   "(privileged: the expert's plan through the waypoint controller) | driver | lm | driver+lm | "
-                   "module:Class")
-    r.add_argument("--ckpt", default=None, help="driver, driver+lm / lm: a pd-train driver / lm --out folder")
+                   "(privileged: the expert's plan through the waypoint controller) | planner (privileged: the "
+                   "object-level planner on the perception ground truth) | driver | lm | driver+lm | module:Class")
+    r.add_argument("--ckpt", default=None, help="driver, driver+lm / lm / planner: a pd-train driver / lm / "
+                   "planner --out folder")
     r.add_argument("--lm-ckpt", default=None, help="driver+lm: the pd-train lm --out folder that corrects the driver")
     r.add_argument("--uncertainty-threshold", type=float, default=0.5, help="driver+lm: the LM corrects the "
                    "driver where its uncertainty head (sigmoid) reaches this")

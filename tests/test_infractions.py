@@ -128,3 +128,19 @@ def test_route_deviation_blocked_and_timeout_end_the_route_and_freeze_rc():
     slow = run(monitor, lambda t: (min(1.0 * t, 200.0), 0.0, 0.0, 1.0))
     assert slow.status == "failed: timeout" and slow.duration_s == pytest.approx(monitor.timeout, abs=DT)
     assert slow.counts["timeout"] == 1 and slow.infraction_penalty == 1.0
+
+
+def test_the_expert_arrives_at_the_end_of_a_100_m_route(sumo_backend, tmp_path):
+    """It stops its centre 1 m short of the end (expert.GOAL_MARGIN): on a 100 m route that is 99.0 % of it,
+    which the 99 % rule alone never counts as arrived (the route then timed out, standing at its goal)."""
+    from promptdrive.collector.config import CollectConfig, RouteSpec
+    from promptdrive.collector.reader import RouteLog
+    from promptdrive.collector.runner import run_route
+
+    route = RouteSpec(0, "sumo", "grid-small-v1", 3, 100.0, "medium", "clear_noon")
+    config = CollectConfig(routes=1, simulator="sumo", towns=["grid-small-v1"], seed=3, sensors="none")
+    row = run_route(sumo_backend, route, config, "arrive", tmp_path / "arrive.mcap", traffic_seed=7)
+    assert row.status == "ok", row.failure
+    summary = RouteLog(tmp_path / "arrive.mcap").summary
+    assert summary["status"] == "completed" and summary["route_completion"] == 100.0
+    assert summary["duration_s"] < 60.0  # it did not stand at the goal until the route's time ran out

@@ -7,6 +7,7 @@
         --train.gradient_checkpointing                                     # the paper's LM sizes on one GPU
     torchrun --nproc_per_node 8 -m promptdrive.trainer.pd_train lm --data ... --out ... --lm ... --fsdp  # sharded
     pd-train driver --data corpora/demo --out ckpt/bev --encoder.lidar_input bev --train.log_every 1  # any field
+    pd-train planner --data corpora/demo --out ckpt/planner --steps 4000  # the object-level planner (privileged)
     torchrun --nproc_per_node 4 -m promptdrive.trainer.pd_train driver --data ... --out ...   # DDP
 
 Running the same command again resumes from the newest checkpoint in --out (a larger --steps trains on).
@@ -24,9 +25,11 @@ from .presets import PRESETS, add_preset_flags, preset_from_args, translate_set
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="pd-train", description=__doc__.split("\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-                                usage="%(prog)s {driver,lm} --data DATA --out OUT [--preset PRESET] [options] "
+                                usage="%(prog)s {driver,lm,planner} --data DATA --out OUT [--preset PRESET] [options] "
                                       "[--encoder.FIELD V] [--lm.FIELD V] [--train.FIELD V]")  # the fields: --help
-    p.add_argument("model", choices=("driver", "lm"), help="the base driving model, or the LM")
+    p.add_argument("model", choices=("driver", "lm", "planner"), help="the base driving model, the LM, or the "
+                   "object-level planner (the learning ceiling: objects, lights and route from the corpus's logs; "
+                   "only --steps, --train.batch_size, --train.lr, --seed apply)")
     p.add_argument("--data", type=Path, required=True, help="a corpus folder (pd-describe --out)")
     p.add_argument("--out", type=Path, required=True, help="checkpoints, metrics.jsonl and loss.png go here")
     p.add_argument("--preset", default="tiny", help="model and training sizes: tiny (a CPU, minutes), quick (the "
@@ -67,6 +70,8 @@ def main(argv: list[str] | None = None) -> int:
 
     from .loop import RunSpec, train
 
+    if args.model == "planner":
+        return _train_planner(args)
     try:
         if args.preset not in PRESETS:
             raise BadValue(f"--preset {args.preset!r}: expected one of {', '.join(PRESETS)}")
@@ -111,6 +116,33 @@ def main(argv: list[str] | None = None) -> int:
         rows, p, r = (last[f"val_uncertainty_{k}"] for k in ("rows", "precision", "recall"))
         print(f"uncertainty head at 0.5 on {rows} labelled validation rows: precision {_share(p)}, recall "
               f"{_share(r)}" if rows else "uncertainty head: no labelled validation rows (their error is null)")
+    return 0
+
+
+def _train_planner(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from promptdrive.common.errors import PromptDriveError
+
+    from .planner import PlannerConfig, summary, train_planner
+
+    given = vars(args)
+    sizes = {name: given[f"train.{name}"] for name in ("steps", "batch_size", "lr") if f"train.{name}" in given}
+    try:
+        cfg = replace(PlannerConfig(seed=args.seed), **sizes)
+        if cfg.steps < 1 or cfg.batch_size < 1 or not cfg.lr > 0:
+            raise PromptDriveError(f"--steps {cfg.steps}, --train.batch_size {cfg.batch_size}, --train.lr {cfg.lr}: "
+                                   "expected positive values")
+        record = train_planner(args.data, args.out, cfg, quiet=args.quiet)
+    except PromptDriveError as e:
+        print(f"pd-train: error: {_message(e)}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt as e:
+        from promptdrive.common.errors import interrupted_status
+
+        print("\npd-train: interrupted; no planner was written (it trains in minutes: run it again)", file=sys.stderr)
+        return interrupted_status(e)
+    print(f"{summary(record)}\ncheckpoint: {args.out}")
     return 0
 
 
