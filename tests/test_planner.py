@@ -108,4 +108,6 @@ def test_the_planner_trains_from_a_corpus_and_drives_through_pd_eval(tiny_corpus
     (record,) = results["_checkpoint"]["records"]
     # 20 steps drive badly, but they drive: no crash of the agent or the simulation
     assert not record["failure"].startswith(("error", "agent")) and record["agent_calls"] > 20
-    assert "(privileged)" in capsys.readouterr().out
+    from promptdrive.evaluator.table import table
+
+    assert "planner (privileged)" in table([tmp_path / "eval"])
