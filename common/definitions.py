@@ -79,8 +79,8 @@ def live_sample_id(time: float) -> str:
     return f"eval/{time:.2f}"
 
 
-# A model's own controls against the controls TransFuser's PID makes of its waypoints: the corpus's re-query prompt
-# states this sum, and the lm agent re-queries when it exceeds REQUERY_DISAGREEMENT.
+# A model's own controls against the controls the waypoint controller makes of its waypoints: the corpus's
+# re-query prompt states this sum, and the lm agent re-queries when it exceeds REQUERY_DISAGREEMENT.
 REQUERY_DISAGREEMENT = 0.3  # Σ|own − PID| over steer, throttle, brake
 
 

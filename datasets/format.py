@@ -60,7 +60,7 @@ FACTS = pa.struct([
 PROPOSAL = pa.struct([
     ("waypoints", pa.list_(_XY, 4)),  # ego frame [m], 0.5 s apart
     ("steer", _F32), ("throttle", _F32), ("brake", _F32),  # its own control head
-    ("pid_steer", _F32), ("pid_throttle", _F32), ("pid_brake", _F32),  # TransFuser's PID of its waypoints
+    ("pid_steer", _F32), ("pid_throttle", _F32), ("pid_brake", _F32),  # the waypoint controller of its waypoints
     ("uncertainty", _F32),  # its uncertainty head, sigmoid
 ])
 DEVIATIONS = pa.struct([
@@ -232,9 +232,9 @@ COLUMN_DOCS: dict[str, ColumnDoc] = {
     "proposal.steer": ColumnDoc("", _CTRL, "", "its own control head"),
     "proposal.throttle": ColumnDoc("", "[0, 1]", "", "its own control head"),
     "proposal.brake": ColumnDoc("", "[0, 1]", "", "its own control head"),
-    "proposal.pid_steer": ColumnDoc("", _CTRL, "", "TransFuser's PID of its waypoints"),
-    "proposal.pid_throttle": ColumnDoc("", "[0, 1]", "", "TransFuser's PID of its waypoints"),
-    "proposal.pid_brake": ColumnDoc("", "[0, 1]", "", "TransFuser's PID of its waypoints"),
+    "proposal.pid_steer": ColumnDoc("", _CTRL, "", "the waypoint controller of its waypoints"),
+    "proposal.pid_throttle": ColumnDoc("", "[0, 1]", "", "the waypoint controller of its waypoints"),
+    "proposal.pid_brake": ColumnDoc("", "[0, 1]", "", "the waypoint controller of its waypoints"),
     "proposal.uncertainty": ColumnDoc("", "[0, 1]", "", "its uncertainty head (sigmoid)"),
     # deviations (pd-mine)
     "deviations.waypoint_l1": ColumnDoc("", "m", _EGO, "mean |Δ| of its waypoints against the expert's"),

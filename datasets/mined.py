@@ -2,7 +2,7 @@
 corpus build reads to make tasks 2 and 3. Nothing here imports a simulator, torch or the descriptor.
 
 A mined folder holds `mined.parquet` (one row per frame: the driver's waypoints, its own controls, the controls
-TransFuser's PID makes of its waypoints, its uncertainty, and the deviations from the expert) and `mined.json`
+the waypoint controller makes of its waypoints, its uncertainty, and the deviations from the expert) and `mined.json`
 (what it was mined from).
 """
 

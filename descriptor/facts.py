@@ -111,7 +111,7 @@ class Facts:
 @dataclass
 class Proposal:
     """What a driving model proposed at a frame (tasks 2 and 3): its waypoints and own controls, the controls
-    TransFuser's PID makes of its waypoints, its uncertainty, and how far the two controls are apart. float32, as
+    the waypoint controller makes of its waypoints, its uncertainty, and how far the two controls are apart. float32, as
     the corpus's `proposal` column stores them."""
 
     waypoints: list[tuple[float, float]]  # 4 at 0.5 s, ego frame [m]

@@ -1,5 +1,5 @@
 """The agents pd-eval can run: `expert` (the collector's privileged expert), `driver` (a pd-train driver checkpoint,
-its waypoints turned into controls by TransFuser's PID), `lm` (a pd-train lm checkpoint that answers the corpus's
+its waypoints turned into controls by the waypoint controller), `lm` (a pd-train lm checkpoint that answers the corpus's
 prompt; evaluator/lm_agent.py), and any class `module:Class` with setup(plan) and act(observation)
 (promptdrive.collector.agent)."""
 
@@ -134,7 +134,7 @@ def make_agent(spec: AgentSpec) -> Agent | None:
 
 class DriverAgent:
     """A pd-train driver checkpoint: the joint token encoder and the driving model on the camera and LiDAR, its
-    waypoints made controls by TransFuser's PID controller."""
+    waypoints made controls by the waypoint controller."""
 
     def __init__(self, ckpt: str, device: str = "cpu"):
         import torch

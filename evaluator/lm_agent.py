@@ -3,8 +3,8 @@
 
 `lm`: each call renders the system text and the prompt from what the car knows (its speed, the previous control,
 the target point, the command), generates the target greedily and parses it with the number codec. An answer the
-codec cannot read is counted and the car brakes. The paper's re-query rule: when the controls that TransFuser's PID
-makes of the answer's waypoints disagree with the answer's own controls (Σ|Δ| over REQUERY_DISAGREEMENT,
+codec cannot read is counted and the car brakes. The paper's re-query rule: when the controls that the waypoint
+controller makes of the answer's waypoints disagree with the answer's own controls (Σ|Δ| over REQUERY_DISAGREEMENT,
 common/definitions.py), the LM is asked once more with the task-2 (re-query) prompt, which gives that answer and
 the disagreement, as the corpus does; if they still disagree, the waypoints lead.
 

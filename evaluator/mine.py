@@ -3,9 +3,9 @@ outputs and their deviations from the expert, kept per sample id. Thresholds com
 change without running the model again.
 
 A mined folder holds `mined.parquet` (one row per sample: the driver's waypoints, its own controls, the controls
-TransFuser's PID makes of its waypoints, its uncertainty, and the deviations) and `mined.json` (the checkpoint and
-its hash, the corpus and its version, the split, the row count). Mining resumes: parts of PART_BATCHES batches are
-kept under `parts/` until the last one is written.
+the waypoint controller makes of its waypoints, its uncertainty, and the deviations) and `mined.json` (the
+checkpoint and its hash, the corpus and its version, the split, the row count). Mining resumes: parts of
+PART_BATCHES batches are kept under `parts/` until the last one is written.
 """
 
 from __future__ import annotations
