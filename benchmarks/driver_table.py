@@ -3,12 +3,14 @@ sensor-only rule floors, the controller's ceiling (privileged), the expert, and 
 with the levers against the copycat problem, all on one benchmark and seeds, in closed loop.
 
     python benchmarks/driver_table.py --routes 400 --bench long --seeds 3 --out /tmp/pd-driver-table
+    python benchmarks/driver_table.py --variants "" --dagger 1 --dagger-variant cpu-hidden --planner ...  # this wave's
 
 Stages: collect (pd-collect --perturb --start-offset: recovery data), describe, train the driver variants side by
-side (one core each: `cpu` the CPU recipe, `cpu-hidden` the same with the last control hidden), optionally the DAgger
-loop (--dagger N: pd-dagger's N iterations on top of the `cpu` driver's settings), then pd-eval on every agent and
-pd-eval table. As benchmarks/eval_table.py (whose stage runner this uses), a stage that ended is skipped when asked
-for with the same commands, so the same command resumes.
+side (one core each: `cpu` the CPU recipe, `cpu-hidden` the same with the last control hidden), optionally the
+object-level planner (--planner: pd-train planner on the same corpus, the learning ceiling) and the DAgger loop
+(--dagger N: pd-dagger's base driver with --dagger-variant's settings, then N iterations), then pd-eval on every
+agent and pd-eval table. As benchmarks/eval_table.py (whose stage runner this uses), a stage that ended is skipped
+when asked for with the same commands, so the same command resumes.
 """
 
 from __future__ import annotations
@@ -38,7 +40,11 @@ def main() -> None:
     p.add_argument("--preset", default="cpu", help="pd-train preset of every driver variant")
     p.add_argument("--steps", type=int, default=None, help="the drivers' steps (default: the preset's)")
     p.add_argument("--variants", default="cpu,cpu-hidden", help=f"driver variants, of {', '.join(VARIANTS)}")
-    p.add_argument("--dagger", type=int, default=0, help="pd-dagger iterations after the cpu driver (0: none)")
+    p.add_argument("--dagger", type=int, default=0, help="pd-dagger iterations after its base driver (0: none)")
+    p.add_argument("--dagger-variant", default="cpu", help="the settings of pd-dagger's drivers, of the --variants")
+    p.add_argument("--dagger-bench", default="short", help="the benchmark pd-dagger drives to mine")
+    p.add_argument("--planner", action="store_true", help="also train and evaluate the object-level planner")
+    p.add_argument("--planner-steps", type=int, default=4000)
     p.add_argument("--agents", default="expert,rule,rule+lights,expert-waypoints", help="the agents besides the "
                    "drivers")
     p.add_argument("--bench", default="long")
@@ -51,7 +57,7 @@ def main() -> None:
     bin_dir = Path(sys.executable).parent
     o, w, times = args.out, str(args.workers), {}
     variants = [v for v in args.variants.split(",") if v]
-    unknown = [v for v in variants if v not in VARIANTS]
+    unknown = [v for v in [*variants, args.dagger_variant] if v not in VARIANTS]
     if unknown:
         sys.exit(f"driver_table: --variants {','.join(unknown)}: expected some of {', '.join(VARIANTS)}")
 
@@ -64,22 +70,29 @@ def main() -> None:
                        "--quiet"]], o, times)
     stage("describe", [[tool("pd-describe"), str(o / "run"), "--out", str(o / "corpus"), "--workers", w,
                         "--quiet"]], o, times)
-    stage("train " + "+".join(variants),
-          [[tool("pd-train"), "driver", "--data", str(o / "corpus"), "--out", str(o / f"ckpt-{v}"), "--preset",
-            args.preset, *steps, "--workers", "0", *VARIANTS[v], "--quiet"] for v in variants], o, times)
+    if variants:
+        stage("train " + "+".join(variants),
+              [[tool("pd-train"), "driver", "--data", str(o / "corpus"), "--out", str(o / f"ckpt-{v}"), "--preset",
+                args.preset, *steps, "--workers", "0", *VARIANTS[v], "--quiet"] for v in variants], o, times)
+    if args.planner:
+        stage("train planner", [[tool("pd-train"), "planner", "--data", str(o / "corpus"), "--out",
+                                 str(o / "ckpt-planner"), "--steps", str(args.planner_steps), "--quiet"]], o, times)
     common = ["--bench", args.bench, "--seeds", str(args.seeds), "--workers", w, "--quiet"]
     evals = {a: ["--agent", a] + (["--sensors", "none"] if a in ("expert", "expert-waypoints") else [])
              for a in args.agents.split(",") if a}
+    if args.planner:
+        evals["planner"] = ["--agent", "planner", "--ckpt", str(o / "ckpt-planner"), "--sensors", "none"]
     evals.update({f"driver-{v}": ["--agent", "driver", "--ckpt", str(o / f"ckpt-{v}")] for v in variants})
     for name, flags in evals.items():
         stage(f"eval {name}", [[tool("pd-eval"), "run", *flags, "--out", str(o / f"eval-{name}"), *common]],
               o, times)
     if args.dagger:
         stage("dagger", [[tool("pd-dagger"), "--run", str(o / "run"), "--out", str(o / "dagger"), "--iterations",
-                          str(args.dagger), "--preset", args.preset, *steps, "--eval-bench", args.bench,
+                          str(args.dagger), "--bench", args.dagger_bench, "--preset", args.preset, *steps,
+                          "--train-args", " ".join(VARIANTS[args.dagger_variant]), "--eval-bench", args.bench,
                           "--eval-seeds", str(args.seeds), "--workers", w, "--quiet"]], o, times)
     tables = [str(o / f"eval-{n}") for n in evals] + [str(o / "dagger" / f"eval-{i}")
-                                                        for i in range(1, args.dagger + 1)]
+                                                        for i in range(0 if args.dagger else 1, args.dagger + 1)]
     subprocess.run([tool("pd-eval"), "table", *tables, "--csv", str(o / "table.csv"), "--plots", str(o / "plots")],
                    check=True)
     print("minutes per stage: " + ", ".join(f"{k} {v / 60:.1f}" for k, v in times.items()))
