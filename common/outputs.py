@@ -70,6 +70,30 @@ def claim_output(out: str | Path, kind: OutputKind, inputs: dict[str, str | Path
     return absolute
 
 
+def claim_output_file(out: str | Path, inputs: dict[str, str | Path], flag: str,
+                      ours: Callable[[Path], bool] = lambda path: False) -> Path:
+    """The absolute path of a file a command writes beside its main output (--json, --csv): refuses (OutputRefused)
+    a folder, one of `inputs` ({what: path}) or a path inside one, and an existing file that `ours` does not
+    recognise as one this command wrote."""
+    if str(out) == "":
+        raise OutputRefused(f"{flag}: empty path; expected a file")
+    absolute = Path(os.path.abspath(out))
+    real = absolute.resolve()
+    for what, path in inputs.items():
+        source = Path(path).resolve()
+        if real == source or source in real.parents:
+            raise OutputRefused(f"{flag} {out}: {'is' if real == source else 'lies inside'} the {what} ({path}); "
+                                "writing there would change an input, choose a path outside it")
+    if absolute.is_dir():
+        raise OutputRefused(f"{flag} {out}: is a folder, expected a file")
+    if absolute.exists() and not ours(absolute):
+        raise OutputRefused(f"{flag} {out}: exists and is not one this command wrote; it is left as it is: choose "
+                            "a new file")
+    if not absolute.parent.is_dir():
+        raise OutputRefused(f"{flag} {out}: its folder {absolute.parent} does not exist")
+    return absolute
+
+
 def read_json_object(path: Path) -> dict | None:
     """The JSON object in `path`, or None if there is none (missing, unreadable or not an object)."""
     try:

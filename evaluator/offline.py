@@ -9,13 +9,13 @@ shows as a car that stays stopped until the route's blocked or timeout ends it."
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
 import numpy as np
 
 from promptdrive.common.definitions import HORIZONS, STOPPED_SPEED
+from promptdrive.common.outputs import read_json_object, write_json_atomic
 
 STOP_ROWS = 32  # an LM answers this many stopped frames of each kind at most (the driver: all of them)
 
@@ -131,8 +131,16 @@ def format_offline(result: dict) -> str:
     return "\n".join(lines)
 
 
+OFFLINE_MARK = "pd-eval offline"  # the `written_by` of its --json files: only those are replaced
+
+
 def write_offline(result: dict, path: Path) -> None:
-    Path(path).write_text(json.dumps(result, indent=1, sort_keys=True) + "\n")
+    write_json_atomic(path, {"written_by": OFFLINE_MARK, **result})
+
+
+def is_offline_json(path: Path) -> bool:
+    record = read_json_object(path)
+    return record is not None and record.get("written_by") == OFFLINE_MARK
 
 
 def lm_offline_metrics(ckpt: str, data: Path, split: str = "validation", max_rows: int = 64, device: str = "cpu",

@@ -18,11 +18,13 @@ Running the same `run` command again resumes a killed evaluation.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from dataclasses import replace
 from pathlib import Path
 
 from promptdrive.common.errors import BadValue, PromptDriveError, interrupted_status, stop_on_sigterm
+from promptdrive.common.outputs import claim_output, claim_output_file
 
 from .benchmarks import BENCHMARKS
 
@@ -77,6 +79,10 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+MAX_SEEDS = 1000  # evaluation seeds at most (each one drives every route once more)
+SENSOR_AGENTS = ("driver", "lm", "driver+lm")  # the built-in agents that read the camera and the LiDAR
+
+
 def _checkpoint_kind(ckpt: str) -> str | None:
     """"driver" or "lm" from the newest checkpoint's state.json (None when there is none: the loader says so)."""
     from promptdrive.trainer import checkpoint
@@ -94,22 +100,29 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{b.name:<8} v{b.version}  {len(b.routes):>2} routes  checksum {b.checksum}  {b.description}")
             return 0
         if args.command == "offline":
-            from .offline import (format_lm_offline, format_offline, lm_offline_metrics, offline_metrics,
-                                  write_offline)
+            from .offline import (format_lm_offline, format_offline, is_offline_json, lm_offline_metrics,
+                                  offline_metrics, write_offline)
 
+            json_path = None if args.json is None else claim_output_file(
+                args.json, {"corpus (--data)": args.data, "checkpoint folder (--ckpt)": args.ckpt}, "--json",
+                ours=is_offline_json)
             if _checkpoint_kind(args.ckpt) == "lm":  # generation is slow: 64 rows unless asked
                 result = lm_offline_metrics(args.ckpt, args.data, args.split, args.max_rows or 64, args.device)
                 print(format_lm_offline(result))
             else:
                 result = offline_metrics(args.ckpt, args.data, args.split, args.max_rows, args.device)
                 print(format_offline(result))
-            if args.json is not None:
-                write_offline(result, args.json)
+            if json_path is not None:
+                write_offline(result, json_path)
             return 0
         if args.command == "table":
-            from .table import plot, table
+            from .table import PLOTS, is_table_csv, plot, table
 
-            print(table(args.evals, args.csv))
+            inputs = {f"evaluation {e}": e for e in args.evals}
+            csv_path = None if args.csv is None else claim_output_file(args.csv, inputs, "--csv", ours=is_table_csv)
+            if args.plots is not None:
+                claim_output(args.plots, PLOTS, inputs, flag="--plots")
+            print(table(args.evals, csv_path))
             if args.plots is not None:
                 for path in plot(args.evals, args.plots):
                     print(f"wrote {path}", file=sys.stderr)
@@ -136,16 +149,22 @@ def _run(args) -> int:
         raise BadValue(f"--workers must be at least 1, got {args.workers}")
     if not args.agent_hz > 0 or args.agent_hz > 20:
         raise BadValue(f"--agent-hz must be in (0, 20] (the simulation's rate), got {args.agent_hz}")
-    if args.agent_timeout < 0:
-        raise BadValue(f"--agent-timeout must be ≥ 0, got {args.agent_timeout}")
+    if not math.isfinite(args.agent_timeout) or args.agent_timeout < 0:
+        raise BadValue(f"--agent-timeout must be a finite number of seconds ≥ 0 (0: no limit), got "
+                       f"{args.agent_timeout}")
+    if args.seeds > MAX_SEEDS:
+        raise BadValue(f"--seeds must be at most {MAX_SEEDS}, got {args.seeds}")
+    if args.sensors == "none" and args.agent in SENSOR_AGENTS:
+        raise BadValue(f"--agent {args.agent} reads the camera and the LiDAR: --sensors none gives it neither "
+                       "(expected all)")
     if not 0.0 <= args.uncertainty_threshold <= 1.0:
         raise BadValue(f"--uncertainty-threshold {args.uncertainty_threshold}: must be in [0, 1]")
     spec = AgentSpec(args.agent, args.ckpt, args.device, args.lm_ckpt if args.agent == "driver+lm" else None,
                      args.uncertainty_threshold if args.agent == "driver+lm" else 0.5, args.templates)
     check_spec(spec)
     bench = BENCHMARKS[args.bench]
-    if args.limit < 0:
-        raise BadValue(f"--limit must be ≥ 0, got {args.limit}")
+    if not 0 <= args.limit <= len(bench.routes):
+        raise BadValue(f"--limit must be 0 to {len(bench.routes)} (the routes of {bench.name}), got {args.limit}")
     if args.limit:
         bench = replace(bench, name=f"{bench.name}[:{args.limit}]", routes=bench.routes[:args.limit])
     from promptdrive.common.engine import check_engine

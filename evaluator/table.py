@@ -10,6 +10,7 @@ from pathlib import Path
 
 from promptdrive.common.definitions import INFRACTIONS
 from promptdrive.common.errors import PromptDriveError
+from promptdrive.common.outputs import OutputKind, write_atomic
 
 from .agents import PRIVILEGED
 from .run import RESULTS_FILE
@@ -74,6 +75,19 @@ def rows_of(evals: list[Path]) -> list[dict]:
     return rows
 
 
+PLOTS = OutputKind("plots folder", "one holds only the PNGs of pd-eval table --plots",
+                   lambda folder: all(f.suffix == ".png" for f in folder.iterdir()))
+
+
+def is_table_csv(path: Path) -> bool:
+    """A CSV that pd-eval table wrote (its header is the table's columns): only such a file is replaced."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            return f.readline().strip() == ",".join(COLUMNS)
+    except (OSError, UnicodeDecodeError):
+        return False
+
+
 def table(evals: list[Path], csv_path: Path | None = None) -> str:
     rows = rows_of(evals)
     lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
@@ -83,7 +97,7 @@ def table(evals: list[Path], csv_path: Path | None = None) -> str:
         w = csv.DictWriter(buf, fieldnames=COLUMNS)
         w.writeheader()
         w.writerows(rows)
-        Path(csv_path).write_text(buf.getvalue())
+        write_atomic(Path(csv_path), buf.getvalue())
     return "\n".join(lines)
 
 

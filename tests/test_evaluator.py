@@ -43,6 +43,37 @@ def expert_eval(tmp_path_factory):
     return out
 
 
+def test_table_never_writes_over_an_evaluation_or_a_foreign_file(expert_eval, tmp_path, capsys):
+    """pd-eval table DIR --csv DIR/results.json once replaced the evaluation with CSV (issue 24)."""
+    before = (expert_eval / "results.json").read_bytes()
+    assert main(["table", str(expert_eval), "--csv", str(expert_eval / "results.json")]) == 2
+    assert "lies inside the evaluation" in capsys.readouterr().err
+    assert main(["table", str(expert_eval), "--plots", str(expert_eval)]) == 2
+    assert (expert_eval / "results.json").read_bytes() == before
+    assert main(["table", str(expert_eval), "--csv", str(tmp_path / "t.csv")]) == 0
+    assert main(["table", str(expert_eval), "--csv", str(tmp_path / "t.csv")]) == 0  # its own CSV: rewritten
+    (tmp_path / "mine.csv").write_text("a,b\n1,2\n")
+    assert main(["table", str(expert_eval), "--csv", str(tmp_path / "mine.csv")]) == 2
+    assert (tmp_path / "mine.csv").read_text() == "a,b\n1,2\n"
+
+
+@pytest.mark.parametrize("flags, named", [
+    (["--agent-timeout", "nan"], "--agent-timeout"), (["--agent-timeout", "inf"], "--agent-timeout"),
+    (["--seeds", str(10 ** 12)], "--seeds"), (["--limit", "4"], "--limit"),
+    (["--agent", "driver", "--ckpt", "nowhere", "--sensors", "none"], "--sensors none"),
+])
+def test_run_refuses_values_it_cannot_score_before_the_first_route(flags, named, tmp_path, capsys):
+    """Once scored: every route 'crashed' (nan, inf, a driver without sensors) with DS 0 and exit 0 (issue 24)."""
+    args = ["run", "--agent", "expert", "--bench", "smoke", "--out", str(tmp_path / "e"), "--quiet"]
+    for i in range(0, len(flags), 2):  # the case's flags replace the defaults above
+        if flags[i] in args:
+            args[args.index(flags[i]) + 1] = flags[i + 1]
+        else:
+            args += flags[i:i + 2]
+    assert main(args) == 2
+    assert named in capsys.readouterr().err and not (tmp_path / "e").exists()
+
+
 def test_results_have_the_leaderboard_layout(expert_eval):
     data = results(expert_eval)
     cp = data["_checkpoint"]
@@ -259,6 +290,18 @@ def test_a_trained_driver_drives_from_the_sensors(tiny_corpus, tiny_driver, tmp_
     assert drive_off >= 1  # a route's first frame at least
     assert all(0 <= d["model_drives_off"] <= d["frames"] for d in stops.values())
     assert main(["offline", "--data", str(tmp_path / "nowhere"), "--ckpt", str(ck)]) == 2
+    # --json replaces only a file it wrote: never an input's file, nor another file (issue 24).
+    assert main(["offline", "--data", str(corpus), "--ckpt", str(ck), "--split", "train",
+                 "--json", str(tmp_path / "offline.json")]) == 0  # its own file: rewritten
+    info = (corpus / "info.json").read_bytes()
+    for target in (corpus / "info.json", Path(ck) / "state.json"):
+        before = target.read_bytes() if target.is_file() else None
+        assert main(["offline", "--data", str(corpus), "--ckpt", str(ck), "--json", str(target)]) == 2
+        assert (target.read_bytes() if target.is_file() else None) == before
+    notes = tmp_path / "notes.json"
+    notes.write_text('{"mine": 1}\n')
+    assert main(["offline", "--data", str(corpus), "--ckpt", str(ck), "--json", str(notes)]) == 2
+    assert notes.read_text() == '{"mine": 1}\n' and (corpus / "info.json").read_bytes() == info
 
 
 @pytest.fixture(scope="module")
