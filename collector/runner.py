@@ -328,7 +328,7 @@ class _AgentDriver:
         except TimeLimitExceeded as e:
             self.failure = f"agent_timeout: {e}"
             return None
-        except Exception as e:  # noqa: BLE001 - any error of the agent fails its route, and the run goes on
+        except (Exception, SystemExit) as e:  # noqa: BLE001 - any error (or exit) of the agent fails its route only
             self.failure = f"agent_error: {type(e).__name__}: {e}"[:300]
             return None
         if what == "act":  # the latency of a call to drive (setup loads models: not a driving call)
@@ -351,12 +351,17 @@ class _AgentDriver:
             result = self._call("act", lambda: self.agent.act(obs, privileged()))
         else:
             result = self._call("act", lambda: self.agent.act(obs))
-        if result is None:
+        if self.failure:
             return self.held
         try:
             out = as_output(result)
-        except TypeError as e:
+        except TypeError as e:  # None too: the agent's fault, not a brake
             self.failure = f"agent_error: {e}"
+            return self.held
+        c = out.control
+        if not all(math.isfinite(v) for v in (c.steer, c.throttle, c.brake)):  # clipping would turn NaN into a value
+            self.failure = (f"agent_error: a non-finite control (steer {c.steer}, throttle {c.throttle}, "
+                            f"brake {c.brake})")
             return self.held
         self.last = out
         self.requeries += out.requeries

@@ -35,6 +35,40 @@ class Raises:
         return Control(0.0, 0.3, 0.0)
 
 
+class ReturnsNothing:
+    """Drives for two seconds, then forgets to return."""
+
+    def setup(self, plan):
+        pass
+
+    def act(self, obs):
+        return Control(0.0, 0.3, 0.0) if obs.time <= 2.0 else None
+
+
+class NotANumber:
+    """Drives for two seconds, then its steer is NaN (clipping it would steer fully right)."""
+
+    def setup(self, plan):
+        pass
+
+    def act(self, obs):
+        return Control(0.0 if obs.time <= 2.0 else float("nan"), 0.3, 0.0)
+
+
+class Exits:
+    """Drives for two seconds, then calls sys.exit(0) (which once ended pd-eval with exit 0 and no results)."""
+
+    def setup(self, plan):
+        pass
+
+    def act(self, obs):
+        if obs.time > 2.0:
+            import sys
+
+            sys.exit(0)
+        return Control(0.0, 0.3, 0.0)
+
+
 class Hangs:
     def setup(self, plan):
         pass

@@ -136,6 +136,9 @@ def test_bad_agents_get_the_infractions_and_failures_they_earn(tmp_path):
 @pytest.mark.parametrize("agent, status, needle", [
     ("eval_agents:Raises", "Failed - Agent crashed", "RuntimeError: the model fell over"),
     ("eval_agents:Hangs", "Failed - Agent took too long to respond", "longer than 1.0 s"),
+    ("eval_agents:ReturnsNothing", "Failed - Agent crashed", "not NoneType"),
+    ("eval_agents:NotANumber", "Failed - Agent crashed", "non-finite control (steer nan"),
+    ("eval_agents:Exits", "Failed - Agent crashed", "SystemExit"),
 ])
 def test_an_agent_that_raises_or_hangs_fails_its_route_and_the_run_goes_on(tmp_path, agent, status, needle):
     out = tmp_path / "bad"
