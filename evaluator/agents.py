@@ -6,6 +6,7 @@ prompt; evaluator/lm_agent.py), and any class `module:Class` with setup(plan) an
 from __future__ import annotations
 
 import importlib
+from pathlib import Path
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -174,6 +175,29 @@ class DriverAgent:
         control = Control(*self.controller.control(waypoints, obs.speed))
         return AgentOutput(control, waypoints=waypoints, uncertainty=uncertainty,
                            extra={"own_control": [own.steer, own.throttle, own.brake]})
+
+
+def model_digest(spec: AgentSpec) -> str | None:
+    """A digest of the files of the model(s) `spec` loads (the newest checkpoint of each --ckpt / --lm-ckpt
+    folder, or a planner's weights), None for an agent that loads none: what a resume must find unchanged."""
+    from promptdrive.common.hashing import json_digest, sha256_of
+
+    files: dict[str, str] = {}
+    for flag, folder in (("ckpt", spec.ckpt), ("lm_ckpt", spec.lm_ckpt)):
+        if not folder or KINDS.get(spec.name) is None:
+            continue
+        root = Path(folder)
+        if (root / "planner.pt").is_file():
+            step = root
+        else:
+            from promptdrive.trainer import checkpoint
+
+            step = checkpoint.latest(root)
+            if step is None:
+                continue
+        for f in sorted(p for p in step.iterdir() if p.is_file()):
+            files[f"{flag}/{f.name}"] = sha256_of(f)
+    return json_digest(files, length=64) if files else None
 
 
 def trained_checkpoint(ckpt: str, kind: str):

@@ -26,8 +26,10 @@ from promptdrive.collector.expert import EXPERT_VERSION
 from promptdrive.common.outputs import OutputKind, OutputRefused, claim_output, read_json_object
 from promptdrive.collector.reader import LogError, RouteLog
 from promptdrive.common.definitions import INFRACTION_KINDS, LEADERBOARD_NAMES
+from promptdrive.common.errors import PromptDriveError
+from promptdrive.common.hashing import json_digest
 
-from .agents import MODELS, PRIVILEGED, AgentSpec, make_agent
+from .agents import MODELS, PRIVILEGED, AgentSpec, make_agent, model_digest
 from .benchmarks import Benchmark, traffic_seed
 
 RESULTS_FILE = "results.json"
@@ -201,7 +203,27 @@ def results_of(bench: Benchmark, spec: AgentSpec, seeds: list[int], records: lis
 
 
 def _write_results(out: Path, results: dict) -> None:
+    results["promptdrive"]["results_sha256"] = _results_digest(results)
     write_json_atomic(out / RESULTS_FILE, results)
+
+
+def _results_digest(results: dict) -> str:
+    """The sha256 of everything in a results.json but this digest itself."""
+    meta = {k: v for k, v in results.get("promptdrive", {}).items() if k != "results_sha256"}
+    return json_digest({**results, "promptdrive": meta}, length=64)
+
+
+class ResultsDamaged(PromptDriveError):
+    """A results.json whose content does not match its checksum: edited or damaged, never used as a result."""
+
+
+def verify_results(path: Path, results: dict) -> None:
+    """ResultsDamaged unless `results` (read from `path`) matches the checksum it was written with; a file written
+    before results carried one (no results_sha256) is taken as it is."""
+    recorded = results.get("promptdrive", {}).get("results_sha256") if isinstance(results, dict) else None
+    if recorded is not None and recorded != _results_digest(results):
+        raise ResultsDamaged(f"{path}: its content does not match the checksum it was written with (edited or "
+                             "damaged); it is not used: evaluate again into a new --out")
 
 
 def evaluate(bench: Benchmark, spec: AgentSpec, seeds: list[int], out: Path, workers: int = 1,
@@ -217,9 +239,13 @@ def evaluate(bench: Benchmark, spec: AgentSpec, seeds: list[int], out: Path, wor
     if spec.name == "expert" or dagger_beta is not None:
         # Where the expert drives or labels, its version is part of what was measured (and resumed).
         settings["expert_version"] = EXPERT_VERSION
+    content = model_digest(spec)
+    if content is not None:  # the model's files, so that a resume never mixes two models under one path
+        settings["agent_content"] = content
     done: dict[str, dict] = {}
     previous = read_json_object(out / RESULTS_FILE)
     if previous is not None:
+        verify_results(out / RESULTS_FILE, previous)
         mine = {"benchmark_checksum": bench.checksum, "agent": asdict(spec), "seeds": seeds, **settings}
         theirs = dict(previous.get("promptdrive", {}))
         if isinstance(theirs.get("agent"), dict):  # fields added to AgentSpec since it was written take defaults

@@ -13,7 +13,7 @@ from promptdrive.common.errors import PromptDriveError
 from promptdrive.common.outputs import OutputKind, write_atomic
 
 from .agents import PRIVILEGED
-from .run import RESULTS_FILE
+from .run import RESULTS_FILE, verify_results
 
 COLLISIONS = tuple(k.leaderboard for k in INFRACTIONS.values() if k.name.startswith("collision_"))
 COLUMNS = ("method", "benchmark", "seeds", "DS", "RC", "IS", "collisions/km", "red lights/km", "off-road/km",
@@ -32,6 +32,7 @@ def _load(evals: list[Path]) -> list[dict]:
             data = json.loads(path.read_text())
         except (OSError, ValueError) as e:
             raise PromptDriveError(f"{path}: unreadable ({e})") from None
+        verify_results(path, data)
         out.append(data)
     return out
 

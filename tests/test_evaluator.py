@@ -74,6 +74,24 @@ def test_run_refuses_values_it_cannot_score_before_the_first_route(flags, named,
     assert named in capsys.readouterr().err and not (tmp_path / "e").exists()
 
 
+def test_a_results_file_edited_or_damaged_is_refused_not_rescored(expert_eval, tmp_path, capsys):
+    """One flipped digit in a score once printed "DS 106.7" with exit 0 (issue 24)."""
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(expert_eval, copy)
+    data = json.loads((copy / "results.json").read_text())
+    assert len(data["promptdrive"]["results_sha256"]) == 64
+    data["_checkpoint"]["records"][0]["scores"]["score_composed"] = 106.7
+    (copy / "results.json").write_text(json.dumps(data))
+    assert main(["table", str(copy)]) == 2
+    assert "does not match the checksum" in capsys.readouterr().err
+    assert main(["run", "--agent", "expert", "--bench", "smoke", "--seeds", "2", "--out", str(copy), "--quiet",
+                 "--sensors", "none"]) == 2
+    assert "does not match the checksum" in capsys.readouterr().err
+    assert main(["table", str(expert_eval)]) == 0  # the original reads
+
+
 def test_results_have_the_leaderboard_layout(expert_eval):
     data = results(expert_eval)
     cp = data["_checkpoint"]

@@ -111,3 +111,14 @@ def test_the_planner_trains_from_a_corpus_and_drives_through_pd_eval(tiny_corpus
     from promptdrive.evaluator.table import table
 
     assert "planner (privileged)" in table([tmp_path / "eval"])
+    # The same path with other weights is another model: its resume is refused by name (issue 24).
+    run = ["run", "--agent", "planner", "--ckpt", str(out), "--bench", "smoke", "--limit", "1", "--seeds", "1",
+           "--sensors", "none", "--out", str(tmp_path / "eval"), "--quiet"]
+    assert pd_eval(run) == 0  # unchanged: resumed, nothing to do
+    capsys.readouterr()
+    assert train(["planner", "--data", str(tiny_corpus / "corpus"), "--out", str(out), "--steps", "20",
+                  "--train.batch_size", "16", "--seed", "1", "--quiet"]) == 0
+    before = (tmp_path / "eval" / "results.json").read_bytes()
+    assert pd_eval(run) == 2
+    assert "agent_content differ" in capsys.readouterr().err
+    assert (tmp_path / "eval" / "results.json").read_bytes() == before
