@@ -11,6 +11,7 @@ The same command resumes a killed evaluation: finished records are kept, the res
 
 from __future__ import annotations
 
+import errno
 import sys
 import time
 from dataclasses import asdict
@@ -19,6 +20,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from promptdrive.collector.collect import DiskFull
 from promptdrive.collector.config import CollectConfig, RouteSpec
 from promptdrive.common.outputs import write_json_atomic
 from promptdrive.common.engine import map_jobs
@@ -88,6 +90,10 @@ def _eval_one(job: tuple) -> dict:
         row = run_route(backend, route, config, run_name, log, agent=agent, agent_hz=agent_hz,
                         agent_timeout=agent_timeout, traffic_seed=traffic_seed(route, seed), dagger_beta=dagger_beta,
                         agent_privileged=spec.name in PRIVILEGED)
+    except OSError as e:
+        if e.errno == errno.ENOSPC:
+            raise  # a full disk stops the evaluation (evaluate says so): it is no route's crash
+        row = crash_row(route, e, started, _workers)
     except Exception as e:  # noqa: BLE001 - a crash of one route is recorded and the run goes on
         row = crash_row(route, e, started, _workers)
     return record_of(route, seed, spec, row, log if log.is_file() else None)
@@ -278,6 +284,13 @@ def evaluate(bench: Benchmark, spec: AgentSpec, seeds: list[int], out: Path, wor
                                            wall_before + time.perf_counter() - started))
             bar.set_postfix_str(f"last {record['route_id']} DS {record['scores']['score_composed']:.1f}")
             bar.update(1)
+    except OSError as e:
+        if e.errno != errno.ENOSPC:
+            raise
+        for stale in (out / LOGS_DIR).glob("*.tmp-*"):
+            stale.unlink()
+        raise DiskFull(f"--out {out}: the disk is full ({e.strerror}); the routes results.json holds are kept "
+                       "and no partial log is left: free some space and rerun the same command to resume") from None
     finally:
         bar.close()
     results = results_of(bench, spec, seeds, records, settings, wall_before + time.perf_counter() - started)

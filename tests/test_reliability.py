@@ -273,3 +273,25 @@ def test_pool_workers_ignore_ctrl_c_from_their_first_instruction():
     finally:
         pool.terminate()
     assert signal.getsignal(signal.SIGINT) is before
+
+
+def test_a_full_disk_stops_an_evaluation_instead_of_scoring_crashed_routes(tmp_path, capsys):
+    """Routes once failed as "Simulation crashed" from ENOSPC: DS 33.3 instead of 100, eligible, exit 0."""
+    from promptdrive.evaluator.pd_eval import main as pd_eval
+
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(disk)], capture_output=True).returncode:
+        pytest.skip("cannot mount a small tmpfs here (needs root)")
+    try:
+        assert pd_eval(["run", "--agent", "expert", "--bench", "smoke", "--seeds", "1", "--quiet",
+                        "--out", str(disk / "eval")]) == 2
+        err = capsys.readouterr().err
+        assert "the disk is full" in err and "rerun the same command" in err and "Traceback" not in err, err
+        assert not list((disk / "eval" / "logs").glob("*.tmp-*"))
+        results = disk / "eval" / "results.json"
+        if results.is_file():  # what it holds are routes that ran whole, none scored from the full disk
+            records = json.loads(results.read_text())["_checkpoint"]["records"]
+            assert all("Simulation crashed" not in r["status"] for r in records)
+    finally:
+        subprocess.run(["umount", str(disk)], capture_output=True)
