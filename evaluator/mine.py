@@ -50,9 +50,9 @@ def mine(data: Path, out: Path, predict, split: str = "train", batch_size: int =
     import torch
 
     from promptdrive.common.hashing import sha256_of
-    from promptdrive.trainer.data import DRIVER_COLUMNS, DRIVER_TASKS, CorpusStream, require_corpus
+    from promptdrive.trainer.data import DRIVER_COLUMNS, DRIVER_TASKS, CorpusStream, verified_corpus
 
-    corpus = require_corpus(data)
+    corpus = verified_corpus(data, (split,))
     out = claim_output(out, MINED, {"corpus (--data)": data})
     parts = out / "parts"
     # Parts are resumed only when mined from the same corpus, split, batch size and model; otherwise mined anew.

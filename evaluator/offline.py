@@ -56,11 +56,11 @@ def offline_metrics(ckpt: str, data: Path, split: str = "validation", max_rows: 
                     batch_size: int = 16) -> dict:
     import torch
 
-    from promptdrive.trainer.data import DRIVER_COLUMNS, DRIVER_TASKS, CorpusStream, require_corpus
+    from promptdrive.trainer.data import DRIVER_COLUMNS, DRIVER_TASKS, CorpusStream, verified_corpus
 
     from .agents import DriverAgent
 
-    require_corpus(data)  # a missing or foreign corpus is refused here, with a message
+    verified_corpus(data, (split,))  # a missing, foreign or damaged corpus is refused here, with a message
 
     from promptdrive.common.controller import WaypointController
 
@@ -152,11 +152,11 @@ def lm_offline_metrics(ckpt: str, data: Path, split: str = "validation", max_row
     import torch
 
     from promptdrive.descriptor.codec import NumberCodec
-    from promptdrive.trainer.data import DRIVER_TASKS, LM_COLUMNS, CorpusStream, require_corpus
+    from promptdrive.trainer.data import DRIVER_TASKS, LM_COLUMNS, CorpusStream, verified_corpus
 
     from .lm_agent import MAX_NEW_TOKENS, LMAgent
 
-    require_corpus(data)
+    verified_corpus(data, (split,))
     agent = LMAgent(ckpt, device, renders=False)  # the split's own prompts
     codec = NumberCodec()
     stream = CorpusStream(data, split, LM_COLUMNS, batch_size, 0, 0.0, agent.preset.encoder.lidar_input,

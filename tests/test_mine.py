@@ -160,3 +160,24 @@ def test_a_mined_folder_is_read_through_its_schema(tmp_path):
     pq.write_table(table.drop(["uncertainty"]), tmp_path / MINED_FILE)
     with pytest.raises(PromptDriveError, match="missing column uncertainty"):
         read_mined(tmp_path)
+
+
+def test_a_damaged_shard_is_refused_by_mining_and_by_offline_metrics(corpus, tmp_path, tiny_driver):
+    """pd-mine once mined a corpus with 2 flipped bits without a word (8 of 208 rows differed) and recorded the
+    clean corpus's hash; pd-eval offline did not check either (issue 24)."""
+    import shutil
+
+    from promptdrive.common.errors import PromptDriveError
+    from promptdrive.evaluator.pd_eval import main as pd_eval
+
+    damaged = tmp_path / "damaged"
+    shutil.copytree(corpus, damaged)
+    info = json.loads((damaged / "info.json").read_text())
+    shard = damaged / next(s["path"] for s in info["shards"] if s["split"] == "train")
+    data = bytearray(shard.read_bytes())
+    data[len(data) // 2] ^= 0x04
+    shard.write_bytes(bytes(data))
+    with pytest.raises(PromptDriveError, match="sha256 differs"):
+        mine(damaged, tmp_path / "m", lambda batch: None, quiet=True)
+    assert not (tmp_path / "m").exists()
+    assert pd_eval(["offline", "--data", str(damaged), "--ckpt", str(tiny_driver), "--split", "train"]) == 2

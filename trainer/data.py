@@ -24,7 +24,7 @@ from promptdrive.collector.sensors.codecs import (
     BevGrid, CalibrationError, CameraLayout, LidarSpec, bev, decode_jpeg, decode_ranges, points_from_ranges,
     range_image,
 )
-from promptdrive.datasets.format import CORPUS_VERSION, SCHEMA, CorpusInfo, open_corpus
+from promptdrive.datasets.format import CORPUS_VERSION, SCHEMA, CorpusInfo, open_corpus, verify_shards
 
 from .baselines import prediction
 
@@ -146,6 +146,14 @@ def require_corpus(root: Path):
         raise CorpusProblem(f"--data {root}: its waypoints are {info.waypoints['count']} at "
                             f"{info.waypoints['dt']} s (info.json); the models and the waypoint controller are built "
                             f"for {N_WAYPOINTS} at {WAYPOINT_DT} s")
+    return info
+
+
+def verified_corpus(root: Path, splits: tuple[str, ...]):
+    """The corpus's info once every shard of `splits` matches info.json (size and sha256): what every command that
+    reads a corpus's rows checks first (pd-train, pd-mine, pd-eval offline, pd-train planner)."""
+    info = require_corpus(root)
+    verify_shards(root, info, splits=splits)
     return info
 
 

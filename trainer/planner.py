@@ -30,9 +30,7 @@ from promptdrive.common.definitions import COMMANDS, N_WAYPOINTS
 from promptdrive.common.errors import PromptDriveError
 from promptdrive.common.hashing import json_digest
 from promptdrive.common.outputs import OutputKind, atomic_path, claim_output, read_json_object, write_json_atomic
-from promptdrive.datasets.format import verify_shards
-
-from .data import require_corpus
+from .data import require_corpus, verified_corpus
 
 PLANNER_FILE, WEIGHTS_FILE = "planner.json", "planner.pt"
 PLANNER_RUN = OutputKind("planner training run", f"one holds the {PLANNER_FILE} of pd-train planner",
@@ -166,8 +164,7 @@ def train_planner(data: Path, out: Path, cfg: PlannerConfig, quiet: bool = False
     """Train on `data`'s train split, measure on its validation split, write out/planner.pt and planner.json.
     Returns the record written to planner.json."""
     out = claim_output(out, PLANNER_RUN, {"corpus (--data)": data})
-    info = require_corpus(data)
-    verify_shards(data, info, splits=("train", "validation"))
+    info = verified_corpus(data, ("train", "validation"))
     torch.manual_seed(cfg.seed)
     started = time.perf_counter()
     train = _tensors(*corpus_frames(data, "train"))
