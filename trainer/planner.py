@@ -191,7 +191,7 @@ def train_planner(data: Path, out: Path, cfg: PlannerConfig, quiet: bool = False
         schedule.step()
         if not quiet and (step % 250 == 0 or step == cfg.steps):
             spent = time.perf_counter() - started
-            print(f"pd-train planner: step {step}/{cfg.steps} loss {float(loss):.3f} m ({spent:.0f} s)",
+            print(f"pd-train planner: step {step}/{cfg.steps} loss {loss.item():.3f} m ({spent:.0f} s)",
                   file=sys.stderr)
     model.eval()
     val_l1 = baseline = None
