@@ -83,8 +83,11 @@ def aim_point(path: np.ndarray, steps: np.ndarray, distance: float) -> np.ndarra
         return None
     ends = np.cumsum(steps)
     k = int(np.searchsorted(ends, distance))
-    if k >= len(steps):  # beyond the plan: along its last segment that has a length
+    if k >= len(steps):  # beyond the plan: along its last segment that has a length and leads forward
         k = int(np.flatnonzero(steps > 1e-6)[-1])
+        if path[k + 1][0] < path[k][0]:  # a learned plan that ends going back: along the chord to its far end
+            far = path[int(np.argmax(np.linalg.norm(path, axis=1)))]
+            return far * (distance / max(float(np.linalg.norm(far)), 1e-6))
     start = ends[k] - steps[k]
     share = (distance - start) / max(float(steps[k]), 1e-6)
     return path[k] + share * (path[k + 1] - path[k])
@@ -97,7 +100,9 @@ def aim_angle(aim) -> float:
 
 def _aim_angle(path: np.ndarray, steps: np.ndarray, speed: float) -> float:
     aim = aim_point(path, steps, AIM_DISTANCE_MIN + AIM_TIME * speed)
-    return 0.0 if aim is None else aim_angle(aim)
+    if aim is None or aim[0] <= 0.0:  # no direction, or one behind the car (which would steer fully): straight
+        return 0.0
+    return aim_angle(aim)
 
 
 def _throttle(speed: float, desired: float) -> float:

@@ -33,6 +33,11 @@ def test_the_aim_point_lies_along_the_plan_and_beyond_its_end():
     assert aim_point(path, steps, 0.5) == pytest.approx([0.5, 0.0])
     assert aim_point(path, steps, 1.5) == pytest.approx([1.0, 0.5])  # round the corner, not across it
     assert aim_point(path, steps, 4.0) == pytest.approx([1.0, 3.0])  # extended along the last segment
+    back = np.array([[0.0, 0.0], [0.5, -0.1], [0.8, -0.1], [0.9, -0.1], [0.6, -0.1]])  # a learned plan at a stop
+    ahead = aim_point(back, np.linalg.norm(np.diff(back, axis=0), axis=1), 2.45)
+    assert ahead[0] > 2.3 and abs(ahead[1]) < 0.3  # along its chord, not back along its last step
+    steer, _, _ = WaypointController().control(back[1:], 1.5)
+    assert abs(steer) < 0.2  # it once steered fully left here (the aim lay behind the car)
     standing = np.zeros((5, 2))
     assert aim_point(standing, np.zeros(4), 2.0) is None
 
