@@ -35,8 +35,9 @@ COMPLETION_RADIUS = 10.0  # [m] route points count as completed only when passed
 LANE_CHANGE_COMMANDS = (COMMANDS["change_lane_left"], COMMANDS["change_lane_right"])
 COMPLETE_FRACTION = 0.99
 # [m] of the route's 1 m samples left unreached that still count as arrived: the expert stops its centre 1 m short
-# of the end (expert.GOAL_MARGIN), which on a route under 100 m is less than 99 % of it.
-ARRIVAL_SLACK = 1.5
+# of the end (expert.GOAL_MARGIN), which on a route under 100 m is less than 99 % of it, and a waypoint controller
+# following its plan up to a metre shorter.
+ARRIVAL_SLACK = 2.0
 
 
 @dataclass

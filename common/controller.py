@@ -12,8 +12,8 @@ plan the way the expert reads its route:
 - longitudinal: the desired speed is still |w0 − w1| / WAYPOINT_DT. The throttle (at most 0.75) and, above
   BRAKE_RATIO × desired, the brake ask for the acceleration that reaches it in BRAKE_HORIZON; where the plan stops
   (desired under BRAKE_SPEED) the brake asks for the deceleration that stops within the plan's length, and holds
-  fully once the car is all but standing and the plan moves less than CREEP_DISTANCE (else it creeps on). The
-  car's pedal figures are vehicle_model's (a test ties them).
+  fully once the car is all but standing (a learned plan's noise at a stop must not creep it past a stop line).
+  The car's pedal figures are vehicle_model's (a test ties them).
 """
 
 from __future__ import annotations
@@ -41,7 +41,6 @@ FULL_BRAKE_DECEL = 8.0  # [m/s^2] the car's deceleration at full brake (collecto
 FULL_THROTTLE_ACCEL = 3.5  # [m/s^2] its acceleration from rest at full throttle (vehicle_model.MAX_ACCEL; tested)
 COAST_DECEL = 0.15  # [m/s^2] its rolling resistance (vehicle_model.ROLLING_DECEL; tested)
 MIN_STOP_DISTANCE = 0.1  # [m] a stop planned closer than this is planned over this (no division by zero)
-CREEP_DISTANCE = 0.5  # [m] a stopping plan that still moves this far in its 2 s is crept along at walking pace
 MIN_BRAKE = 0.05  # a brake the controller asks for is at least this (braking is never a zero pedal)
 
 
@@ -112,12 +111,10 @@ def _throttle(speed: float, desired: float) -> float:
 
 
 def _brake(speed: float, desired: float, plan_length: float) -> float:
-    """0 (drive), or the brake the plan asks for: its stop within its length, or its slower speed in
-    BRAKE_HORIZON. A plan that stops but still moves CREEP_DISTANCE is crept to its end, not held short of it."""
+    """0 (drive), or the brake the plan asks for: its stop within its length (held once the car all but stands),
+    or its slower speed in BRAKE_HORIZON."""
     if desired < BRAKE_SPEED:
-        if plan_length < CREEP_DISTANCE:
-            return 1.0 if speed < STOPPED_SPEED else _stopping_brake(speed, plan_length)
-        return 0.0 if speed < STOPPED_SPEED else _stopping_brake(speed, plan_length)
+        return 1.0 if speed < STOPPED_SPEED else _stopping_brake(speed, plan_length)
     if speed > BRAKE_RATIO * desired:
         return float(np.clip((speed - desired) / BRAKE_HORIZON / FULL_BRAKE_DECEL, MIN_BRAKE, 1.0))
     return 0.0
