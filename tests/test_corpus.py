@@ -82,10 +82,12 @@ def test_polars_reads_the_rows(corpus, expected_rows):
 def test_hugging_face_datasets_reads_the_rows_and_decodes_the_camera(corpus, expected_rows):
     from datasets import load_dataset
 
-    hf = load_dataset("parquet", data_files={"train": str(corpus / "data" / "train-*.parquet")})["train"]
+    cache = str(corpus.parent / "hf-cache")  # its own: the shared cache can hand back another run's rows
+    hf = load_dataset("parquet", data_files={"train": str(corpus / "data" / "train-*.parquet")},
+                      cache_dir=cache)["train"]
     assert sorted(zip(hf["sample_id"], hf["prompt"], hf["target"])) == expected_rows  # every row is train here
     assert hf[0]["camera"].size == (704, 160)  # a PIL image
-    folder = load_dataset(str(corpus))["train"]  # the folder, through the card's configs
+    folder = load_dataset(str(corpus), cache_dir=cache)["train"]  # the folder, through the card's configs
     assert folder.num_rows == hf.num_rows
 
 

@@ -23,10 +23,10 @@ def results(out: Path) -> dict:
 
 
 def stable(data: dict) -> dict:
-    """results.json without what a rerun may change: wall times and latencies."""
+    """results.json without what a rerun may change: wall times and latencies (and the checksum over them)."""
     def clean(v):
         if isinstance(v, dict):
-            return {k: clean(x) for k, x in v.items() if k not in ("duration_system", "wall_time_s")
+            return {k: clean(x) for k, x in v.items() if k not in ("duration_system", "wall_time_s", "results_sha256")
                     and "latency" not in k}
         if isinstance(v, list):
             return [clean(x) for x in v]
@@ -201,9 +201,10 @@ def test_a_killed_evaluation_resumes_to_the_same_results(expert_eval, tmp_path):
     child.send_signal(signal.SIGKILL)
     child.wait()
     assert results(out)["_checkpoint"]["progress"][0] < 6
-    # Written by a version whose AgentSpec had fewer fields: the missing ones take their defaults.
+    # Written by a version whose AgentSpec had fewer fields (and before results carried a checksum): the missing
+    # fields take their defaults.
     old = results(out)
-    del old["promptdrive"]["agent"]["templates"]
+    del old["promptdrive"]["agent"]["templates"], old["promptdrive"]["results_sha256"]
     (out / "results.json").write_text(json.dumps(old))
     assert main(["run", "--agent", "expert", "--bench", "smoke", "--seeds", "2", "--out", str(out), "--quiet",
                  "--sensors", "none"]) == 0
@@ -227,8 +228,8 @@ def test_table_prints_one_row_per_evaluation_and_saves_plots(expert_eval, tmp_pa
 @pytest.mark.parametrize("argv, needle", [
     (["run", "--agent", "expert", "--bench", "nope"], "--bench 'nope': expected one of"),
     (["run", "--agent", "expert", "--seeds", "0"], "--seeds must be at least 1"),
-    (["run", "--agent", "nope"], "--agent 'nope': expected expert, rule, rule+lights, expert-waypoints, driver, "
-                                 "lm, driver+lm or module:Class"),
+    (["run", "--agent", "nope"], "--agent 'nope': expected expert, rule, rule+lights, expert-waypoints, planner, "
+                                 "driver, lm, driver+lm or module:Class"),
     (["table", "garbled"], "results.json: unreadable"),
 ])
 def test_bad_input_exits_2_and_names_it(tmp_path, capsys, argv, needle):

@@ -80,7 +80,8 @@ def user_prompt(content: list[dict]) -> str:
 def test_chat_loads_with_hugging_face_datasets_and_gives_the_corpus_back(corpus, chat, rows):
     info = open_corpus(corpus)
     files = {s: str(chat / "data" / f"{s}-*.parquet") for s in SPLITS}
-    hf = datasets.load_dataset("parquet", data_files=files)
+    # A cache of its own: Hugging Face's shared cache can hand back another run's rows for the same file paths.
+    hf = datasets.load_dataset("parquet", data_files=files, cache_dir=str(chat.parent / "hf-cache"))
     assert {s: hf[s].num_rows for s in SPLITS} == {s: info.counts[s] for s in SPLITS}
     first = hf["train"][0]
     assert first["images"][0].size == (704, 160)  # decoded as a PIL image, TRL's `images`
@@ -97,7 +98,8 @@ def test_chat_loads_with_hugging_face_datasets_and_gives_the_corpus_back(corpus,
             assert assistant["content"] == [{"type": "text", "text": row["target"]}]
             assert r["images"][0]["bytes"] == row["camera"]["bytes"]
     # The folder loads through its card too, with the same splits.
-    assert {s: n for s, n in datasets.load_dataset(str(chat)).num_rows.items()} == hf.num_rows
+    again = datasets.load_dataset(str(chat), cache_dir=str(chat.parent / "hf-cache"))
+    assert {s: n for s, n in again.num_rows.items()} == hf.num_rows
 
 
 def test_chat_jsonl_holds_the_same_messages_without_the_images(chat, rows):
@@ -126,7 +128,8 @@ def test_a_hugging_face_chat_template_renders_the_turns_and_masks_the_target(cha
     transformers = pytest.importorskip("transformers")
     from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
 
-    ds = datasets.load_dataset("parquet", data_files=str(chat / "data" / "train-*.parquet"))["train"]
+    ds = datasets.load_dataset("parquet", data_files=str(chat / "data" / "train-*.parquet"),
+                               cache_dir=str(chat.parent / "hf-cache"))["train"]
     texts = [c["text"] for turns in ds["messages"] for t in turns for c in t["content"] if c["text"]]
     bpe = Tokenizer(models.BPE(unk_token="<unk>"))
     bpe.pre_tokenizer, bpe.decoder = pre_tokenizers.ByteLevel(add_prefix_space=False), decoders.ByteLevel()

@@ -117,7 +117,7 @@ def test_stream_splits_units_across_ranks_and_workers_without_overlap(corpus):
     parts = []
     for rank in range(2):
         stream = CorpusStream(corpus, batch_size=7, infinite=False, rank=rank, world=2, workers=2)
-        assert stream.workers == 2
+        assert stream.workers == min(2, len(stream.units) // 2) >= 1  # every worker needs a unit of its own
         parts.append([i for b in make_loader(stream) for i in b["sample_id"]])
     assert not set(parts[0]) & set(parts[1])
     assert sorted(parts[0] + parts[1]) == sorted(one)
@@ -179,17 +179,22 @@ def test_angular_augmentation_rotates_lidar_labels_and_camera_together(corpus):
 
 # --- the geometry comes from the corpus ----------------------------------------------------------------------------
 def test_the_trainer_imports_no_sensor_or_route_constants_of_the_collector():
-    """What the rows mean comes from info.json: the trainer takes only the codecs, errors and output folders."""
+    """What the rows mean comes from info.json: the trainer takes only the codecs, errors and output folders. The
+    object-level planner alone reads its frames' perception records back from the logs (the reader and the
+    Perception record the evaluator drives it with)."""
     import ast
 
     allowed = {"promptdrive.common.errors", "promptdrive.common.outputs", "promptdrive.collector.sensors.codecs"}
+    planner_reads = {"promptdrive.collector.reader", "promptdrive.collector.agent"}
     used = set()
     for path in sorted((Path(__file__).resolve().parents[1] / "trainer").glob("*.py")):
+        here = set()
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("promptdrive.collector"):
-                used.add(node.module)
+                here.add(node.module)
             elif isinstance(node, ast.Import):
-                used |= {a.name for a in node.names if a.name.startswith("promptdrive.collector")}
+                here |= {a.name for a in node.names if a.name.startswith("promptdrive.collector")}
+        used |= here - planner_reads if path.name == "planner.py" else here
     assert "promptdrive.collector.sensors.codecs" in used and used <= allowed, used - allowed
 
 

@@ -456,13 +456,14 @@ def labelled(corpus, tmp_path_factory):
 def test_the_uncertainty_head_trains_and_validation_reports_precision_and_recall(labelled, tmp_path, capsys):
     out = tmp_path / "ck"
     capsys.readouterr()
-    assert main(["driver", "--data", str(labelled), "--out", str(out), "--steps", "40", "--batch-size", "8",
-                 "--quiet", "--workers", "0", "--train.log_every", "5", "--train.checkpoint_every", "20",
+    assert main(["driver", "--data", str(labelled), "--out", str(out), "--steps", "80", "--batch-size", "8",
+                 "--quiet", "--workers", "0", "--train.log_every", "10", "--train.checkpoint_every", "40",
                  "--train.augment_deg", "0", "--train.uncertainty_weight", "1"]) == 0
     printed = capsys.readouterr().out
     rows = read_metrics(out / "metrics.jsonl")
     bce = [r["uncertainty_bce"] for r in rows if "uncertainty_bce" in r]
-    assert len(bce) == 8 and bce[0] > 0.5 and sum(bce[-2:]) / 2 < 0.7 * bce[0], bce
+    # The first logged value is the mean of steps 1-10 (an untrained head's is ln 2 = 0.69 at its first step).
+    assert len(bce) == 8 and bce[0] > 0.3 and sum(bce[-2:]) / 2 < 0.7 * bce[0], bce
     first, val = [r for r in rows if "val_loss" in r]
     assert val["val_uncertainty_bce"] < first["val_uncertainty_bce"]
     validation = open_corpus(labelled).counts["validation"]
