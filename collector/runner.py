@@ -196,12 +196,9 @@ class _RouteRun:
         def perception() -> Perception:
             objects, seen = _perception_records(self.ego, decision, self.route, self.roadmap, self.expert,
                                                 self.actors, self.states)
-            return Perception(
-                objects=from_message(TOPIC_OBJECTS, to_message(TOPIC_OBJECTS, ObjectsFrame(objects), frame=0)).objects,
-                plan=from_message(TOPIC_ROUTE, to_message(TOPIC_ROUTE, _route_frame(self.ego, self.route,
-                                                                                     self.expert.tracker.index),
-                                                           frame=0)),
-                affordances=from_message(TOPIC_AFFORDANCES, to_message(TOPIC_AFFORDANCES, seen, frame=0)))
+            plan = _route_frame(self.ego, self.route, self.expert.tracker.index)
+            return Perception(objects=_as_logged(TOPIC_OBJECTS, ObjectsFrame(objects)).objects,
+                              plan=_as_logged(TOPIC_ROUTE, plan), affordances=_as_logged(TOPIC_AFFORDANCES, seen))
 
         return PrivilegedView(decision.control, plan, perception)
 
@@ -417,6 +414,11 @@ def _frame_messages(index: int, t: float, ego: EgoState, decision: ExpertDecisio
         TOPIC_EXPERT: to_message(TOPIC_EXPERT, _expert_frame(decision), frame=index),
         **foxglove.frame_views(t, ego, lat, lon, actors),
     }
+
+
+def _as_logged(topic: str, body):
+    """`body` as a reader gets it back from a log: through the topic's own encoding and decoding."""
+    return from_message(topic, to_message(topic, body, frame=0))
 
 
 def _perception_records(ego: EgoState, decision: ExpertDecision, route: Route, roadmap: RoadMap, expert: Expert,

@@ -26,11 +26,11 @@ import numpy as np
 from .definitions import STOPPED_SPEED, WAYPOINT_DT
 
 TURN_GAINS = (1.25, 0.75, 0.3)  # InterFuser's lateral PID (k_p, k_i, k_d), the expert's too
-SPEED_GAINS = (5.0, 0.5, 1.0)  # its speed PID
+SPEED_GAINS = (5.0, 0.5, 1.0)  # the expert's speed PID (TransFuser's)
 PID_WINDOW = 40  # errors the integral averages over
 BRAKE_SPEED = 0.4  # [m/s] desired speeds under this brake
 BRAKE_RATIO = 1.1  # brake when the car is this much faster than desired
-CLIP_DELTA = 0.25  # [m/s] speed error the speed PID sees at most
+CLIP_DELTA = 0.25  # [m/s] speed error the expert's speed PID sees at most
 MAX_THROTTLE = 0.75
 AIM_DISTANCE_MIN = 2.0  # [m] look-ahead of the aim point at rest (the expert's too)
 AIM_TIME = 0.3  # [s] the look-ahead grows with speed

@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -241,12 +242,22 @@ def test_a_batch_that_cannot_fit_is_refused_with_the_estimate(corpus, tmp_path, 
     assert not list((tmp_path / "ck").glob("step-*"))  # refused before the first step
 
 
-def test_a_full_disk_stops_collection_with_a_message_and_no_partial_log(tmp_path, capsys):
+@contextmanager
+def small_disk(tmp_path: Path, size: str):
+    """A tmpfs of `size` mounted at tmp_path/disk for the block (skips the test where mounting needs root)."""
     disk = tmp_path / "disk"
     disk.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(disk)], capture_output=True).returncode:
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(disk)],
+                      capture_output=True).returncode:
         pytest.skip("cannot mount a small tmpfs here (needs root)")
     try:
+        yield disk
+    finally:
+        subprocess.run(["umount", str(disk)], capture_output=True)
+
+
+def test_a_full_disk_stops_collection_with_a_message_and_no_partial_log(tmp_path, capsys):
+    with small_disk(tmp_path, "3m") as disk:
         assert pd_collect(["--routes", "6", "--route-length", "250", "--towns", "grid-v1", "--workers", "1",
                            "--quiet", "--out", str(disk / "run")]) == 2
         err = capsys.readouterr().err
@@ -257,8 +268,6 @@ def test_a_full_disk_stops_collection_with_a_message_and_no_partial_log(tmp_path
 
         for log in routes.glob("*.mcap"):  # every log there is whole
             assert RouteLog(log).summary is not None
-    finally:
-        subprocess.run(["umount", str(disk)], capture_output=True)
 
 
 def test_pool_workers_ignore_ctrl_c_from_their_first_instruction():
@@ -279,11 +288,7 @@ def test_a_full_disk_stops_an_evaluation_instead_of_scoring_crashed_routes(tmp_p
     """Routes once failed as "Simulation crashed" from ENOSPC: DS 33.3 instead of 100, eligible, exit 0."""
     from promptdrive.evaluator.pd_eval import main as pd_eval
 
-    disk = tmp_path / "disk"
-    disk.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(disk)], capture_output=True).returncode:
-        pytest.skip("cannot mount a small tmpfs here (needs root)")
-    try:
+    with small_disk(tmp_path, "2m") as disk:
         assert pd_eval(["run", "--agent", "expert", "--bench", "smoke", "--seeds", "1", "--quiet",
                         "--out", str(disk / "eval")]) == 2
         err = capsys.readouterr().err
@@ -293,5 +298,3 @@ def test_a_full_disk_stops_an_evaluation_instead_of_scoring_crashed_routes(tmp_p
         if results.is_file():  # what it holds are routes that ran whole, none scored from the full disk
             records = json.loads(results.read_text())["_checkpoint"]["records"]
             assert all("Simulation crashed" not in r["status"] for r in records)
-    finally:
-        subprocess.run(["umount", str(disk)], capture_output=True)

@@ -122,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
 def _train_planner(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from promptdrive.common.errors import PromptDriveError
+    from promptdrive.common.errors import BadValue, PromptDriveError, interrupted_status
 
     from .planner import PlannerConfig, summary, train_planner
 
@@ -131,16 +131,14 @@ def _train_planner(args: argparse.Namespace) -> int:
     try:
         cfg = replace(PlannerConfig(seed=args.seed), **sizes)
         if cfg.steps < 1 or cfg.batch_size < 1 or not cfg.lr > 0:
-            raise PromptDriveError(f"--steps {cfg.steps}, --train.batch_size {cfg.batch_size}, --train.lr {cfg.lr}: "
-                                   "expected positive values")
+            raise BadValue(f"--steps {cfg.steps}, --train.batch_size {cfg.batch_size}, --train.lr {cfg.lr}: "
+                           "expected positive values")
         record = train_planner(args.data, args.out, cfg, quiet=args.quiet)
     except PromptDriveError as e:
         print(f"pd-train: error: {_message(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as e:
-        from promptdrive.common.errors import interrupted_status
-
-        print("\npd-train: interrupted; no planner was written (it trains in minutes: run it again)", file=sys.stderr)
+        print("\npd-train: interrupted; no planner was written (it does not resume: run it again)", file=sys.stderr)
         return interrupted_status(e)
     print(f"{summary(record)}\ncheckpoint: {args.out}")
     return 0

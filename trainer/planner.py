@@ -30,7 +30,7 @@ from promptdrive.common.definitions import COMMANDS, N_WAYPOINTS
 from promptdrive.common.errors import PromptDriveError
 from promptdrive.common.hashing import json_digest
 from promptdrive.common.outputs import OutputKind, atomic_path, claim_output, read_json_object, write_json_atomic
-from .data import require_corpus, verified_corpus
+from .data import verified_corpus
 
 PLANNER_FILE, WEIGHTS_FILE = "planner.json", "planner.pt"
 PLANNER_RUN = OutputKind("planner training run", f"one holds the {PLANNER_FILE} of pd-train planner",
@@ -118,10 +118,9 @@ class ObjectPlanner(nn.Module):
         return self.head(h[:, 0]).view(-1, N_WAYPOINTS, 2) * POSITION_SCALE
 
 
-def corpus_frames(root: Path, split: str) -> tuple[list[tuple[float, Perception]], np.ndarray, np.ndarray]:
-    """The task-1 rows of `split`, read back from their logs: ([(speed, perception)], waypoints [N, 4, 2],
-    how many of each row's waypoints are real [N])."""
-    info = require_corpus(root)
+def corpus_frames(root: Path, info, split: str) -> tuple[list[tuple[float, Perception]], np.ndarray, np.ndarray]:
+    """The task-1 rows of `split` of the corpus at `root` (its `info`), read back from their logs:
+    ([(speed, perception)], waypoints [N, 4, 2], how many of each row's waypoints are real [N])."""
     wanted: dict[str, set[int]] = {}
     for shard in (s for s in info.shards if s["split"] == split):
         table = pq.read_table(root / shard["path"], columns=["log", "frame", "task"]).to_pydict()
@@ -167,8 +166,8 @@ def train_planner(data: Path, out: Path, cfg: PlannerConfig, quiet: bool = False
     info = verified_corpus(data, ("train", "validation"))
     torch.manual_seed(cfg.seed)
     started = time.perf_counter()
-    train = _tensors(*corpus_frames(data, "train"))
-    val = _tensors(*corpus_frames(data, "validation"))
+    train = _tensors(*corpus_frames(data, info, "train"))
+    val = _tensors(*corpus_frames(data, info, "validation"))
     if train is None:
         raise PlannerProblem(f"--data {data}: no task-1 train rows to learn from")
     n, n_val = len(train["feats"]), 0 if val is None else len(val["feats"])
