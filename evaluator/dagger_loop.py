@@ -159,13 +159,15 @@ class Loop:
 
     def report(self) -> list[dict]:
         """DS / RC / IS per iteration (the evaluations' global records), as dagger.md and dagger.png."""
+        from .run import seed_std
+
         rows = []
         for i, steps in enumerate(self.steps):
             results = read_json_object(self.out / f"eval-{i}" / "results.json")
             if results is None:
                 continue
             g = results["_checkpoint"]["global_record"]
-            m, s = g["scores_mean"], g["scores_std_dev"]
+            m, s = g["scores_mean"], seed_std(g)
             stages = self.state["stages"]
             minutes = sum(stages.get(f"{k}-{j}", {}).get("wall_s", 0.0) for j in range(i + 1)
                           for k in ("train",)) / 60

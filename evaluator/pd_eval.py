@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _run(args) -> int:
     from .agents import AgentSpec, check_spec
-    from .run import RESULTS_FILE, evaluate
+    from .run import RESULTS_FILE, evaluate, seed_std
 
     if args.bench not in BENCHMARKS:
         raise BadValue(f"--bench {args.bench!r}: expected one of {', '.join(BENCHMARKS)}")
@@ -174,7 +174,7 @@ def _run(args) -> int:
                        args.sensors, args.agent_hz, args.agent_timeout or None, args.quiet,
                        engine=args.engine, ray_address=args.ray_address)
     g = results["_checkpoint"]["global_record"]
-    m, s = g["scores_mean"], g["scores_std_dev"]
+    m, s = g["scores_mean"], seed_std(g)
     print(f"{args.agent} on {args.bench} ({args.seeds} seeds): DS {m['score_composed']:.1f} ± "
           f"{s['score_composed']:.1f}, RC {m['score_route']:.1f} ± {s['score_route']:.1f}, IS "
           f"{m['score_penalty']:.3f} ± {s['score_penalty']:.3f}; success {100 * g['success_rate']:.0f}%; "

@@ -31,12 +31,13 @@ from promptdrive.common.definitions import INFRACTION_KINDS, LEADERBOARD_NAMES
 from promptdrive.common.errors import PromptDriveError
 from promptdrive.common.hashing import json_digest
 
+from .abilities import ability_scores, encounters
 from .agents import MODELS, PRIVILEGED, AgentSpec, make_agent, model_digest
 from .benchmarks import Benchmark, traffic_seed
 
 RESULTS_FILE = "results.json"
 LOGS_DIR = "logs"
-RESULTS_VERSION = 1
+RESULTS_VERSION = 2  # 2: scores_std_dev and infractions per km as the leaderboard's
 CARLA_EMPTY = ("min_speed_infractions", "yield_emergency_vehicle_infractions", "scenario_timeouts")
 STATUS = {  # the route row's failure -> the leaderboard's status
     "route_deviation": "Failed - Agent deviated from the route", "blocked": "Failed - Agent got blocked",
@@ -103,12 +104,13 @@ def record_of(route: RouteSpec, seed: int, spec: AgentSpec, row: dict, log: Path
     """A leaderboard record (statistics_manager.py's fields) of one route's index row, plus ours."""
     infractions: dict[str, list[str]] = {v: [] for v in LEADERBOARD_NAMES.values()}
     infractions.update({k: [] for k in CARLA_EMPTY})
-    events = []
+    events, met = [], []
     if log is not None:
         try:
-            events = RouteLog(log).infractions
+            route_log = RouteLog(log)
+            events, met = route_log.infractions, encounters(route_log)
         except LogError:
-            events = []
+            events, met = [], []
     for e in events:
         where = f"at (x={e['x']:.1f}, y={e['y']:.1f})"
         who = f" with {e['actor_class']} (id={e['actor_id']})" if e.get("actor_id") else ""
@@ -136,27 +138,40 @@ def record_of(route: RouteSpec, seed: int, spec: AgentSpec, row: dict, log: Path
         "agent_calls": row.get("agent_calls", 0), "agent_latency_p50_ms": row.get("agent_latency_p50_ms"),
         "agent_latency_p95_ms": row.get("agent_latency_p95_ms"), "requeries": row.get("requeries", 0),
         "parse_failures": row.get("parse_failures", 0), "uncertainty_triggers": row.get("uncertainty_triggers", 0),
+        "abilities": met,
         "log": f"{LOGS_DIR}/{log.name}" if log is not None else "",
     }
 
 
 def global_record(records: list[dict], planned: int, seeds: list[int]) -> dict:
-    """Means over the planned routes (a missing one counts 0), per seed; their mean and std (n−1) over the seeds;
-    per town; infractions per km; success rate (completed without infractions)."""
+    """The leaderboard's global record (statistics_manager.py, leaderboard 2.x) and ours beside it.
+
+    The leaderboard's fields as it computes them: `scores_mean` over the planned routes (a missing one counts 0),
+    `scores_std_dev` the std (n − 1) over the records (routes × seeds), `infractions` per km of completed route
+    (Σ route length × RC, at least 1 m). Ours, named as such: `scores_std_dev_over_seeds` (the std (n − 1) of the
+    per-seed means: the paper's Table I ±), `per_seed`, `per_town`, `driven_km` and `infractions_per_driven_km`
+    (the distance the car drove, off the route included), the success rate (completed without infractions)."""
     keys = ("score_composed", "score_route", "score_penalty")
     per_route = planned // max(len(seeds), 1)
     per_seed = []
     for s in seeds:
         rs = [r for r in records if r["seed"] == s]
         per_seed.append({k: sum(r["scores"][k] for r in rs) / max(per_route, 1) for k in keys})
+    means = {k: sum(r["scores"][k] for r in records) / max(planned, 1) for k in keys}
+    if planned > 1:
+        spread = {k: float(np.sqrt(sum((r["scores"][k] - means[k]) ** 2 for r in records) / (planned - 1)))
+                  for k in keys}
+    else:
+        spread = dict.fromkeys(keys, 0.0)
+    seed_std = {k: float(np.std([p[k] for p in per_seed], ddof=1)) if len(per_seed) > 1 else 0.0 for k in keys}
+    completed_km = max(sum(r["meta"]["route_length"] / 1000 * r["scores"]["score_route"] / 100 for r in records),
+                       0.001)
+    driven_km = sum(r["driven_m"] for r in records) / 1000.0
 
-    def mean_std(values: list[float]) -> tuple[float, float]:
-        if not values:
-            return 0.0, 0.0
-        return float(np.mean(values)), float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
+    def per_km(km: float, digits: int) -> dict:
+        return {LEADERBOARD_NAMES[k]: round(sum(r["infraction_counts"][k] for r in records) / km, digits)
+                if km > 0 else 0.0 for k in INFRACTION_KINDS}
 
-    stats = {k: mean_std([p[k] for p in per_seed]) for k in keys}
-    km = sum(r["driven_m"] for r in records) / 1000.0
     towns = sorted({r["town"] for r in records})
     per_town = {t: {k: round(float(np.mean([r["scores"][k] for r in records if r["town"] == t])), 3) for k in keys}
                 for t in towns}
@@ -164,25 +179,34 @@ def global_record(records: list[dict], planned: int, seeds: list[int]) -> dict:
     tails = [r["agent_latency_p95_ms"] for r in records if r.get("agent_latency_p95_ms") is not None]
     return {
         "index": -1, "route_id": -1, "status": "Completed" if len(records) == planned else "Started",
-        "scores_mean": {k: round(v[0], 3) for k, v in stats.items()},
-        "scores_std_dev": {k: round(v[1], 3) for k, v in stats.items()},
-        "infractions": {LEADERBOARD_NAMES[k]: round(sum(r["infraction_counts"][k] for r in records) / km, 4)
-                        if km > 0 else 0.0 for k in INFRACTION_KINDS},
+        # The leaderboard's rounding: means to 6 digits, std and infractions to 3.
+        "scores_mean": {k: round(v, 6) for k, v in means.items()},
+        "scores_std_dev": {k: round(v, 3) for k, v in spread.items()},
+        "infractions": per_km(completed_km, 3),
         "meta": {"total_length": round(sum(r["meta"]["route_length"] for r in records), 2),
                  "duration_game": round(sum(r["meta"]["duration_game"] for r in records), 2),
                  "duration_system": round(sum(r["meta"]["duration_system"] for r in records), 2),
                  "exceptions": [[r["route_id"], r["index"], r["status"]] for r in records
                                 if r["status"].startswith("Failed")]},
+        "scores_std_dev_over_seeds": {k: round(v, 3) for k, v in seed_std.items()},
         "per_seed": [{"seed": s, **{k: round(v, 3) for k, v in p.items()}} for s, p in zip(seeds, per_seed)],
         "per_town": per_town,
         "success_rate": round(sum(r["status"] == "Perfect" for r in records) / max(planned, 1), 4),
-        "km": round(km, 3),
+        "completed_km": round(completed_km, 3), "driven_km": round(driven_km, 3),
+        "infractions_per_driven_km": per_km(driven_km, 4),
         "requeries": sum(r["requeries"] for r in records), "parse_failures": sum(r["parse_failures"] for r in records),
         "uncertainty_triggers": sum(r.get("uncertainty_triggers", 0) for r in records),
+        "abilities": ability_scores(records),
         # Per route p50 / p95 of the agent's calls, the median over routes.
         "agent_latency_p50_ms": round(float(np.median(latencies)), 3) if latencies else None,
         "agent_latency_p95_ms": round(float(np.median(tails)), 3) if tails else None,
     }
+
+
+def seed_std(g: dict) -> dict:
+    """The std (n − 1) over seeds of the per-seed means (Table I's ±): our field, or in a results.json of version 1
+    the leaderboard's field, which then held it."""
+    return g.get("scores_std_dev_over_seeds", g["scores_std_dev"])
 
 
 def results_of(bench: Benchmark, spec: AgentSpec, seeds: list[int], records: list[dict], settings: dict,
@@ -262,6 +286,12 @@ def evaluate(bench: Benchmark, spec: AgentSpec, seeds: list[int], out: Path, wor
                                 "choose another --out or rerun with the same flags to resume")
         done = {r["route_id"]: r for r in previous["_checkpoint"]["records"]
                 if r["log"] and (out / r["log"]).is_file()}
+        for r in done.values():
+            if "abilities" not in r:  # a record of results version 1: its encounters, from its log
+                try:
+                    r["abilities"] = encounters(RouteLog(out / r["log"]))
+                except LogError:
+                    r["abilities"] = []
     (out / LOGS_DIR).mkdir(parents=True, exist_ok=True)
     for stale in (out / LOGS_DIR).glob("*.tmp-*"):
         stale.unlink()

@@ -12,8 +12,9 @@ from promptdrive.common.definitions import INFRACTIONS
 from promptdrive.common.errors import PromptDriveError
 from promptdrive.common.outputs import OutputKind, write_atomic
 
+from .abilities import ABILITIES, ABILITY_LABELS
 from .agents import PRIVILEGED
-from .run import RESULTS_FILE, verify_results
+from .run import RESULTS_FILE, seed_std, verify_results
 
 COLLISIONS = tuple(k.leaderboard for k in INFRACTIONS.values() if k.name.startswith("collision_"))
 COLUMNS = ("method", "benchmark", "seeds", "DS", "RC", "IS", "collisions/km", "red lights/km", "off-road/km",
@@ -54,7 +55,7 @@ def rows_of(evals: list[Path]) -> list[dict]:
     rows = []
     for data in _load(evals):
         g, meta = data["_checkpoint"]["global_record"], data["promptdrive"]
-        m, s, inf = g["scores_mean"], g["scores_std_dev"], g["infractions"]
+        m, s, inf = g["scores_mean"], seed_std(g), g["infractions"]
         rows.append({
             "method": _method(meta), "benchmark": f"{meta['benchmark']} v{meta['benchmark_version']}",
             "seeds": len(meta["seeds"]),
@@ -89,10 +90,30 @@ def is_table_csv(path: Path) -> bool:
         return False
 
 
+def ability_rows(evals: list[Path]) -> tuple[list[str], list[dict]]:
+    """The abilities any evaluation met (in ABILITIES' order), and per evaluation its method and, per ability,
+    "passed/encounters (rate %)" ("—" where it met none)."""
+    data = _load(evals)
+    scores = [d["_checkpoint"]["global_record"].get("abilities", {}) for d in data]
+    kinds = [k for k in ABILITIES if any(k in s for s in scores)]
+    rows = []
+    for d, s in zip(data, scores):
+        row = {"method": _method(d["promptdrive"])}
+        for k in kinds:
+            row[k] = f"{s[k]['passed']}/{s[k]['encounters']} ({100 * s[k]['rate']:.0f} %)" if k in s else "—"
+        rows.append(row)
+    return kinds, rows
+
+
 def table(evals: list[Path], csv_path: Path | None = None) -> str:
     rows = rows_of(evals)
     lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
     lines += ["| " + " | ".join(str(r[c]) for c in COLUMNS) + " |" for r in rows]
+    kinds, abilities = ability_rows(evals)
+    if kinds:  # Bench2Drive's view: encounters passed without an infraction, per ability
+        lines += ["", "| method | " + " | ".join(ABILITY_LABELS[k] for k in kinds) + " |",
+                  "|" + "---|" * (len(kinds) + 1)]
+        lines += ["| " + " | ".join([a["method"], *(a[k] for k in kinds)]) + " |" for a in abilities]
     if csv_path is not None:
         buf = io.StringIO()
         w = csv.DictWriter(buf, fieldnames=COLUMNS)
