@@ -22,7 +22,7 @@ from promptdrive.common.definitions import TICK_HZ
 from promptdrive.common.errors import PromptDriveError
 from .logformat import (
     LOG_FORMAT_VERSION, METADATA_PLAN, METADATA_ROUTE, METADATA_SENSORS, PROFILE, TOPIC_AFFORDANCES, TOPIC_CAMERA,
-    TOPIC_EGO, TOPIC_EXPERT, TOPIC_INFRACTION, TOPIC_LIDAR, TOPIC_OBJECTS, TOPIC_ROUTE, TOPIC_SUMMARY,
+    TOPIC_AGENT, TOPIC_EGO, TOPIC_EXPERT, TOPIC_INFRACTION, TOPIC_LIDAR, TOPIC_OBJECTS, TOPIC_ROUTE, TOPIC_SUMMARY,
     TOPIC_WAYPOINTS, Frame, from_message, to_message,
 )
 from .routes import Route
@@ -122,6 +122,15 @@ class RouteLog:
             raise LogError(self.path, f"unreadable MCAP ({type(e).__name__}: {e})") from e
         if current is not None:
             yield self._marked(_frame(ids, parts, pending_infractions, current))
+
+    def agent_answers(self) -> dict[int, dict]:
+        """An evaluation log's /agent/output by frame log time [ns]: what the agent that drove answered (the control
+        it held, its waypoints, an LM's text, re-queries, latency); {} for a log no agent drove."""
+        try:
+            with open(self.path, "rb") as f:
+                return {t: json.loads(data) for t, _, data in _messages(f, (TOPIC_AGENT,), self._index)}
+        except _CUT as e:
+            raise LogError(self.path, f"unreadable MCAP ({type(e).__name__}: {e})") from e
 
     def _marked(self, frame: Frame) -> Frame:
         """The frame, marked perturbed where the control applied at its tick was a perturbed one."""

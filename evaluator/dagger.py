@@ -69,9 +69,6 @@ def mined_table(logs: list[Path]) -> pa.Table:
     """The mined rows of DAgger logs: per frame, the driver's answer in force (its waypoints, its control head's
     control, its uncertainty), the PID's controls of its waypoints, the deviations from the frame's expert labels,
     and whether an infraction follows within BEFORE_INFRACTION_S."""
-    from mcap.reader import make_reader
-
-    from promptdrive.collector.logformat import TOPIC_AGENT
     from promptdrive.collector.reader import RouteLog
 
     columns: dict[str, list] = {k: [] for k in ("sample_id", "waypoints", "own", "uncertainty", "speed", "truth_wp",
@@ -80,8 +77,7 @@ def mined_table(logs: list[Path]) -> pa.Table:
         log = RouteLog(path)
         if log.labels.get("kind") != DAGGER_LABELS:
             raise BadValue(f"{path}: not a DAgger log (its labels are the driven path, not the expert's rollout)")
-        with open(path, "rb") as f:
-            answers = {m.log_time: json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=[TOPIC_AGENT])}
+        answers = log.agent_answers()
         frames = list(log.frames(sensors=False))
         infractions = sorted(float(i["time"]) for fr in frames for i in fr.infractions if i["kind"] in FAULTS)
         for frame in frames:

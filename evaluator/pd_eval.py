@@ -8,6 +8,7 @@
     pd-eval run --agent expert-waypoints --bench long --out evals/ceil  # privileged: the controller's ceiling
     pd-eval run --agent planner --ckpt ckpt/planner --bench long --out evals/plant  # privileged: the learning ceiling
     pd-eval table evals/*                                                                # Table I shaped
+    pd-eval report evals/* --out report                # a web page: every route, its map, plots, infractions
     pd-eval offline --data corpora/x --ckpt ckpt/driver                                  # open-loop metrics
     pd-eval offline --data corpora/x --ckpt ckpt/lm                                      # the LM's parse rate
     pd-eval benchmarks                                                                   # what each holds
@@ -75,6 +76,11 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--max-rows", type=int, default=0, help="rows evaluated at most (0: the whole split; 64 for an lm)")
     o.add_argument("--json", type=Path, default=None, help="also write the metrics here")
     o.add_argument("--device", default="cpu")
+    rp = sub.add_parser("report", help="a static web site over evaluations of one benchmark: Table I, abilities, "
+                        "every route with its map, plots and the camera and LiDAR at each infraction")
+    rp.add_argument("evals", type=Path, nargs="+", help="pd-eval run --out folders (of one benchmark)")
+    rp.add_argument("--out", type=Path, required=True, help="the report's folder (open its index.html)")
+    rp.add_argument("--quiet", action="store_true", help="no progress bar")
     sub.add_parser("benchmarks", help="list the benchmarks")
     return p
 
@@ -126,6 +132,12 @@ def main(argv: list[str] | None = None) -> int:
             if args.plots is not None:
                 for path in plot(args.evals, args.plots):
                     print(f"wrote {path}", file=sys.stderr)
+            return 0
+        if args.command == "report":
+            from .report import REPORT, report
+
+            out = claim_output(args.out, REPORT, {f"evaluation {e}": e for e in args.evals})
+            print(f"report: {report(args.evals, out, args.quiet)}")
             return 0
         return _run(args)
     except PromptDriveError as e:

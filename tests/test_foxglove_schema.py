@@ -208,7 +208,7 @@ def test_every_camera_frame_is_in_tf_and_each_view_projects_where_the_renderer_d
 def test_the_foxglove_layout_names_topics_and_fields_the_log_has(log):
     from pathlib import Path
 
-    layout = json.loads((Path(__file__).parents[1] / "docs" / "foxglove-layout.json").read_text())
+    layout = json.loads((Path(__file__).parents[1] / "collector" / "foxglove-layout.json").read_text())
     messages = {}
     for topic, _, _, msg in _messages(log):
         messages.setdefault(topic, msg)
