@@ -221,16 +221,16 @@ class _Towns:
 
 
 def _bev_png(range_cm: np.ndarray, lidar) -> bytes:
-    """The LiDAR's bird's-eye view (the model's 2 channels: ground blue, above it white) as PNG, ego at the bottom."""
+    """The LiDAR's bird's-eye view (the model's 2 channels: ground blue, above it white; 32 m ahead, ±16 m) as PNG,
+    the ego's box at the bottom."""
     import cv2
 
     from promptdrive.collector.sensors.codecs import bev, decode_ranges, points_from_ranges
 
-    grid = bev(points_from_ranges(lidar, decode_ranges(range_cm))).astype(np.float32) / 5.0
+    grid = bev(points_from_ranges(lidar, decode_ranges(range_cm)))
     image = np.zeros((*grid.shape[1:], 3), np.uint8)
-    image[..., 0] = np.clip(255 * grid[0], 0, 255).astype(np.uint8)  # OpenCV's BGR: blue
-    above = np.clip(255 * grid[1], 0, 255).astype(np.uint8)
-    image[above > 0] = np.stack([above] * 3, axis=-1)[above > 0]
+    image[grid[0] > 0] = (200, 110, 30)  # OpenCV's BGR: the ground's returns blue
+    image[grid[1] > 0] = (255, 255, 255)  # what stands above it white
     cx = image.shape[1] // 2
     cv2.rectangle(image, (cx - 7, image.shape[0] - 20), (cx + 7, image.shape[0] - 1), (0, 200, 0), 1)
     ok, png = cv2.imencode(".png", image)
@@ -387,7 +387,8 @@ def _infractions(log: RouteLog, frames, ev: Evaluation, record: dict, infraction
 # --- the index and the comparison ------------------------------------------------------------------------------
 
 def _passes(record: dict) -> bool:
-    return not record["status"].startswith("Failed")
+    """Bench2Drive's success, the table's success %: the route completed without an infraction."""
+    return record["status"] == "Perfect"
 
 
 def _index(evals: list[Evaluation], notes: dict[tuple[str, str], str]) -> str:
@@ -455,7 +456,8 @@ def _compare(evals: list[Evaluation]) -> str:
             cells.append(f'<a class="{cls}" href="routes/{_e(e.slug)}/{_e(rid)}.html">'
                          f'{r["scores"]["score_composed"]:.1f} {"✓" if cls == "pass" else "✗"}</a>')
         rows.append(cells)
-    parts = ["<p>DS per route and seed; ✓ completed, ✗ failed (blocked, timed out, deviated or crashed).</p>",
+    parts = ["<p>DS per route and seed; ✓ a success (completed without an infraction, as the success rate counts "
+             "it), ✗ not (an infraction, or blocked, timed out, deviated or crashed).</p>",
              _table(["route", *(f"{e.method} ({e.slug})" for e in evals)], rows, id_="compare-matrix", raw=True)]
     for i, a in enumerate(evals):
         for j, b in enumerate(evals):

@@ -85,3 +85,21 @@ def drive_loop(backend, town, route, seed, act, density="low", script=None, max_
         if on_tick is not None:
             on_tick(backend, ego)
     return monitor, poses
+
+
+@pytest.fixture(scope="session")
+def crossing_evals(tmp_path_factory):
+    """Two evaluations (2 seeds) of two short routes crowded with crossings, one through all-way stops, one through
+    traffic lights: the expert (no sensors), which stops for every crossing, and `eval_agents:NeverBrakes` (camera
+    and LiDAR recorded), which follows the route through everything."""
+    from promptdrive.evaluator.agents import AgentSpec
+    from promptdrive.evaluator.benchmarks import Benchmark, _routes
+    from promptdrive.evaluator.run import evaluate
+
+    bench = Benchmark("crossings", 1, "test: crossings every 80 m", _routes("crossings", [
+        ("grid-small-v1", 250.0, "low", "clear_noon"), ("grid-v1", 250.0, "low", "clear_noon")]),
+        scenarios="pedestrian_crossing=12,cyclist_crossing=6")
+    root = tmp_path_factory.mktemp("crossings")
+    evaluate(bench, AgentSpec("expert"), [0, 1], root / "expert", sensors="none", quiet=True)
+    evaluate(bench, AgentSpec("eval_agents:NeverBrakes"), [0, 1], root / "never-brakes", sensors="all", quiet=True)
+    return root / "expert", root / "never-brakes"

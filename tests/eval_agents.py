@@ -3,6 +3,7 @@
 import time
 
 from promptdrive.collector.world import Control
+from promptdrive.evaluator.rule_agents import RuleAgent
 
 
 class FullThrottle:
@@ -111,3 +112,10 @@ class Rammer:
         step = max(obs.speed, 1.0) * 0.5
         return AgentOutput(control, waypoints=[(step * k, 0.0) for k in range(1, 5)],
                            extra={"own_control": [control.steer, control.throttle, control.brake]})
+
+
+class NeverBrakes(RuleAgent):
+    """The `rule` floor blind to what is ahead: it follows the route at its cruise speed through everything."""
+
+    def _obstacle_gap(self, obs, curvature):
+        return None

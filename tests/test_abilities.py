@@ -9,25 +9,7 @@ import pytest
 
 from promptdrive.collector.reader import RouteLog
 from promptdrive.evaluator.abilities import junctions
-from promptdrive.evaluator.agents import AgentSpec
-from promptdrive.evaluator.benchmarks import Benchmark, _routes
 from promptdrive.evaluator.pd_eval import main
-from promptdrive.evaluator.run import evaluate
-
-# Two short routes crowded with crossings: one through all-way stops, one through traffic lights.
-CROSSINGS = Benchmark("crossings", 1, "test: crossings every 80 m", _routes("crossings", [
-    ("grid-small-v1", 250.0, "low", "clear_noon"), ("grid-v1", 250.0, "low", "clear_noon")]),
-    scenarios="pedestrian_crossing=12,cyclist_crossing=6")
-
-
-@pytest.fixture(scope="module")
-def crossing_evals(tmp_path_factory):
-    """The expert, which stops for every crossing, and `rule` without sensors, which never brakes."""
-    root = tmp_path_factory.mktemp("abilities")
-    for agent in ("expert", "rule"):
-        evaluate(CROSSINGS, AgentSpec(agent), [0, 1], root / agent, sensors="none", quiet=True)
-    return root / "expert", root / "rule"
-
 
 def results(folder: Path) -> dict:
     return json.loads((folder / "results.json").read_text())
@@ -66,7 +48,7 @@ def test_the_table_prints_the_abilities(crossing_evals, capsys):
     assert main(["table", *map(str, crossing_evals)]) == 0
     out = capsys.readouterr().out
     assert "| method | pedestrian crossing | cyclist crossing |" in out
-    rule = next(line for line in out.splitlines() if line.startswith("| rule | 0/"))
+    rule = next(line for line in out.splitlines() if line.startswith("| eval_agents:NeverBrakes | 0/"))
     expert = next(line for line in out.splitlines() if line.startswith("| expert v") and "/" in line.split("|")[2])
     assert rule.count("(0 %)") == 3 and expert.count("(100 %)") == 4
 
@@ -103,5 +85,5 @@ def test_the_global_record_is_the_leaderboards(crossing_evals, which):
     # Ours, named as such: the distance driven, and the std (n − 1) over the seeds' means.
     assert g["driven_km"] == pytest.approx(sum(r["driven_m"] for r in records) / 1000, abs=1e-3)
     per_seed = [[r["scores"]["score_composed"] for r in records if r["seed"] == s] for s in (0, 1)]
-    means = [sum(p) / len(CROSSINGS.routes) for p in per_seed]
+    means = [sum(p) / 2 for p in per_seed]  # two routes
     assert g["scores_std_dev_over_seeds"]["score_composed"] == round(abs(means[0] - means[1]) / math.sqrt(2), 3)
