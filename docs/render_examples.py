@@ -16,20 +16,10 @@ import numpy as np
 from promptdrive.collector.collect import collect
 from promptdrive.collector.config import CollectConfig
 from promptdrive.collector.reader import RouteLog
-from promptdrive.collector.sensors.lidar import LidarSpec, bev, decode_ranges, points_from_ranges
+from promptdrive.collector.sensors.codecs import bev_picture
+from promptdrive.collector.sensors.lidar import LidarSpec
 
 OUT = Path(__file__).resolve().parent / "img"
-
-
-def bev_image(range_cm: np.ndarray, spec: LidarSpec) -> np.ndarray:
-    """The 2-channel BEV as a picture: ground returns grey, obstacle returns orange, the ego at the bottom centre."""
-    grid = bev(points_from_ranges(spec, decode_ranges(range_cm))).astype(np.float32) / 5.0
-    img = np.zeros((256, 256, 3), np.float32)
-    img += grid[0][..., None] * np.array([170, 170, 170])
-    img = np.maximum(img, grid[1][..., None] * np.array([40, 160, 255]))
-    img = cv2.resize(img.astype(np.uint8), (320, 320), interpolation=cv2.INTER_NEAREST)
-    cv2.rectangle(img, (160 - 10, 320 - 28), (160 + 10, 319), (80, 220, 80), 1)  # the ego's box (4.6 × 2 m)
-    return img
 
 
 def frame_of(sim: str, town: str, seed: int):
@@ -40,7 +30,7 @@ def frame_of(sim: str, town: str, seed: int):
     frames = list(log.frames())
     f = max(frames, key=lambda f: sum(o.cls != "static" and 0 < o.x < 40 and abs(o.y) < 15 for o in f.objects))
     camera = cv2.imdecode(np.frombuffer(f.camera_jpeg, np.uint8), cv2.IMREAD_COLOR)
-    return f, camera, bev_image(f.range_cm, LidarSpec())
+    return f, camera, bev_picture(f.range_cm, LidarSpec())
 
 
 def main() -> int:

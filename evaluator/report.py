@@ -91,7 +91,8 @@ def _table(header: list[str], rows: list[list[str]], id_: str = "", raw: bool = 
 def _bars(groups: list[str], series: list[tuple[str, str, list[float]]], ylabel: str, ymax: float | None = None,
           width: int = 760, height: int = 260) -> str:
     """Grouped bars: one group per label, one bar per (name, colour, values) series."""
-    left, bottom, top = 50, 70, 24
+    left, top = 50, 24
+    bottom = 62 + 14 * ((len(series) + 1) // 2)
     plot_w, plot_h = width - left - 10, height - bottom - top
     top_value = ymax or max([v for _, _, vs in series for v in vs] + [1e-9]) * 1.1
     n = max(len(series), 1)
@@ -116,10 +117,11 @@ def _bars(groups: list[str], series: list[tuple[str, str, list[float]]], ylabel:
         cx = left + (g + 0.5) * group_w
         parts.append(f'<text x="{cx:.1f}" y="{top + plot_h + 12}" font-size="10" text-anchor="end" '
                      f'transform="rotate(-30 {cx:.1f} {top + plot_h + 12})">{_e(label)}</text>')
+    per_row = 2 if len(series) > 2 else max(len(series), 1)  # legend entries side by side, under the labels
     for k, (name, colour, _) in enumerate(series):
-        parts.append(f'<rect x="{left + 180 * (k % 4)}" y="{height - 14 - 14 * (k // 4)}" width="10" height="10" '
-                     f'fill="{colour}"/><text x="{left + 14 + 180 * (k % 4)}" y="{height - 5 - 14 * (k // 4)}" '
-                     f'font-size="10">{_e(name[:32])}</text>')
+        x, y = left + 350 * (k % per_row), height - 14 * ((len(series) - 1) // per_row - k // per_row + 1)
+        parts.append(f'<rect x="{x}" y="{y}" width="10" height="10" fill="{colour}"/><text x="{x + 14}" y="{y + 9}" '
+                     f'font-size="10">{_e(name[:60])}</text>')
     parts.append("</svg>")
     return "\n".join(parts)
 
@@ -221,19 +223,11 @@ class _Towns:
 
 
 def _bev_png(range_cm: np.ndarray, lidar) -> bytes:
-    """The LiDAR's bird's-eye view (the model's 2 channels: ground blue, above it white; 32 m ahead, ±16 m) as PNG,
-    the ego's box at the bottom."""
     import cv2
 
-    from promptdrive.collector.sensors.codecs import bev, decode_ranges, points_from_ranges
+    from promptdrive.collector.sensors.codecs import bev_picture
 
-    grid = bev(points_from_ranges(lidar, decode_ranges(range_cm)))
-    image = np.zeros((*grid.shape[1:], 3), np.uint8)
-    image[grid[0] > 0] = (200, 110, 30)  # OpenCV's BGR: the ground's returns blue
-    image[grid[1] > 0] = (255, 255, 255)  # what stands above it white
-    cx = image.shape[1] // 2
-    cv2.rectangle(image, (cx - 7, image.shape[0] - 20), (cx + 7, image.shape[0] - 1), (0, 200, 0), 1)
-    ok, png = cv2.imencode(".png", image)
+    ok, png = cv2.imencode(".png", bev_picture(range_cm, lidar, size=256))
     return png.tobytes()
 
 

@@ -305,3 +305,17 @@ def decode_jpeg(data: bytes, layout: CameraLayout) -> np.ndarray | None:
     """The (height, width, 3) BGR image of a stored JPEG; None where it does not decode to the layout's size."""
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     return img if img is not None and img.shape[:2] == (layout.height, layout.width) else None
+
+
+def bev_picture(range_cm: np.ndarray, spec: LidarSpec, size: int = 320) -> np.ndarray:
+    """The model's 2-channel bird's-eye view as a picture for people (BGR uint8, size × size): ground returns grey,
+    returns above the ground orange, the ego's box (4.6 × 2 m) green at the bottom centre."""
+    grid = bev(points_from_ranges(spec, decode_ranges(range_cm))).astype(np.float32) / 5.0
+    img = grid[0][..., None] * np.array([170, 170, 170], np.float32)
+    img = np.maximum(img, grid[1][..., None] * np.array([40, 160, 255], np.float32))
+    img = cv2.resize(img.astype(np.uint8), (size, size), interpolation=cv2.INTER_NEAREST)
+    k = size / 256  # pixels per BEV cell (8 px/m)
+    cx = size // 2
+    cv2.rectangle(img, (round(cx - 8 * k), round(size - 1 - 18.4 * k)), (round(cx + 8 * k), size - 1),
+                  (80, 220, 80), 1)
+    return img
