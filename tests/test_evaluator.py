@@ -2,6 +2,7 @@
 failures they earn, a raising or hanging agent fails its route without stopping the run, a killed evaluation
 resumes, the same seed gives the same results, and a trained driver drives from the sensors alone."""
 
+import html
 import json
 import signal
 import subprocess
@@ -353,6 +354,12 @@ def test_the_lm_agent_drives_from_the_corpus_prompt_and_brakes_on_an_unreadable_
     unreadable = [o for o in outputs if o["parse_failed"]]
     assert bool(unreadable) == (r["parse_failures"] > 0)
     assert all(o["brake"] == 1.0 and o["throttle"] == 0.0 for o in unreadable)
+    # The report lists its answers where the text changes, as the log holds them.
+    assert main(["report", str(out), "--out", str(tmp_path / "report"), "--quiet"]) == 0
+    page = (tmp_path / "report" / "routes" / "lm" / f"{r['route_id']}.html").read_text()
+    assert '<table id="answers">' in page
+    first = next(o["text"] for o in outputs if o["text"])
+    assert html.escape(first, quote=True) in page
     assert main(["run", "--agent", "lm", "--bench", "smoke", "--out", str(tmp_path / "x")]) == 2  # no --ckpt
     # Open loop: its answers to the corpus's own prompts, read by the codec.
     assert main(["offline", "--data", str(tiny_lm / "corpus"), "--ckpt", str(tiny_lm / "ck"), "--split", "train",
