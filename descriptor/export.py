@@ -31,7 +31,7 @@ from tqdm import tqdm
 
 from promptdrive.collector import __version__
 from promptdrive.common.errors import BadValue, PromptDriveError
-from promptdrive.common.outputs import OutputKind, claim_output, process_running, read_json_object
+from promptdrive.common.outputs import OutputKind, OutputRefused, claim_output, process_running, read_json_object
 from promptdrive.datasets.format import INFO_FILE, SPLITS, CorpusInfo, open_corpus, verify_shards
 
 from .render import COMMAND_TEXT, MM_TOKENS
@@ -59,6 +59,9 @@ def output_kind(kind: str) -> OutputKind:
                       lambda folder: is_export(folder, kind))
 
 
+TEMPORARY_MARK = ".pd-export-temporary"  # in an export's temporary folder, with its pid, until it is renamed
+
+
 def export(kind: str, corpus: str | Path, out: str | Path, quiet: bool = False, **options) -> dict:
     """Write the `kind` export of `corpus` into `out` (claimed first: new, empty or an export of the same kind);
     returns what its export.json holds. `options` go to the kind's writer (lerobot: data_file_bytes)."""
@@ -70,8 +73,13 @@ def export(kind: str, corpus: str | Path, out: str | Path, quiet: bool = False, 
     verify_shards(corpus, info)
     _remove_stale_temporaries(out)
     tmp = out.with_name(f"{out.name}.tmp-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
+    if (tmp / TEMPORARY_MARK).is_file():  # this process's own, from an export it started before
+        shutil.rmtree(tmp)
+    if tmp.exists() or tmp.is_symlink():
+        raise OutputRefused(f"OUT {out}: {tmp} exists and is not an export's temporary folder (no "
+                            f"{TEMPORARY_MARK}); it is left as it is: move it or choose another OUT")
     tmp.mkdir()
+    (tmp / TEMPORARY_MARK).write_text(f"{os.getpid()}\n")
     total = sum(info.counts.get(s, 0) for s in SPLITS)
     bar = tqdm(total=total, unit="row", desc=f"export {kind}", disable=quiet, file=sys.stderr)
     try:
@@ -80,6 +88,7 @@ def export(kind: str, corpus: str | Path, out: str | Path, quiet: bool = False, 
         meta = {"format": EXPORT_FORMAT, "kind": kind, "version": EXPORT_VERSION, "promptdrive": __version__,
                 "corpus": _corpus_record(corpus, info), **written}
         (tmp / EXPORT_FILE).write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
+        (tmp / TEMPORARY_MARK).unlink()
         _replace(tmp, out)
     except BaseException as e:
         bar.close()
@@ -108,10 +117,13 @@ def _replace(tmp: Path, out: Path) -> None:
 
 
 def _remove_stale_temporaries(out: Path) -> None:
-    """Remove the temporary folders of exports to `out` that were killed (their process is gone)."""
+    """Remove the temporary folders of exports to `out` that were killed (their process is gone): only those that
+    hold the mark an export writes into its temporary folder, never a folder by its name alone."""
     for path in out.parent.glob(f"{glob.escape(out.name)}.tmp-*"):
         pid = path.name.rsplit("-", 1)[-1]
-        if pid.isdigit() and not process_running(int(pid)):
+        mark = path / TEMPORARY_MARK
+        if (pid.isdigit() and not path.is_symlink() and mark.is_file() and mark.read_text().strip() == pid
+                and not process_running(int(pid))):
             shutil.rmtree(path, ignore_errors=True)
 
 

@@ -17,6 +17,7 @@ import json
 import os
 import shutil
 import subprocess
+import tempfile
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -27,7 +28,7 @@ from tqdm import tqdm
 from promptdrive.collector.reader import LogError, RouteLog
 from promptdrive.common.definitions import INFRACTIONS, LEADERBOARD_NAMES
 from promptdrive.common.errors import BadValue
-from promptdrive.common.outputs import OutputKind, read_json_object, temporary_name, write_atomic
+from promptdrive.common.outputs import OutputKind, read_json_object, write_atomic
 
 from .abilities import ABILITY_LABELS
 from .table import COLUMNS, _load, _method, ability_rows, rows_of
@@ -505,10 +506,11 @@ def report(evals: list[Path], out: Path, quiet: bool = False) -> Path:
     evaluations = [Evaluation(Path(f).resolve(), s, d, PALETTE[k % len(PALETTE)])
                    for k, (f, s, d) in enumerate(zip(evals, _slugs(evals), data))]
     out = Path(out)
-    tmp = temporary_name(out)
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))  # a new name, never someone's folder
+    umask = os.umask(0)
+    os.umask(umask)
+    tmp.chmod(0o777 & ~umask)  # mkdtemp's is 0700: the report is to be shared
     towns = _Towns()
     notes: dict[tuple[str, str], str] = {}
     total = sum(len(e.records) for e in evaluations)
@@ -536,9 +538,11 @@ def report(evals: list[Path], out: Path, quiet: bool = False) -> Path:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     # Swap the finished report in: an older report there goes only once the new one is whole.
-    old = out.with_name(f".{out.name}.old-{os.getpid()}")
     if out.exists():
-        os.replace(out, old)
-    os.replace(tmp, out)
-    shutil.rmtree(old, ignore_errors=True)
+        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+        os.replace(out, old / "report")
+        os.replace(tmp, out)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, out)
     return out / "index.html"

@@ -2,6 +2,7 @@
 
 import hashlib
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -395,3 +396,27 @@ def test_a_bad_flag_exits_2_naming_it(corpus, tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         main(["parquet", str(corpus), str(tmp_path / "out")])
     assert e.value.code == 2
+
+
+def test_only_an_exports_own_temporary_folders_are_cleaned_up(corpus, tmp_path, capsys):
+    out = tmp_path / "demo-chat"
+    # A user's folder and an input corpus whose names look like a temporary one, of no running process.
+    mine = tmp_path / "demo-chat.tmp-2024"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep me\n")
+    named = tmp_path / "demo-chat.tmp-999999"
+    shutil.copytree(corpus, named)
+    # A killed export's folder: it holds the mark an export writes, with the dead pid.
+    dead = 2 ** 22 + 12345  # above Linux's pid range: no process has it
+    killed = tmp_path / f"demo-chat.tmp-{dead}"
+    killed.mkdir()
+    (killed / ".pd-export-temporary").write_text(f"{dead}\n")
+    assert main(["chat", str(named), str(out), "--quiet"]) == 0
+    assert (mine / "notes.txt").read_text() == "keep me\n"
+    assert (named / "info.json").is_file() and not killed.exists()
+    # One of this process's name that is not an export's is refused, not replaced.
+    own = tmp_path / f"other.tmp-{os.getpid()}"
+    own.mkdir()
+    capsys.readouterr()
+    assert main(["chat", str(corpus), str(tmp_path / "other"), "--quiet"]) == 2
+    assert "is not an export's temporary folder" in capsys.readouterr().err and own.is_dir()
