@@ -17,6 +17,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from promptdrive.common.definitions import HORIZONS, disagreement
 from promptdrive.common.errors import PromptDriveError
+from promptdrive.common.hashing import sha256_of
 
 MINED_FILE = "mined.parquet"
 MINED_INFO = "mined.json"
@@ -126,6 +127,7 @@ def write_mined(folder: Path, table: pa.Table, info: dict) -> None:
         raise ValueError(f"{MINED_INFO} of kind {info['kind']!r}, expected one of {', '.join(KINDS)}")
     with atomic_path(Path(folder) / MINED_FILE) as tmp:
         pq.write_table(table, tmp)
+        info["sha256"] = sha256_of(tmp)  # what read_mined checks the rows against
     write_json_atomic(Path(folder) / MINED_INFO, info)
 
 
@@ -151,4 +153,9 @@ def read_mined(folder: Path) -> tuple[dict, pa.Table]:
     if missing or wrong:
         raise PromptDriveError(f"{path}: not of the mined format (" + "; ".join(
             ([f"missing column {', '.join(missing)}"] if missing else []) + [f"column {w}" for w in wrong]) + ")")
+    if table.num_rows != meta.get("rows"):
+        raise PromptDriveError(f"{path}: holds {table.num_rows} rows, {MINED_INFO} records {meta.get('rows')} "
+                               "(cut or replaced): mine again")
+    if "sha256" in meta and sha256_of(path) != meta["sha256"]:  # mined.json of before the hash: rows checked only
+        raise PromptDriveError(f"{path}: its sha256 differs from {MINED_INFO}'s (damaged or edited): mine again")
     return meta, table

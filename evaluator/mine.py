@@ -21,6 +21,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from promptdrive.common.controller import pid_controls
+from promptdrive.common.errors import PromptDriveError
 from promptdrive.common.outputs import OutputKind, atomic_path, claim_output, read_json_object
 from promptdrive.datasets.mined import MINED_FORMAT, MINED_INFO, mined_rows, read_mined, write_mined
 
@@ -62,7 +63,7 @@ def mine(data: Path, out: Path, predict, split: str = "train", batch_size: int =
         shutil.rmtree(parts, ignore_errors=True)  # ours (it holds PARTS_KEY) or absent: claim_output checked out
         parts.mkdir(parents=True)
         (parts / PARTS_KEY).write_text(json.dumps(key, sort_keys=True))
-    done = sorted(parts.glob("part-*.parquet"))
+    done = _finished_parts(parts, quiet)
     start = len(done) * PART_BATCHES
     stream = CorpusStream(data, split, DRIVER_COLUMNS, batch_size, 0, 0.0, lidar_input, infinite=False,
                           start_batch=start, workers=0, tasks=DRIVER_TASKS)  # a frame once, by its task-1 row
@@ -91,7 +92,10 @@ def mine(data: Path, out: Path, predict, split: str = "train", batch_size: int =
         done.append(parts / f"part-{len(done):05d}.parquet")
     if not quiet:
         print(file=sys.stderr)
-    table = pa.concat_tables([pq.read_table(p) for p in sorted(parts.glob("part-*.parquet"))])
+    table = pa.concat_tables([pq.read_table(p) for p in done])
+    if table.num_rows != total:
+        raise PromptDriveError(f"--out {out}: its parts hold {table.num_rows} rows where the split has {total} "
+                               f"frames; remove {parts} and mine again")
     info = {"kind": "offline", "checkpoint": None, "checkpoint_sha256": None, "corpus": str(data),
             "corpus_version": corpus.version,
             "corpus_info_sha256": key["corpus_info_sha256"], "split": split,
@@ -99,6 +103,26 @@ def mine(data: Path, out: Path, predict, split: str = "train", batch_size: int =
     write_mined(out, table, info)
     shutil.rmtree(parts)
     return read_mined(out)[0]
+
+
+def _finished_parts(parts: Path, quiet: bool) -> list[Path]:
+    """The parts a resume keeps: part-00000, part-00001, ... up to the first missing or unreadable one. Those after
+    a gap are removed (mined again): each part is a fixed run of batches, so rows past a gap would be misplaced."""
+    done = []
+    while True:
+        path = parts / f"part-{len(done):05d}.parquet"
+        try:
+            pq.ParquetFile(path).metadata
+        except (OSError, pa.ArrowException):
+            break
+        done.append(path)
+    later = sorted(set(parts.glob("part-*.parquet")) - set(done))
+    for path in later:
+        path.unlink()
+    if later and not quiet:
+        print(f"pd-mine: {parts}: part-{len(done):05d}.parquet is missing or unreadable; it and what follows are "
+              f"mined again ({len(later)} part file(s) removed)", file=sys.stderr)
+    return done
 
 
 def _write_part(parts: Path, k: int, buffer: list[pa.Table]) -> int:

@@ -85,6 +85,35 @@ def test_an_interrupted_mining_resumes_to_the_same_rows(corpus, tmp_path, monkey
     assert not (out / "parts").exists()
 
 
+@pytest.mark.parametrize("damage", ["first part deleted", "last part cut"])
+def test_a_missing_or_cut_part_is_mined_again_not_dropped(corpus, tmp_path, monkeypatch, capsys, damage):
+    import promptdrive.evaluator.mine as m
+
+    monkeypatch.setattr(m, "PART_BATCHES", 2)
+    whole = tmp_path / "whole"
+    mine(corpus, whole, constant, batch_size=4, quiet=True)
+    calls = {"n": 0}
+
+    def dies_after_five(batch):
+        calls["n"] += 1
+        if calls["n"] > 5:
+            raise KeyboardInterrupt
+        return constant(batch)
+
+    out = tmp_path / "resumed"
+    with pytest.raises(KeyboardInterrupt):
+        mine(corpus, out, dies_after_five, batch_size=4, quiet=True)
+    first, last = sorted((out / "parts").glob("part-*.parquet"))
+    if damage == "first part deleted":
+        first.unlink()
+    else:
+        last.write_bytes(last.read_bytes()[:100])
+    capsys.readouterr()
+    mine(corpus, out, constant, batch_size=4)
+    assert "is missing or unreadable; it and what follows are mined again" in capsys.readouterr().err
+    assert pq.read_table(out / "mined.parquet").equals(pq.read_table(whole / "mined.parquet"))
+
+
 def test_pd_mine_runs_a_real_checkpoint_and_refuses_bad_input(corpus, tmp_path, capsys):
     assert pd_train(["driver", "--data", str(corpus), "--out", str(tmp_path / "ck"), "--steps", "3", "--quiet",
                      "--workers", "0"]) == 0
@@ -154,6 +183,15 @@ def test_a_mined_folder_is_read_through_its_schema(tmp_path):
     write_mined(tmp_path, table, info | {"kind": "offline"})
     info, back = read_mined(tmp_path)
     assert back.equals(table) and info["rows"] == n and set(INFO_KEYS) <= set(info)
+    # Rows cut, or one value changed: refused against what mined.json records.
+    pq.write_table(table.slice(0, 2), tmp_path / MINED_FILE)
+    with pytest.raises(PromptDriveError, match="holds 2 rows, mined.json records 3"):
+        read_mined(tmp_path)
+    changed = table.set_column(table.schema.get_field_index("uncertainty"), "uncertainty",
+                               pa.array([0.0, 0.0, 0.5], pa.float32()))
+    pq.write_table(changed, tmp_path / MINED_FILE)
+    with pytest.raises(PromptDriveError, match="sha256 differs from mined.json's"):
+        read_mined(tmp_path)
     pq.write_table(table.drop(["d_brake"]).append_column("d_brake", pa.array(["x"] * n)), tmp_path / MINED_FILE)
     with pytest.raises(PromptDriveError, match=r"mined.parquet: not of the mined format \(column d_brake \(string"):
         read_mined(tmp_path)

@@ -223,8 +223,16 @@ def test_a_rebuild_is_byte_identical_with_any_number_of_workers(mined, tasks_cor
 
 
 def test_bad_task_flags_exit_2_naming_the_flag(mined, tmp_path, capsys):
+    import shutil
+
+    import pyarrow.parquet as pq
+
     run, faulty_dir = str(mined / "run"), str(mined / "mined-faulty")
+    cut = tmp_path / "mined-cut"  # the mined rows cut short after mining: mined.json records more
+    shutil.copytree(faulty_dir, cut)
+    pq.write_table(pq.read_table(cut / "mined.parquet").slice(0, 100), cut / "mined.parquet")
     cases = [
+        (["--tasks", "1,2,3", "--errors", str(cut)], "holds 100 rows, mined.json records"),
         (["--tasks", "1,2,3"], "give --errors MINED"),
         (["--tasks", "2,3", "--errors", faulty_dir], "--tasks 2,3: expected 1"),
         (["--errors", faulty_dir], "--errors without tasks 2 or 3"),
