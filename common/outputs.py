@@ -91,6 +91,10 @@ def claim_output_file(out: str | Path, inputs: dict[str, str | Path], flag: str,
                             "a new file")
     if not absolute.parent.is_dir():
         raise OutputRefused(f"{flag} {out}: its folder {absolute.parent} does not exist")
+    name_max = os.pathconf(absolute.parent, "PC_NAME_MAX")
+    if len(absolute.name.encode()) + NAME_SLACK > name_max:
+        raise OutputRefused(f"{flag} {out}: a name of {len(absolute.name.encode())} bytes is too long here (at most "
+                            f"{name_max - NAME_SLACK}, leaving room for the temporary name it is written under)")
     return absolute
 
 

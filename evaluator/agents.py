@@ -127,7 +127,10 @@ def make_agent(spec: AgentSpec) -> Agent | None:
         cls = getattr(importlib.import_module(module_name), class_name)
     except (ImportError, AttributeError) as e:
         raise AgentProblem(f"--agent {spec.name}: cannot import it ({e})") from None
-    agent = cls()
+    try:
+        agent = cls()
+    except Exception as e:  # noqa: BLE001 - the user's class: its failure is named, not a traceback of ours
+        raise AgentProblem(f"--agent {spec.name}: constructing it raised {type(e).__name__}: {e}") from None
     if not isinstance(agent, Agent):
         raise AgentProblem(f"--agent {spec.name}: has no setup(plan) and act(observation)")
     return agent

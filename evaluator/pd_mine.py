@@ -12,6 +12,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from promptdrive.common.devices import check_device
 from promptdrive.common.errors import BadValue, PromptDriveError, interrupted_status, stop_on_sigterm
 
 SPLITS = ("train", "validation", "test")
@@ -46,6 +47,7 @@ def main(argv: list[str] | None = None) -> int:
             raise BadValue(f"--split {args.split!r}: expected one of {', '.join(SPLITS)}")
         if args.batch_size < 1:
             raise BadValue(f"--batch-size must be at least 1, got {args.batch_size}")
+        check_device(args.device)
         if args.closed_loop:
             from .benchmarks import BENCHMARKS
             from .dagger import mine_closed_loop

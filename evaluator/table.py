@@ -33,6 +33,10 @@ def _load(evals: list[Path]) -> list[dict]:
             data = json.loads(path.read_text())
         except (OSError, ValueError) as e:
             raise PromptDriveError(f"{path}: unreadable ({e})") from None
+        if not isinstance(data, dict) or not isinstance(data.get("_checkpoint"), dict) or not isinstance(
+                data.get("promptdrive"), dict):
+            raise PromptDriveError(f"{path}: not the results.json of pd-eval run (no _checkpoint and promptdrive "
+                                   "sections)")
         verify_results(path, data)
         out.append(data)
     return out

@@ -119,3 +119,10 @@ class NeverBrakes(RuleAgent):
 
     def _obstacle_gap(self, obs, curvature):
         return None
+
+
+class InitRaises:
+    """Cannot be built (its weights are missing, say)."""
+
+    def __init__(self):
+        raise RuntimeError("no weights here")

@@ -62,6 +62,8 @@ def test_table_never_writes_over_an_evaluation_or_a_foreign_file(expert_eval, tm
     (["--agent-timeout", "nan"], "--agent-timeout"), (["--agent-timeout", "inf"], "--agent-timeout"),
     (["--seeds", str(10 ** 12)], "--seeds"), (["--limit", "4"], "--limit"),
     (["--agent", "driver", "--ckpt", "nowhere", "--sensors", "none"], "--sensors none"),
+    (["--agent", "driver", "--ckpt", "nowhere", "--device", "gpu"], "--device 'gpu': not a torch device"),
+    (["--agent", "eval_agents:InitRaises"], "constructing it raised RuntimeError: no weights here"),
 ])
 def test_run_refuses_values_it_cannot_score_before_the_first_route(flags, named, tmp_path, capsys):
     """Once scored: every route 'crashed' (nan, inf, a driver without sensors) with DS 0 and exit 0 (issue 24)."""
@@ -232,11 +234,16 @@ def test_table_prints_one_row_per_evaluation_and_saves_plots(expert_eval, tmp_pa
     (["run", "--agent", "nope"], "--agent 'nope': expected expert, rule, rule+lights, expert-waypoints, planner, "
                                  "driver, lm, driver+lm or module:Class"),
     (["table", "garbled"], "results.json: unreadable"),
+    (["table", "empty"], "results.json: not the results.json of pd-eval run"),
+    (["table", "empty", "--csv", "x" * 250], "bytes is too long here"),
+    (["offline", "--data", "nowhere", "--ckpt", "nowhere", "--max-rows", "-5"], "--max-rows must be 0"),
 ])
 def test_bad_input_exits_2_and_names_it(tmp_path, capsys, argv, needle):
     (tmp_path / "garbled").mkdir()
     (tmp_path / "garbled" / "results.json").write_text("{not json")
-    argv = [str(tmp_path / a) if a == "garbled" else a for a in argv]
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "empty" / "results.json").write_text("{}")
+    argv = [str(tmp_path / a) if a in ("garbled", "empty") or a.startswith("xxx") else a for a in argv]
     assert main([*argv, *(["--out", str(tmp_path / "x"), "--quiet"] if argv[0] == "run" else [])]) == 2
     err = capsys.readouterr().err
     assert needle in err and "Traceback" not in err, err

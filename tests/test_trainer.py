@@ -415,6 +415,7 @@ def test_checkpoints_are_safetensors_and_pickle_is_refused(corpus, tmp_path):
     ("stream", "batch_size 4 there, 3 here"),
     ("camera", "no camera image (collect with --sensors all)"),
     ("info", "info.json: unreadable"),
+    ("device", "--device 'cuda:x': not a torch device"),
 ])
 def test_bad_input_exits_2_and_names_it(corpus, tmp_path, capsys, case, needle):
     data, out, extra = corpus, tmp_path / "ck", []
@@ -438,6 +439,8 @@ def test_bad_input_exits_2_and_names_it(corpus, tmp_path, capsys, case, needle):
         extra = ["--workers", "1"]
     elif case == "preset":
         extra = ["--preset", "huge"]
+    elif case == "device":
+        extra = ["--device", "cuda:x"]
     elif case == "info":
         data = tmp_path / "garbled"
         data.mkdir()

@@ -66,6 +66,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"pd-train: error: {e.name} is not installed; install the trainer with "
               "pip install 'promptdrive[train]' (torch==2.13.0)", file=sys.stderr)
         return 2
+    from promptdrive.common.devices import check_device
     from promptdrive.common.errors import BadValue, PromptDriveError
 
     from .loop import RunSpec, train
@@ -92,6 +93,7 @@ def main(argv: list[str] | None = None) -> int:
             from .lm import require_safetensors
 
             require_safetensors(Path(args.lm_path))
+        check_device(args.device)
         spec = RunSpec(args.model, args.data, args.out, preset, args.preset, args.seed, args.lm_path, args.device,
                        args.quiet, verify_shards=not args.no_verify_shards, init_from=args.init_from)
         if args.no_verify_shards and not args.quiet:
