@@ -182,7 +182,8 @@ class DriverAgent:
 
 def model_digest(spec: AgentSpec) -> str | None:
     """A digest of the files of the model(s) `spec` loads (the newest checkpoint of each --ckpt / --lm-ckpt
-    folder, or a planner's weights), None for an agent that loads none: what a resume must find unchanged."""
+    folder, or a planner's weights) and, for an LM, of the templates it renders; None for an agent that loads
+    none: what a resume must find unchanged."""
     from promptdrive.common.hashing import json_digest, sha256_of
 
     files: dict[str, str] = {}
@@ -200,6 +201,14 @@ def model_digest(spec: AgentSpec) -> str | None:
                 continue
         for f in sorted(p for p in step.iterdir() if p.is_file()):
             files[f"{flag}/{f.name}"] = sha256_of(f)
+    kind = KINDS.get(spec.name)
+    if files and kind is not None and kind.templates:  # an LM's prompts are part of the model it is
+        from promptdrive.descriptor.render import load_templates
+
+        try:
+            files.update({f"templates/{n}": t.sha256 for n, t in sorted(load_templates(spec.templates).items())})
+        except PromptDriveError:
+            pass  # the agent's own check names the folder
     return json_digest(files, length=64) if files else None
 
 

@@ -345,6 +345,22 @@ def tiny_lm(tiny_corpus):
     return tiny_corpus
 
 
+def test_an_lm_evaluations_model_content_covers_its_templates(tiny_lm, tmp_path):
+    """A resume checks agent_content: for an LM it changes with its checkpoint and with the templates it renders."""
+    import shutil
+
+    from promptdrive.descriptor.render import DEFAULT_DIR
+    from promptdrive.evaluator.agents import AgentSpec, model_digest
+
+    folder = tmp_path / "prompts"
+    shutil.copytree(DEFAULT_DIR, folder, ignore=shutil.ignore_patterns("samples", "__pycache__", "*.py"))
+    spec = AgentSpec("lm", str(tiny_lm / "ck"), templates=str(folder))
+    before = model_digest(spec)
+    assert before == model_digest(AgentSpec("lm", str(tiny_lm / "ck")))  # the same templates as the shipped ones
+    (folder / "prompt.j2").write_text((folder / "prompt.j2").read_text() + "{# edited #}\n")
+    assert model_digest(spec) != before
+
+
 @pytest.mark.slow
 def test_the_lm_agent_drives_from_the_corpus_prompt_and_brakes_on_an_unreadable_answer(tiny_lm, tmp_path):
     out = tmp_path / "lm"
