@@ -3,6 +3,7 @@ Anything else is a bug and keeps its traceback."""
 
 from __future__ import annotations
 
+import errno
 import signal
 import threading
 
@@ -21,6 +22,17 @@ class MissingDependency(PromptDriveError, ImportError):
 
 class Terminated(KeyboardInterrupt):
     """SIGTERM, handled as Ctrl-C is (what was kept is said), but exiting 143."""
+
+
+def disk_full(e: BaseException) -> bool:
+    """Whether `e` is the disk (or a quota) filling up: no driving, data or model fault, and a rerun resumes."""
+    return isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT)
+
+
+def disk_full_message(e: OSError) -> str:
+    where = f" writing {e.filename}" if e.filename else ""
+    return (f"the disk is full ({e.strerror}{where}); what was finished is kept and nothing is left half written: "
+            "free some space and rerun the same command")
 
 
 def stop_on_sigterm() -> None:

@@ -14,7 +14,9 @@ import json
 import sys
 from pathlib import Path
 
-from promptdrive.common.errors import BadValue, PromptDriveError, interrupted_status, stop_on_sigterm
+from promptdrive.common.errors import (
+    BadValue, PromptDriveError, disk_full, disk_full_message, interrupted_status, stop_on_sigterm,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -111,6 +113,11 @@ def main(argv: list[str] | None = None) -> int:
                              sampling=sampling, engine=args.engine, ray_address=args.ray_address)
     except PromptDriveError as e:
         print(f"pd-describe: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        if not disk_full(e):
+            raise
+        print(f"pd-describe: error: {disk_full_message(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as e:
         kept = "" if out is None or not work_dir(out).exists() else (

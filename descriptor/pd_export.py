@@ -11,7 +11,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from promptdrive.common.errors import BadValue, PromptDriveError, interrupted_status, stop_on_sigterm
+from promptdrive.common.errors import (
+    BadValue, PromptDriveError, disk_full, disk_full_message, interrupted_status, stop_on_sigterm,
+)
 
 from .export import KINDS, LEROBOT_DATA_FILE_MB, export
 
@@ -49,6 +51,11 @@ def main(argv: list[str] | None = None) -> int:
         meta = export(args.kind, args.corpus, args.out, quiet=args.quiet, **options)
     except PromptDriveError as e:
         print(f"pd-export: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        if not disk_full(e):
+            raise
+        print(f"pd-export: error: {disk_full_message(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as e:
         print(f"\npd-export: interrupted; {args.out} is as it was", file=sys.stderr)

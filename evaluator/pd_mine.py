@@ -13,7 +13,9 @@ import sys
 from pathlib import Path
 
 from promptdrive.common.devices import check_device
-from promptdrive.common.errors import BadValue, PromptDriveError, interrupted_status, stop_on_sigterm
+from promptdrive.common.errors import (
+    BadValue, PromptDriveError, disk_full, disk_full_message, interrupted_status, stop_on_sigterm,
+)
 
 SPLITS = ("train", "validation", "test")
 
@@ -72,6 +74,11 @@ def main(argv: list[str] | None = None) -> int:
         meta = mine(args.data, args.out, predict, args.split, args.batch_size, lidar_input, source, args.quiet)
     except PromptDriveError as e:
         print(f"pd-mine: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        if not disk_full(e):
+            raise
+        print(f"pd-mine: error: {disk_full_message(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as e:
         print(f"pd-mine: interrupted; the parts mined so far are kept in {args.out}/parts, and the same command "

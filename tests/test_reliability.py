@@ -298,3 +298,27 @@ def test_a_full_disk_stops_an_evaluation_instead_of_scoring_crashed_routes(tmp_p
         if results.is_file():  # what it holds are routes that ran whole, none scored from the full disk
             records = json.loads(results.read_text())["_checkpoint"]["records"]
             assert all("Simulation crashed" not in r["status"] for r in records)
+
+
+@pytest.mark.parametrize("command, size", [("describe", "64k"), ("export", "64k"), ("train", "64k"), ("mine", "8k")])
+def test_a_full_disk_stops_every_writing_command_with_one_line(tiny_corpus, tiny_driver, tmp_path, capsys, command,
+                                                               size):
+    """pd-describe, pd-export, pd-train and pd-mine once ended with an OSError traceback on a full disk."""
+    from promptdrive.descriptor.pd_export import main as pd_export
+    from promptdrive.evaluator.pd_mine import main as pd_mine
+
+    corpus = str(tiny_corpus / "corpus")
+    with small_disk(tmp_path, size) as disk:
+        out = str(disk / "out")
+        if command == "describe":
+            status = pd_describe([str(tiny_corpus / "run"), "--out", out, "--quiet", "--workers", "1"])
+        elif command == "export":
+            status = pd_export(["llava", corpus, out, "--quiet"])
+        elif command == "train":
+            status = pd_train(["driver", "--data", corpus, "--out", out, "--steps", "2", "--quiet", "--workers", "0"])
+        else:
+            status = pd_mine(["--data", corpus, "--ckpt", str(tiny_driver), "--out", out, "--quiet"])
+        err = capsys.readouterr().err
+        assert status == 2 and "the disk is full" in err and "rerun the same command" in err, err
+        assert "Traceback" not in err
+        assert not [p for p in disk.rglob("*") if ".tmp-" in p.name]  # nothing half written is left

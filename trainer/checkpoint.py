@@ -11,6 +11,7 @@ and loading refuses anything else.
 
 from __future__ import annotations
 
+import errno
 import json
 import shutil
 from dataclasses import asdict
@@ -81,21 +82,27 @@ def save(out: Path, step: int, model: torch.nn.Module, optimizer: torch.optim.Op
     tmp = temporary_name(final)
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
-    tensors = trained_tensors(model, gathered[0] if gathered else None)
-    if tensors is None and gathered is None:
-        save_model(model, str(tmp / "model.safetensors"))
-    else:
-        save_file(_unshared(gathered[0] if tensors is None else tensors), str(tmp / "model.safetensors"))
-    opt = gathered[1] if gathered else optimizer.state_dict()
-    tensors = {f"{i}.{k}": v.contiguous() for i, s in opt["state"].items() for k, v in s.items()
-               if isinstance(v, torch.Tensor)}
-    tensors["rng.torch"] = torch.get_rng_state()
-    tensors["rng.generator"] = generator.get_state()
-    save_file(tensors, str(tmp / "optimizer.safetensors"))
-    files = {name: sha256_of(tmp / name) for name in WEIGHT_FILES}
-    meta = dict(state, step=step, checkpoint_version=CHECKPOINT_VERSION, optimizer_groups=opt["param_groups"],
-                files=files)
-    (tmp / "state.json").write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
+    try:
+        tensors = trained_tensors(model, gathered[0] if gathered else None)
+        if tensors is None and gathered is None:
+            save_model(model, str(tmp / "model.safetensors"))
+        else:
+            save_file(_unshared(gathered[0] if tensors is None else tensors), str(tmp / "model.safetensors"))
+        opt = gathered[1] if gathered else optimizer.state_dict()
+        tensors = {f"{i}.{k}": v.contiguous() for i, s in opt["state"].items() for k, v in s.items()
+                   if isinstance(v, torch.Tensor)}
+        tensors["rng.torch"] = torch.get_rng_state()
+        tensors["rng.generator"] = generator.get_state()
+        save_file(tensors, str(tmp / "optimizer.safetensors"))
+        files = {name: sha256_of(tmp / name) for name in WEIGHT_FILES}
+        meta = dict(state, step=step, checkpoint_version=CHECKPOINT_VERSION, optimizer_groups=opt["param_groups"],
+                    files=files)
+        (tmp / "state.json").write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
+    except BaseException as e:
+        shutil.rmtree(tmp, ignore_errors=True)  # nothing half written is left behind
+        if not isinstance(e, OSError) and "No space left on device" in str(e):  # safetensors' own error type
+            raise OSError(errno.ENOSPC, "No space left on device", str(tmp)) from None
+        raise
     if final.exists():
         shutil.rmtree(final)
     tmp.rename(final)

@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
               "pip install 'promptdrive[train]' (torch==2.13.0)", file=sys.stderr)
         return 2
     from promptdrive.common.devices import check_device
-    from promptdrive.common.errors import BadValue, PromptDriveError
+    from promptdrive.common.errors import BadValue, PromptDriveError, disk_full, disk_full_message
 
     from .loop import RunSpec, train
 
@@ -103,6 +103,11 @@ def main(argv: list[str] | None = None) -> int:
     except PromptDriveError as e:
         print(f"pd-train: error: {_message(e)}", file=sys.stderr)
         return 2
+    except OSError as e:
+        if not disk_full(e):
+            raise
+        print(f"pd-train: error: {disk_full_message(e)}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt as e:
         pointer = Path(args.out, "latest")
         kept = (f"the newest checkpoint, {pointer.read_text().strip()}, is kept" if pointer.is_file()
@@ -124,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
 def _train_planner(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from promptdrive.common.errors import BadValue, PromptDriveError, interrupted_status
+    from promptdrive.common.errors import BadValue, PromptDriveError, disk_full, disk_full_message, interrupted_status
 
     from .planner import PlannerConfig, summary, train_planner
 
@@ -138,6 +143,11 @@ def _train_planner(args: argparse.Namespace) -> int:
         record = train_planner(args.data, args.out, cfg, quiet=args.quiet)
     except PromptDriveError as e:
         print(f"pd-train: error: {_message(e)}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        if not disk_full(e):
+            raise
+        print(f"pd-train: error: {disk_full_message(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as e:
         print("\npd-train: interrupted; no planner was written (it does not resume: run it again)", file=sys.stderr)
