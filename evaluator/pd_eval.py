@@ -24,7 +24,6 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from promptdrive.common.devices import check_device
 from promptdrive.common.errors import BadValue, PromptDriveError, interrupted_status, stop_on_sigterm
 from promptdrive.common.outputs import claim_output, claim_output_file
 
@@ -107,6 +106,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{b.name:<8} v{b.version}  {len(b.routes):>2} routes  checksum {b.checksum}  {b.description}")
             return 0
         if args.command == "offline":
+            from promptdrive.trainer.devices import check_device
+
             check_device(args.device)
             if args.max_rows < 0:
                 raise BadValue(f"--max-rows must be 0 (the whole split) or more, got {args.max_rows}")
@@ -177,7 +178,10 @@ def _run(args) -> int:
         raise BadValue(f"--uncertainty-threshold {args.uncertainty_threshold}: must be in [0, 1]")
     spec = AgentSpec(args.agent, args.ckpt, args.device, args.lm_ckpt if args.agent == "driver+lm" else None,
                      args.uncertainty_threshold if args.agent == "driver+lm" else 0.5, args.templates)
-    check_device(spec.device)
+    if spec.device != "cpu":  # only a model's agent uses it, and torch is then installed
+        from promptdrive.trainer.devices import check_device
+
+        check_device(spec.device)
     check_spec(spec)
     bench = BENCHMARKS[args.bench]
     if not 0 <= args.limit <= len(bench.routes):

@@ -12,7 +12,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from promptdrive.common.devices import check_device
+from promptdrive.trainer.devices import check_device
 from promptdrive.common.errors import (
     BadValue, PromptDriveError, disk_full, disk_full_message, interrupted_status, stop_on_sigterm,
 )

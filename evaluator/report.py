@@ -280,7 +280,7 @@ def _route_page(ev: Evaluation, record: dict, towns: _Towns, out: Path, report_r
                             ("throttle", "#2ca02c", np.array([f.ego.throttle for f in frames])),
                             ("brake", "#d62728", np.array([f.ego.brake for f in frames]))],
                         "applied controls", marks, ylim=(-1.0, 1.0)))
-    parts.append(_lines(t, _scores_over_time(frames, infractions, log.route.length), "RC [%] and IP × 100 "
+    parts.append(_lines(t, _scores_over_time(frames, infractions, log.route.length), "RC [%], IP × 100 and DS "
                         "(collisions, lights, stop signs; the outside-lanes share applies at the end)", marks,
                         ylim=(0.0, 100.0)))
     latency = [answers.get(f.log_time_ns, {}).get("latency_ms") for f in frames]
@@ -297,7 +297,7 @@ def _scores_over_time(frames, infractions: list[dict], length: float) -> list:
     penalties = [(i["time"], INFRACTIONS[i["kind"]].penalty) for i in infractions
                  if INFRACTIONS[i["kind"]].penalty is not None]
     ip = np.array([100.0 * float(np.prod([p for ti, p in penalties if ti <= f.time] or [1.0])) for f in frames])
-    return [("RC", "#1f77b4", rc), ("IP × 100", "#d62728", ip)]
+    return [("RC", "#1f77b4", rc), ("IP × 100", "#d62728", ip), ("DS", "#111111", rc * ip / 100.0)]
 
 
 def _answers(frames, answers: dict) -> str:

@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"pd-train: error: {e.name} is not installed; install the trainer with "
               "pip install 'promptdrive[train]' (torch==2.13.0)", file=sys.stderr)
         return 2
-    from promptdrive.common.devices import check_device
+    from promptdrive.trainer.devices import check_device
     from promptdrive.common.errors import BadValue, PromptDriveError, disk_full, disk_full_message
 
     from .loop import RunSpec, train

@@ -3,7 +3,7 @@ cannot use here is one line naming the flag (exit 2), never a traceback from ins
 
 from __future__ import annotations
 
-from .errors import BadValue
+from promptdrive.common.errors import BadValue
 
 
 def check_device(text: str | None, flag: str = "--device") -> None:
