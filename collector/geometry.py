@@ -83,3 +83,8 @@ def point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple
 def gps_of(x: float, y: float) -> tuple[float, float]:
     """GPS-like (latitude, longitude) [deg] of a world point, equirectangular about (0, 0) as in CARLA's towns."""
     return math.degrees(y / EARTH_RADIUS), math.degrees(x / EARTH_RADIUS)
+
+
+def world_of_gps(latitude: float, longitude: float) -> tuple[float, float]:
+    """The world point [m] of GPS-like coordinates: gps_of's inverse."""
+    return math.radians(longitude) * EARTH_RADIUS, math.radians(latitude) * EARTH_RADIUS

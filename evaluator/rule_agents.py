@@ -6,8 +6,8 @@ braking for LiDAR returns in the corridor the car is about to sweep. It knows no
 the lamp's pixels are found by colour, wholly above the horizon (a head hangs higher than the camera; a stop
 sign's plate, a lane marking or a car's light reach below it), and its place in the ego frame follows from the
 recorded camera calibration and the head's known height (its top's row, by a pinhole's similar triangles), as a
-person reading the image would judge it. Both drive through the waypoint controller the driver uses, so they
-share its dynamics.
+person reading the image would judge it. Both steer along their pursuit arc (its curvature through the car's
+wheelbase and steering range) and take throttle and brake from the waypoint controller the driver uses.
 """
 
 from __future__ import annotations
@@ -21,11 +21,15 @@ from promptdrive.collector.agent import AgentOutput, Observation, SparsePlan
 from promptdrive.collector.sensors.codecs import (
     CameraLayout, LidarSpec, decode_jpeg, decode_ranges, points_from_ranges,
 )
+from promptdrive.collector.geometry import ego_to_world, point_segment_distance, world_of_gps, world_to_ego
+from promptdrive.collector.vehicle_model import MAX_STEER_ANGLE, WHEELBASE
 from promptdrive.collector.world import Control
 from promptdrive.common.controller import WaypointController
 from promptdrive.common.definitions import N_WAYPOINTS, WAYPOINT_DT
 
 CRUISE_SPEED = 6.5  # [m/s] the paper's CARLA expert's
+LOOKAHEAD_MIN = 6.0  # [m] along the plan, where it aims (pure pursuit's look-ahead)
+LOOKAHEAD_TIME = 1.2  # [s] of its speed, where that is farther
 TURN_SPEED = 4.0  # [m/s] while the command is a turn
 TURN_COMMANDS = ("left", "right")
 STOP_GAP = 4.0  # [m] from the front bumper to what it stops for
@@ -51,10 +55,12 @@ class RuleAgent:
         camera = plan.calibration.get("camera")
         self.camera = (CameraLayout.from_calibration(camera), camera["cameras"]) if camera and self.lights else None
         self.controller = WaypointController()
+        self.targets = np.asarray(plan.targets, dtype=np.float64).reshape(-1, 2)
+        self.start: np.ndarray | None = None  # where the car set off (the GPS of its first call)
 
     def act(self, obs: Observation) -> AgentOutput:
-        tx, ty = obs.target_point
-        # Pure pursuit: the arc through the ego and the target point, of curvature 2·y / d².
+        tx, ty = self._aim(obs)
+        # Pure pursuit: the arc through the ego and the aim point, of curvature 2·y / d².
         curvature = 2.0 * ty / max(tx * tx + ty * ty, 1.0)
         speed = TURN_SPEED if obs.command in TURN_COMMANDS else CRUISE_SPEED
         gaps = [self._obstacle_gap(obs, curvature)]
@@ -67,8 +73,36 @@ class RuleAgent:
         waypoints = [_on_arc(step * (k + 1), curvature) for k in range(N_WAYPOINTS)]
         if speed < 0.5:  # hold: zero-length waypoints make the controller brake
             waypoints = [(0.0, 0.0)] * N_WAYPOINTS
-        return AgentOutput(Control(*self.controller.control(waypoints, obs.speed)), waypoints=waypoints,
+        _, throttle, brake = self.controller.control(waypoints, obs.speed)
+        # It steers by its own pursuit, the arc's curvature through the bicycle model's geometry: through the
+        # controller's aim and PID its arc became a weave across the lane (docs/evaluation.md).
+        steer = float(np.clip(math.atan(WHEELBASE * curvature) / MAX_STEER_ANGLE, -1.0, 1.0))
+        return AgentOutput(Control(steer, throttle, brake), waypoints=waypoints,
                            extra={"gap_m": None if gap is None else round(gap, 2)})
+
+    def _aim(self, obs: Observation) -> tuple[float, float]:
+        """The point LOOKAHEAD ahead along the sparse plan's polyline (the last target passed, the next ones) from
+        the car's place on it, in the ego frame, located by GPS and compass. Chasing the target point itself
+        reaches it at an angle and weaves across the lane from one target to the next."""
+        if not len(self.targets):
+            return obs.target_point
+        ego = np.array(world_of_gps(*obs.gps))
+        if self.start is None:
+            self.start = ego
+        target = ego_to_world(np.array([obs.target_point]), ego[0], ego[1], obs.compass)[0]
+        k = int(np.argmin(np.linalg.norm(self.targets - target, axis=1)))
+        path = world_to_ego(np.vstack([self.start if k == 0 else self.targets[k - 1], self.targets[k:k + 3]]),
+                            ego[0], ego[1], obs.compass)
+        _, t = point_segment_distance(np.zeros(2), path[:1], path[1:2])
+        path = np.vstack([path[0] + t[0] * (path[1] - path[0]), path[1:]])  # from the car's place on the plan
+        ahead = max(LOOKAHEAD_MIN, LOOKAHEAD_TIME * obs.speed)
+        steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
+        for a, b, step in zip(path[:-1], path[1:], steps):
+            if ahead <= step:
+                return tuple(a + (b - a) * (ahead / max(step, 1e-9)))
+            ahead -= step
+        last = path[-1] - path[-2]  # past the goal: along the last segment
+        return tuple(path[-1] + last / max(float(np.linalg.norm(last)), 1e-9) * ahead)
 
     def _obstacle_gap(self, obs: Observation, curvature: float) -> float | None:
         """The gap [m] from the front bumper to the nearest LiDAR return in the corridor along the arc."""
