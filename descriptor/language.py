@@ -205,3 +205,43 @@ def proposal_faults(f: Facts, p, fired: str, codec: NumberCodec) -> list[str]:
     if "infraction" in parts:
         out.append(INFRACTION_AHEAD)
     return out
+
+
+# --- reading a perception sentence back (pd-eval offline scores an LM's against its target's) ----------------------
+_NUMBER = r"(-?\d+(?:\.\d+)?)"
+_CLASSES = ("car", "truck", "bus", "bicycle", "motorcycle", "pedestrian")
+_BEARING_PHRASES = "|".join(sorted(map(re.escape, BEARING_TEXT.values()), key=len, reverse=True))
+_OBJECT = re.compile(rf"\b({'|'.join(_CLASSES)}) (?:{_BEARING_PHRASES}) at {_NUMBER} m\b")
+_LIGHT = re.compile(rf"\b(red|yellow|green) traffic light in {_NUMBER} m\b")
+_STOP = re.compile(rf"\bstop sign in {_NUMBER} m\b")
+SCENE_KINDS = ("traffic_light", "stop_sign", "lead_vehicle", "pedestrian", "junction")
+
+
+def read_scene(text: str) -> dict:
+    """What a perception sentence says, by the phrases above (object_text, the target template's light, stop sign
+    and junction): per kind of SCENE_KINDS, None where it says none, else what it says of it — the traffic
+    light's (state, distance), the stop sign's distance, the lead vehicle's distance (the object marked "my
+    lead"), the nearest pedestrian's distance, True for being inside a junction. Only the text before the
+    waypoints is read (the action and reason repeat numbers)."""
+    scene = re.split(r"waypoints", text, maxsplit=1)[0]
+    out: dict = dict.fromkeys(SCENE_KINDS)
+    light = _LIGHT.search(scene)
+    if light:
+        out["traffic_light"] = (light.group(1), float(light.group(2)))
+    stop = _STOP.search(scene)
+    if stop:
+        out["stop_sign"] = float(stop.group(1))
+    if "inside a junction" in scene:
+        out["junction"] = True
+    pedestrians = []
+    for part in re.split(r";|\n", scene):
+        found = _OBJECT.search(part)
+        if not found:
+            continue
+        if ", my lead" in part and out["lead_vehicle"] is None and found.group(1) != "pedestrian":
+            out["lead_vehicle"] = float(found.group(2))
+        if found.group(1) == "pedestrian":
+            pedestrians.append(float(found.group(2)))
+    if pedestrians:
+        out["pedestrian"] = min(pedestrians)
+    return out

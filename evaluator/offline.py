@@ -143,6 +143,40 @@ def is_offline_json(path: Path) -> bool:
     return record is not None and record.get("written_by") == OFFLINE_MARK
 
 
+def perception_scores(pairs: list[tuple[str, str]]) -> dict:
+    """How an LM's perception sentences agree with their targets', per kind of language.SCENE_KINDS (both read by
+    language.read_scene; the target says what the row's facts hold): precision (of the answers that say one, the
+    share whose target says one too), recall (of the targets that say one, the share the answer says), the mean
+    |distance error| [m] where both say one, and for the traffic light the share of those with its state right."""
+    from promptdrive.descriptor.language import SCENE_KINDS, read_scene
+
+    counts = {k: {"said": 0, "present": 0, "both": 0, "distance_errors": [], "state_right": 0} for k in SCENE_KINDS}
+    for answer, target in pairs:
+        said, truth = read_scene(answer), read_scene(target)
+        for k in SCENE_KINDS:
+            c = counts[k]
+            c["said"] += said[k] is not None
+            c["present"] += truth[k] is not None
+            if said[k] is None or truth[k] is None:
+                continue
+            c["both"] += 1
+            if k == "traffic_light":
+                c["state_right"] += said[k][0] == truth[k][0]
+                c["distance_errors"].append(abs(said[k][1] - truth[k][1]))
+            elif k != "junction":
+                c["distance_errors"].append(abs(said[k] - truth[k]))
+    out = {}
+    for k, c in counts.items():
+        errors = c["distance_errors"]
+        out[k] = {"said": c["said"], "present": c["present"], "both": c["both"],
+                  "precision": round(c["both"] / c["said"], 4) if c["said"] else None,
+                  "recall": round(c["both"] / c["present"], 4) if c["present"] else None,
+                  "distance_error_m": round(float(np.mean(errors)), 3) if errors else None}
+        if k == "traffic_light":
+            out[k]["state_accuracy"] = round(c["state_right"] / c["both"], 4) if c["both"] else None
+    return out
+
+
 def lm_offline_metrics(ckpt: str, data: Path, split: str = "validation", max_rows: int = 64, device: str = "cpu",
                        batch_size: int = 8, stop_rows: int = STOP_ROWS) -> dict:
     """An lm checkpoint's answers to the split's own prompts (greedy, the first `max_rows` rows in corpus order):
@@ -162,7 +196,7 @@ def lm_offline_metrics(ckpt: str, data: Path, split: str = "validation", max_row
     stream = CorpusStream(data, split, LM_COLUMNS, batch_size, 0, 0.0, agent.preset.encoder.lidar_input,
                           infinite=False, workers=0)
     rows, whole, errors, wp_l1 = 0, 0, {"steer": [], "throttle": [], "brake": [], "waypoints": []}, []
-    examples = []
+    examples, pairs = [], []
 
     def answers(batch, picked: list[int] | None = None) -> list[str]:
         """Greedy answers to the batch's rows (or its rows `picked`). The whole batch is encoded: its LiDAR pillars
@@ -190,6 +224,7 @@ def lm_offline_metrics(ckpt: str, data: Path, split: str = "validation", max_row
                     errors["waypoints"].append(err)
                     if ok:
                         wp_l1.append(err)
+                pairs.append((text, batch["target"][k]))
                 if len(examples) < 3:
                     examples.append({"answer": text, "target": batch["target"][k]})
             rows += len(texts)
@@ -219,7 +254,8 @@ def lm_offline_metrics(ckpt: str, data: Path, split: str = "validation", max_row
             "parse_rate": round(whole / max(rows, 1), 4),
             "field_error": {k: round(float(np.mean(v)), 4) if v else None for k, v in errors.items()},
             "field_read_rate": {k: round(len(v) / max(rows, 1), 4) for k, v in errors.items()},
-            "waypoint_l1_readable": round(float(np.mean(wp_l1)), 4) if wp_l1 else None, "examples": examples}
+            "waypoint_l1_readable": round(float(np.mean(wp_l1)), 4) if wp_l1 else None,
+            "perception": perception_scores(pairs), "examples": examples}
 
 
 def format_lm_offline(result: dict) -> str:
@@ -232,4 +268,15 @@ def format_lm_offline(result: dict) -> str:
     if result["waypoint_l1_readable"] is not None:
         lines.append(f"waypoint L1 of the readable answers: {result['waypoint_l1_readable']:.3f} m")
     lines.append(f"its own controls on the {format_stops(result['stops'])}")
+    lines.append("perception, against the targets' (said / in the target / both; precision, recall, distance "
+                 "error):")
+
+    def pct(v):
+        return "—" if v is None else f"{100 * v:.0f}%"
+
+    for kind, m in result["perception"].items():
+        dist = "" if m["distance_error_m"] is None else f", {m['distance_error_m']:.2f} m"
+        state = f", state right {pct(m['state_accuracy'])}" if "state_accuracy" in m else ""
+        lines.append(f"  {kind:<14} {m['said']:>4} / {m['present']:>4} / {m['both']:>4}; "
+                     f"{pct(m['precision'])}, {pct(m['recall'])}{dist}{state}")
     return "\n".join(lines)

@@ -392,6 +392,11 @@ def test_the_lm_agent_drives_from_the_corpus_prompt_and_brakes_on_an_unreadable_
     assert set(m["field_read_rate"]) == {"waypoints", "steer", "throttle", "brake"}
     assert all(e["target"].count("waypoints") >= 1 for e in m["examples"])  # the targets they are compared with
     assert m["stops"]["drive_off"]["frames"] >= 1
+    # Its perception sentences scored against the targets', per kind.
+    assert set(m["perception"]) == {"traffic_light", "stop_sign", "lead_vehicle", "pedestrian", "junction"}
+    for kind in m["perception"].values():
+        assert kind["both"] <= min(kind["said"], kind["present"]) and kind["present"] <= m["rows"]
+        assert all(v is None or 0.0 <= v <= 1.0 for v in (kind["precision"], kind["recall"]))
 
 
 def test_a_rows_joint_tokens_do_not_depend_on_its_batch(tiny_lm):

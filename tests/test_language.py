@@ -229,3 +229,42 @@ def test_float32_numbers_round_the_way_the_columns_do():
     value = 2.005
     assert round(value, 2) != round(float(np.float32(value)), 2)
     assert codec.number(f32(value), 2) == codec.number(float(np.float32(value)), 2)
+
+
+def test_a_targets_perception_reads_back_as_its_facts(described):
+    """read_scene, which scores an LM's perception sentence (pd-eval offline), gives back of every target what its
+    facts hold: the light and its state, the stop sign, the lead vehicle, the nearest pedestrian, the junction."""
+    from promptdrive.descriptor.language import read_scene
+    from promptdrive.evaluator.offline import perception_scores
+
+    seen = dict.fromkeys(("traffic_light", "stop_sign", "lead_vehicle", "pedestrian", "junction"), 0)
+    for _, f, r in described:
+        said = read_scene(r.target)
+        light = None if f.traffic_light is None else (f.traffic_light, codec.rounded("distance",
+                                                                                    f.traffic_light_distance))
+        assert said["traffic_light"] == light, f.sample_id
+        stop = None if f.stop_sign_distance is None else codec.rounded("distance", f.stop_sign_distance)
+        assert said["stop_sign"] == stop, f.sample_id
+        lead = next((o for o in f.objects if o.id == f.lead_id), None)
+        assert said["lead_vehicle"] == (None if lead is None else codec.rounded("distance", lead.distance))
+        walkers = [codec.rounded("distance", o.distance) for o in f.objects if o.cls == "pedestrian"]
+        assert said["pedestrian"] == (min(walkers) if walkers else None), f.sample_id
+        assert said["junction"] == (True if f.in_junction else None), f.sample_id
+        for k, v in said.items():
+            seen[k] += v is not None
+    assert read_scene("Perception: stop sign in 2.7 m; lane 1 of 1; rain in daylight.")["stop_sign"] == 2.7
+    # These towns have lights and no stop signs: every other kind is shown.
+    assert seen["stop_sign"] == 0 and all(n > 0 for k, n in seen.items() if k != "stop_sign"), seen
+    targets = [r.target for _, _, r in described]
+    perfect = perception_scores([(t, t) for t in targets])
+    assert all(m["precision"] == m["recall"] == 1.0 for k, m in perfect.items() if k != "stop_sign")
+    assert all(m["distance_error_m"] in (0.0, None) for m in perfect.values())
+    blind = perception_scores([("Perception: the road ahead is clear.", t) for t in targets])
+    assert all(m["recall"] == 0.0 and m["precision"] is None for k, m in blind.items() if k != "stop_sign")
+    # An answer that shifts every light by 2 m and calls it red: the distance error and the state say so.
+    shifted = [(re.sub(r"(red|yellow|green) traffic light in (\d+\.\d) m",
+                       lambda m: f"red traffic light in {float(m.group(2)) + 2:.1f} m", t), t) for t in targets]
+    light = perception_scores(shifted)["traffic_light"]
+    assert light["precision"] == light["recall"] == 1.0 and light["distance_error_m"] == pytest.approx(2.0, abs=1e-6)
+    reds = sum(read_scene(t)["traffic_light"][0] == "red" for t in targets if read_scene(t)["traffic_light"])
+    assert light["state_accuracy"] == pytest.approx(reds / light["both"], abs=1e-4)
