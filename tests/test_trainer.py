@@ -655,3 +655,47 @@ def test_a_driver_with_the_last_control_hidden_does_not_read_it(corpus):
         c, d = seeing(batch), seeing(other)
     assert torch.equal(a["waypoints"], b["waypoints"]) and torch.equal(a["controls"], b["controls"])
     assert not torch.equal(c["waypoints"], d["waypoints"])  # the same weights, reading it
+
+
+def test_an_lm_starts_from_a_trained_drivers_encoder_frozen_or_tuned(corpus, tmp_path, capsys):
+    """pd-train lm --encoder-from DRIVER: its joint token encoder starts as the driver's (the paper trains the
+    driving model first and prompts its joint tokens); --freeze-encoder keeps it so; state.json says where from."""
+    from safetensors.torch import load_file
+
+    driver = tmp_path / "driver"
+    assert main(["driver", "--data", str(corpus), "--out", str(driver), "--steps", "2", "--quiet",
+                 "--workers", "0"]) == 0
+    theirs = {k: v for k, v in load_file(str(checkpoint.latest(driver) / "model.safetensors")).items()
+              if k.startswith("encoder.")}
+    for frozen in (True, False):
+        out = tmp_path / f"lm-{frozen}"
+        flags = ["--freeze-encoder"] if frozen else []
+        assert main(["lm", "--data", str(corpus), "--out", str(out), "--steps", "2", "--quiet", "--workers", "0",
+                     "--encoder-from", str(driver), *flags]) == 0
+        step = checkpoint.latest(out)
+        state = json.loads((step / "state.json").read_text())
+        record = state["encoder_from"]
+        assert record["frozen"] is frozen and record["step"] == 2 and record["given"] == str(driver)
+        assert record["model_sha256"] == json.loads((checkpoint.latest(driver) / "state.json").read_text())[
+            "files"]["model.safetensors"]
+        ours = load_file(str(step / "model.safetensors"))
+        same = all(torch.equal(ours[k], v) for k, v in theirs.items())
+        assert same is frozen  # frozen: the driver's to the bit; tuned: trained on from there
+        # A resume with other flags than it started with is refused by name.
+        capsys.readouterr()
+        assert main(["lm", "--data", str(corpus), "--out", str(out), "--steps", "3", "--quiet", "--workers", "0",
+                     *([] if frozen else ["--encoder-from", str(driver), "--freeze-encoder"])]) == 2
+        assert "resuming needs the --encoder-from and --freeze-encoder it started with" in capsys.readouterr().err
+    for flags, needle in [
+        (["--freeze-encoder"], "--freeze-encoder needs --encoder-from"),
+        (["--encoder-from", str(tmp_path / "lm-True")], "a lm checkpoint; expected a pd-train driver"),
+        (["--encoder-from", str(driver), "--encoder.c1", "8"], "its encoder is not this lm's: c1 ("),
+        (["--encoder-from", str(tmp_path)], "no pd-train checkpoint there"),
+    ]:
+        capsys.readouterr()
+        assert main(["lm", "--data", str(corpus), "--out", str(tmp_path / "x"), "--steps", "1", "--quiet",
+                     "--workers", "0", *flags]) == 2, flags
+        assert needle in capsys.readouterr().err, flags
+    assert main(["driver", "--data", str(corpus), "--out", str(tmp_path / "d2"), "--steps", "1", "--quiet",
+                 "--workers", "0", "--encoder-from", str(driver)]) == 2
+    assert "only an lm starts from a driver's encoder" in capsys.readouterr().err

@@ -166,12 +166,7 @@ def load(path: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer | 
     if others:
         raise CheckpointProblem(f"{path}: holds {others}; PromptDrive loads safetensors only (no pickle)")
     state = read_state(path)
-    for name, digest in state.get("files", {}).items():
-        if not (path / name).is_file():
-            raise CheckpointProblem(f"{path / name}: missing (state.json lists it)")
-        if sha256_of(path / name) != digest:
-            raise CheckpointProblem(f"{path / name}: sha256 differs from the one in state.json (damaged or "
-                                    "replaced); resume from an older step-* or start a new --out")
+    _verify_files(path, state)
     try:
         if state.get("lora"):
             missing, unexpected = _load_lora(path, model, state)
@@ -194,6 +189,24 @@ def load(path: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer | 
     if generator is not None:
         generator.set_state(tensors["rng.generator"])
     return state
+
+
+def _verify_files(path: Path, state: dict) -> None:
+    for name, digest in state.get("files", {}).items():
+        if not (path / name).is_file():
+            raise CheckpointProblem(f"{path / name}: missing (state.json lists it)")
+        if sha256_of(path / name) != digest:
+            raise CheckpointProblem(f"{path / name}: sha256 differs from the one in state.json (damaged or "
+                                    "replaced); resume from an older step-* or start a new --out")
+
+
+def verified_weights(path: Path, state: dict) -> dict:
+    """The model tensors of a step folder (its model.safetensors), once its files match state.json's hashes."""
+    _verify_files(path, state)
+    try:
+        return load_file(str(path / "model.safetensors"))
+    except SafetensorError as e:
+        raise CheckpointProblem(f"{path / 'model.safetensors'}: not a readable safetensors file ({e})") from None
 
 
 def optimizer_state(tensors: dict, state: dict) -> dict:

@@ -13,7 +13,7 @@ import math
 import os
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import pyarrow.parquet as pq
@@ -65,6 +65,15 @@ class RunSpec:
     quiet: bool = False
     verify_shards: bool = True  # sha256 of every shard against info.json before training (sizes are always checked)
     init_from: Path | None = None  # a driver's pd-train --out (or step folder) whose weights a new run starts from
+    encoder_from: Path | None = None  # lm: a driver's pd-train --out (or step folder) whose encoder it starts from
+    freeze_encoder: bool = False  # lm: keep that encoder as it is (it is not trained)
+
+
+def training_mode(model: torch.nn.Module) -> None:
+    """model.train(), but a frozen encoder (lm --freeze-encoder) stays in eval mode, as the driver left it."""
+    model.train()
+    if getattr(model, "frozen_encoder", False):
+        model.encoder.eval()
 
 
 def _dist(fsdp: bool = False) -> tuple[int, int, int]:
@@ -219,6 +228,7 @@ class _Training:
         self.model = model.to(self.device)
         self.generator = torch.Generator().manual_seed(spec.seed + 1000 * self.rank)
         self.init_from = self._initial_weights() if self.ckpt is None and spec.init_from is not None else None
+        self.encoder_from = self._driver_encoder()
         if self.rank == 0 and not spec.quiet and spec.kind == "lm":
             print(f"pd-train: {memory_line(spec, self.model, self.world)}", file=sys.stderr)
 
@@ -238,6 +248,54 @@ class _Training:
         checkpoint.load(path, self.model, None, None)
         torch.set_rng_state(rng)  # the run's own draws, not the checkpoint's
         return {"path": str(path), "model_sha256": state["files"]["model.safetensors"], "step": state["step"]}
+
+    def _driver_encoder(self) -> dict | None:
+        """lm --encoder-from: a new run's joint token encoder from a trained driver's (the paper trains the driving
+        model first and prompts its joint tokens), frozen with --freeze-encoder. A resumed run keeps what it
+        started with (its checkpoint holds the weights) and refuses other flags. Returns what state.json records."""
+        spec = self.spec
+        wants = (None if spec.encoder_from is None else str(spec.encoder_from), spec.freeze_encoder)
+        if wants != (None, False) and spec.kind != "lm":
+            raise checkpoint.CheckpointProblem("--encoder-from / --freeze-encoder: only an lm starts from a driver's "
+                                               "encoder")
+        if self.state is not None:  # resumed: the same source and freezing as the run that wrote the checkpoint
+            record = self.state.get("encoder_from")
+            had = (None, False) if record is None else (record["given"], record["frozen"])
+            if wants != had:
+                raise checkpoint.CheckpointProblem(
+                    f"{self.ckpt}: resuming needs the --encoder-from and --freeze-encoder it started with "
+                    f"({had[0]!r}, frozen {had[1]}); start a new --out for others")
+            if record is None:
+                return None
+        elif spec.encoder_from is None:
+            if spec.freeze_encoder:
+                raise checkpoint.CheckpointProblem("--freeze-encoder needs --encoder-from DRIVER (a trained encoder)")
+            return None
+        else:
+            path = checkpoint.latest(spec.encoder_from) or Path(spec.encoder_from)
+            if not (path / "state.json").is_file():
+                raise checkpoint.CheckpointProblem(f"--encoder-from {spec.encoder_from}: no pd-train checkpoint there")
+            state = checkpoint.read_state(path)
+            if state.get("kind") != "driver":
+                raise checkpoint.CheckpointProblem(f"--encoder-from {spec.encoder_from}: a {state.get('kind')} "
+                                                   "checkpoint; expected a pd-train driver")
+            theirs = json.loads(json.dumps(asdict(Preset.from_dict(state["preset"]).encoder)))
+            ours = json.loads(json.dumps(asdict(spec.preset.encoder)))
+            differ = [f"{k} ({v} there, {ours.get(k)} here)" for k, v in theirs.items() if ours.get(k) != v]
+            if differ:
+                raise checkpoint.CheckpointProblem(f"--encoder-from {spec.encoder_from}: its encoder is not this "
+                                                   f"lm's: {', '.join(differ)}; give the lm the driver's --encoder.* "
+                                                   "sizes (or the same --preset)")
+            weights = checkpoint.verified_weights(path, state)
+            encoder = {k.removeprefix("encoder."): v for k, v in weights.items() if k.startswith("encoder.")}
+            self.model.encoder.load_state_dict(encoder, strict=True)
+            record = {"given": str(spec.encoder_from), "path": str(path), "step": state["step"], "frozen":
+                      spec.freeze_encoder, "model_sha256": state["files"]["model.safetensors"]}
+        if spec.freeze_encoder:
+            for p in self.model.encoder.parameters():
+                p.requires_grad_(False)
+            self.model.frozen_encoder = True  # training_mode keeps it in eval mode: its norms' statistics stay
+        return record
 
     def _build_optimizer(self) -> None:
         """The optimiser, and on resume the checkpoint's weights, optimiser state, generator and step."""
@@ -293,6 +351,8 @@ class _Training:
             self.run_state["init_from"] = self.state["init_from"]  # a resumed run started from it too
         elif self.init_from is not None:
             self.run_state["init_from"] = self.init_from
+        if self.encoder_from is not None:
+            self.run_state["encoder_from"] = self.encoder_from
 
     # --- the loop -----------------------------------------------------------------------------------------------
 
@@ -303,7 +363,7 @@ class _Training:
         bar = tqdm(total=cfg.steps, initial=self.step, unit="step", desc=f"pd-train {spec.kind}", file=sys.stderr,
                    disable=spec.quiet or self.rank != 0, dynamic_ncols=True)
         window = _Window()
-        self.model.train()
+        training_mode(self.model)
         if (self.rank == 0 or cfg.fsdp) and self.state is None:  # a sharded model's probe is a collective
             check_memory(spec, self.model, self.device, self.stream.lidar_input)
         loader = iter(make_loader(self.stream))
@@ -489,7 +549,7 @@ def evaluate(spec: RunSpec, model: torch.nn.Module, device: torch.device, lidar_
         for key, v in {"loss": float(loss), **parts}.items():
             totals[key] = totals.get(key, 0.0) + v
         n += 1
-    model.train()
+    training_mode(model)
     out = {f"val_{k}": v / max(n, 1) for k, v in totals.items()}
     out.update({f"val_{k}": v / max(valid_rows, 1) for k, v in sums.items()})
     if spec.kind == "driver":

@@ -44,6 +44,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--init-from", type=Path, default=None, help="driver: start a new run from this pd-train driver "
                    "checkpoint's weights (its --out folder or a step folder; the same model sizes), e.g. DAgger's "
                    "next iteration; recorded in state.json")
+    p.add_argument("--encoder-from", type=Path, default=None, help="lm: start its joint token encoder from this "
+                   "pd-train driver's (its --out or a step folder; the same --encoder.* sizes), so the prefix carries "
+                   "driving features from step 0; recorded in state.json")
+    p.add_argument("--freeze-encoder", action="store_true", help="lm, with --encoder-from: keep that encoder as it "
+                   "is (only the projection and the LM train)")
     p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 ... (default: the local GPU if any)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_preset_flags(p)  # --encoder.c1, --train.lr (--lr), --train.steps (--steps), ...: one per preset field
@@ -95,7 +100,8 @@ def main(argv: list[str] | None = None) -> int:
             require_safetensors(Path(args.lm_path))
         check_device(args.device)
         spec = RunSpec(args.model, args.data, args.out, preset, args.preset, args.seed, args.lm_path, args.device,
-                       args.quiet, verify_shards=not args.no_verify_shards, init_from=args.init_from)
+                       args.quiet, verify_shards=not args.no_verify_shards, init_from=args.init_from,
+                       encoder_from=args.encoder_from, freeze_encoder=args.freeze_encoder)
         if args.no_verify_shards and not args.quiet:
             print("pd-train: --no-verify-shards: the shards' sha256 are not checked against info.json (their sizes "
                   "are)", file=sys.stderr)
