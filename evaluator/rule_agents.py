@@ -82,8 +82,9 @@ class RuleAgent:
 
     def _aim(self, obs: Observation) -> tuple[float, float]:
         """The point LOOKAHEAD ahead along the sparse plan's polyline (the last target passed, the next ones) from
-        the car's place on it, in the ego frame, located by GPS and compass. Chasing the target point itself
-        reaches it at an angle and weaves across the lane from one target to the next."""
+        the car's place on it, in the ego frame, located by GPS and compass; past the goal, straight on along the
+        last leg. Chasing the target point itself reaches it at an angle and weaves across the lane from one
+        target to the next."""
         if not len(self.targets):
             return obs.target_point
         ego = np.array(world_of_gps(*obs.gps))
@@ -93,16 +94,22 @@ class RuleAgent:
         k = int(np.argmin(np.linalg.norm(self.targets - target, axis=1)))
         path = world_to_ego(np.vstack([self.start if k == 0 else self.targets[k - 1], self.targets[k:k + 3]]),
                             ego[0], ego[1], obs.compass)
-        _, t = point_segment_distance(np.zeros(2), path[:1], path[1:2])
-        path = np.vstack([path[0] + t[0] * (path[1] - path[0]), path[1:]])  # from the car's place on the plan
-        ahead = max(LOOKAHEAD_MIN, LOOKAHEAD_TIME * obs.speed)
+        keep = np.concatenate([[True], np.linalg.norm(np.diff(path, axis=0), axis=1) > 1e-6])
+        path = path[keep]  # no zero-length legs (the start on a target)
+        if len(path) < 2:
+            return obs.target_point
         steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
-        for a, b, step in zip(path[:-1], path[1:], steps):
-            if ahead <= step:
-                return tuple(a + (b - a) * (ahead / max(step, 1e-9)))
-            ahead -= step
-        last = path[-1] - path[-2]  # past the goal: along the last segment
-        return tuple(path[-1] + last / max(float(np.linalg.norm(last)), 1e-9) * ahead)
+        # The car's place: its projection on the nearest leg (beyond the last one's end where it has passed it).
+        dist, t = point_segment_distance(np.zeros(2), path[:-1], path[1:])
+        leg = int(np.argmin(dist))
+        if leg == len(steps) - 1:
+            ab = path[-1] - path[-2]
+            t[leg] = max(0.0, float(-path[-2] @ ab) / float(ab @ ab))
+        along = float(steps[:leg].sum() + t[leg] * steps[leg]) + max(LOOKAHEAD_MIN, LOOKAHEAD_TIME * obs.speed)
+        ends = np.cumsum(steps)
+        i = min(int(np.searchsorted(ends, along)), len(steps) - 1)  # past the end: on along the last leg
+        share = (along - (ends[i] - steps[i])) / steps[i]
+        return tuple(path[i] + share * (path[i + 1] - path[i]))
 
     def _obstacle_gap(self, obs: Observation, curvature: float) -> float | None:
         """The gap [m] from the front bumper to the nearest LiDAR return in the corridor along the arc."""

@@ -116,3 +116,34 @@ def test_a_bend_is_tracked_within_its_lane():
     states = drive(plan, 300)
     off = [abs(math.hypot(s.x, s.y - radius) - radius) for s in states[40:]]
     assert max(off) < 0.5
+
+
+def test_the_rule_floor_aims_along_the_plan_from_its_place_on_it():
+    """It locates itself by GPS and compass on the polyline of the plan's far targets and aims a look-ahead along
+    it: back onto the line from beside it, round a corner past a target, straight on at the goal."""
+    import math
+
+    from promptdrive.collector.agent import Observation, SparsePlan
+    from promptdrive.collector.geometry import gps_of
+    from promptdrive.collector.world import Control
+    from promptdrive.evaluator.rule_agents import LOOKAHEAD_MIN, RuleAgent
+
+    targets = [(50.0, 0.0), (50.0, 50.0)]  # east 50 m, then north 50 m
+    agent = RuleAgent()
+    agent.setup(SparsePlan(targets=targets, gps=[gps_of(*t) for t in targets], commands=["follow_lane", "left"],
+                           calibration={}, route_length=100.0))
+
+    def aim(x, y, yaw, target_index, speed=0.0):
+        tx, ty = targets[target_index]
+        c, s = math.cos(yaw), math.sin(yaw)
+        local = ((tx - x) * c + (ty - y) * s, -(tx - x) * s + (ty - y) * c)
+        return np.array(agent._aim(Observation(time=0.0, speed=speed, last_control=Control(0.0, 0.0, 0.0),
+                                               command="follow_lane", target_point=local, gps=gps_of(x, y),
+                                               compass=yaw)))
+
+    assert np.allclose(aim(0.0, 0.0, 0.0, 0), [LOOKAHEAD_MIN, 0.0])  # the first call sets off from the start
+    assert np.allclose(aim(20.0, 2.0, 0.0, 0), [LOOKAHEAD_MIN, -2.0], atol=1e-6)  # 2 m left of it: back onto it
+    # 3 m before the corner, facing east: 3 m to it, then north along the next leg.
+    assert np.allclose(aim(47.0, 0.0, 0.0, 0), [3.0, LOOKAHEAD_MIN - 3.0], atol=1e-6)
+    # Past the last target, facing north at speed: straight on along the last leg, farther at speed.
+    assert np.allclose(aim(50.0, 52.0, math.pi / 2, 1, speed=10.0), [10.0 * 1.2, 0.0], atol=1e-6)
