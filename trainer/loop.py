@@ -29,7 +29,9 @@ from .data import (
     DRIVER_COLUMNS, DRIVER_TASKS, LM_COLUMNS, CorpusStream, make_loader, require_corpus,
 )
 from .driver import DrivingModel, driver_loss
-from .lm import HFCausalLM, MultiModalLM, TextTokenizer, TinyCausalLM, load_hf_tokenizer, train_tokenizer
+from .lm import (
+    HFCausalLM, MultiModalLM, TextTokenizer, TinyCausalLM, load_hf_tokenizer, lm_source, train_tokenizer,
+)
 from .presets import Preset
 
 METRICS_FILE = "metrics.jsonl"
@@ -202,7 +204,8 @@ class _Training:
 
     def _claim_output(self) -> None:
         spec = self.spec
-        spec.out = claim_output(spec.out, TRAINING_RUN, {"corpus (--data)": spec.data, "model (--lm)": spec.lm_path})
+        model = lm_source(spec.lm_path).folder if spec.lm_path else None
+        spec.out = claim_output(spec.out, TRAINING_RUN, {"corpus (--data)": spec.data, "model (--lm)": model})
         spec.out.mkdir(parents=True, exist_ok=True)
         if self.rank == 0:
             for name in checkpoint.remove_litter(spec.out):
