@@ -178,7 +178,7 @@ def perception_scores(pairs: list[tuple[str, str]]) -> dict:
 
 
 def lm_offline_metrics(ckpt: str, data: Path, split: str = "validation", max_rows: int = 64, device: str = "cpu",
-                       batch_size: int = 8, stop_rows: int = STOP_ROWS) -> dict:
+                       batch_size: int = 8, stop_rows: int = STOP_ROWS, max_new_tokens: int | None = None) -> dict:
     """An lm checkpoint's answers to the split's own prompts (greedy, the first `max_rows` rows in corpus order):
     the share the codec reads whole (4 waypoints, steer, throttle, brake), the mean |error| of each field that was
     read, and the waypoint L1 of the readable answers against the expert's; then the stops (the module's
@@ -205,7 +205,8 @@ def lm_offline_metrics(ckpt: str, data: Path, split: str = "validation", max_row
         which = list(range(len(batch["prompt"]))) if picked is None else picked
         joint = agent.model.encoder(dev)[which]
         contexts = [agent.model.context_ids(batch["system"][k], batch["prompt"][k]) for k in which]
-        return [agent.tokenizer.decode(ids) for ids in agent.model.generate(contexts, joint, MAX_NEW_TOKENS)]
+        return [agent.tokenizer.decode(ids) for ids in agent.model.generate(contexts, joint,
+                                                                            max_new_tokens or MAX_NEW_TOKENS)]
 
     with torch.no_grad():
         for batch in stream:

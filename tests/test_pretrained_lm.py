@@ -62,7 +62,8 @@ def test_smollm2_answers_through_its_chat_template(smol, tiny_corpus):
     ids, _ = tokenizer.encode(text)
     assert ids.count(tokenizer.mm_id) == 1  # the joint tokens' placeholder stays one token
     # The base LM rebuilt from the package, the adapters merged in, one greedy answer to a corpus prompt.
-    m = lm_offline_metrics(str(smol), tiny_corpus / "corpus", "train", max_rows=1, batch_size=1, stop_rows=0)
+    m = lm_offline_metrics(str(smol), tiny_corpus / "corpus", "train", max_rows=1, batch_size=1, stop_rows=0,
+                           max_new_tokens=48)
     assert m["rows"] == 1 and m["examples"][0]["answer"].strip()
     assert 0.0 <= m["parse_rate"] <= 1.0 and set(m["perception"]) >= {"traffic_light", "lead_vehicle"}
 
