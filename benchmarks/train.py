@@ -97,9 +97,11 @@ def hf_rates(data: Path, batches: list, steps: int) -> list[tuple[str, float]]:
     path = tiny_llama(data, p.lm.vocab_size)
     tok = load_hf_tokenizer(path)
     out = []
-    for name, rank, precision, checkpointing in (("whole, fp32", 0, "fp32", False), ("LoRA r8, fp32", 8, "fp32", False),
-                                                 ("LoRA r8, bf16", 8, "bf16", False),
-                                                 ("LoRA r8, bf16, checkpointing", 8, "bf16", True)):
+    tiny = "tiny HF Llama (2 layers, width 128)"
+    for name, rank, precision, checkpointing in ((f"{tiny}, whole, fp32", 0, "fp32", False),
+                                                 (f"{tiny}, LoRA r8, fp32", 8, "fp32", False),
+                                                 (f"{tiny}, LoRA r8, bf16", 8, "bf16", False),
+                                                 (f"{tiny}, LoRA r8, bf16, checkpointing", 8, "bf16", True)):
         torch.manual_seed(0)
         lm = HFCausalLM(path, tok, torch.bfloat16 if rank and precision == "bf16" else torch.float32)
         if checkpointing:
@@ -175,7 +177,7 @@ def main() -> None:
     l_rate = train_rate(lm, lm_step, itertools.cycle(batches), args.steps)
     print(f"training alone (batches in memory), tiny driver: {d_rate:7.1f} samples/s; tiny lm: {l_rate:7.1f} samples/s")
     for name, rate in hf_rates(data, batches, args.steps):
-        print(f"training alone, tiny encoder + tiny HF Llama (2 layers, width 128), {name}: {rate:7.1f} samples/s")
+        print(f"training alone, tiny encoder + {name}: {rate:7.1f} samples/s")
     # The reward-guided loss on the untrained LM: the worst case, every completion runs to the token limit.
     t = p.train
     start = time.perf_counter()
