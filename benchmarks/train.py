@@ -115,12 +115,12 @@ def hf_rates(data: Path, batches: list, steps: int) -> list[tuple[str, float]]:
     except PromptDriveError as e:
         print(f"SmolLM2-135M: not measured ({e})")
         return out
-    for name, precision in (("SmolLM2-135M, LoRA r8, fp32", "fp32"), ("SmolLM2-135M, LoRA r8, bf16", "bf16")):
-        torch.manual_seed(0)
-        lm = HFCausalLM("smollm2", tok, torch.bfloat16 if precision == "bf16" else torch.float32)
-        model = MultiModalLM(p.encoder, lm, tok)
-        scale.apply_lora(model, LoRAConfig(rank=8))
-        out.append((name, train_rate(model, lambda m, x: m(x)[0], itertools.cycle(batches), steps, precision)))
+    # fp32 only: transformers keeps a GGUF model's weights packed and computes in fp32 (bf16 only adds casts).
+    torch.manual_seed(0)
+    model = MultiModalLM(p.encoder, HFCausalLM("smollm2", tok), tok)
+    scale.apply_lora(model, LoRAConfig(rank=8))
+    out.append(("SmolLM2-135M-Instruct (GGUF Q4_1), LoRA r8, fp32",
+                train_rate(model, lambda m, x: m(x)[0], itertools.cycle(batches), steps)))
     return out
 
 
