@@ -62,7 +62,8 @@ def test_a_constant_driver_errs_wherever_the_expert_moves(corpus, tmp_path):
     assert share.sum() == round(0.25 * table.num_rows)
 
 
-def test_an_interrupted_mining_resumes_to_the_same_rows(corpus, tmp_path, monkeypatch):
+def mined_whole_and_killed(corpus, tmp_path, monkeypatch):
+    """An uninterrupted mining (parts of 2 batches of 4) and one killed after 5 batches: (whole, killed) folders."""
     import promptdrive.evaluator.mine as m
 
     monkeypatch.setattr(m, "PART_BATCHES", 2)
@@ -79,6 +80,11 @@ def test_an_interrupted_mining_resumes_to_the_same_rows(corpus, tmp_path, monkey
     out = tmp_path / "resumed"
     with pytest.raises(KeyboardInterrupt):
         mine(corpus, out, dies_after_five, batch_size=4, quiet=True)
+    return whole, out
+
+
+def test_an_interrupted_mining_resumes_to_the_same_rows(corpus, tmp_path, monkeypatch):
+    whole, out = mined_whole_and_killed(corpus, tmp_path, monkeypatch)
     assert len(list((out / "parts").glob("part-*.parquet"))) == 2  # two parts of two batches were kept
     mine(corpus, out, constant, batch_size=4, quiet=True)
     assert pq.read_table(out / "mined.parquet").equals(pq.read_table(whole / "mined.parquet"))
@@ -87,22 +93,7 @@ def test_an_interrupted_mining_resumes_to_the_same_rows(corpus, tmp_path, monkey
 
 @pytest.mark.parametrize("damage", ["first part deleted", "last part cut"])
 def test_a_missing_or_cut_part_is_mined_again_not_dropped(corpus, tmp_path, monkeypatch, capsys, damage):
-    import promptdrive.evaluator.mine as m
-
-    monkeypatch.setattr(m, "PART_BATCHES", 2)
-    whole = tmp_path / "whole"
-    mine(corpus, whole, constant, batch_size=4, quiet=True)
-    calls = {"n": 0}
-
-    def dies_after_five(batch):
-        calls["n"] += 1
-        if calls["n"] > 5:
-            raise KeyboardInterrupt
-        return constant(batch)
-
-    out = tmp_path / "resumed"
-    with pytest.raises(KeyboardInterrupt):
-        mine(corpus, out, dies_after_five, batch_size=4, quiet=True)
+    whole, out = mined_whole_and_killed(corpus, tmp_path, monkeypatch)
     first, last = sorted((out / "parts").glob("part-*.parquet"))
     if damage == "first part deleted":
         first.unlink()
