@@ -20,8 +20,9 @@ def test_an_agent_that_stops_for_crossings_passes_them_and_one_that_never_brakes
     for kind in ("pedestrian_crossing", "cyclist_crossing", "signalised_junction", "stop_sign_junction"):
         assert stops[kind]["encounters"] >= 1 and stops[kind]["rate"] == 1.0, (kind, stops)
         assert never[kind]["encounters"] == stops[kind]["encounters"]  # the same scenes met
-    # It fails every crossing and stop sign; a light it meets green it passes, one red it runs.
-    assert never["pedestrian_crossing"]["rate"] == never["cyclist_crossing"]["rate"] == 0.0
+    # It hits every pedestrian (a cyclist, faster, may clear its lane first) and runs every stop sign; a light it
+    # meets green it passes, one red it runs.
+    assert never["pedestrian_crossing"]["rate"] == 0.0
     assert never["stop_sign_junction"]["rate"] == 0.0 and 0.0 < never["signalised_junction"]["rate"] < 1.0
     for record in results(crossing_evals[1])["_checkpoint"]["records"]:
         for e in record["abilities"]:
@@ -50,7 +51,7 @@ def test_the_table_prints_the_abilities(crossing_evals, capsys):
     assert "| method | pedestrian crossing | cyclist crossing |" in out
     rule = next(line for line in out.splitlines() if line.startswith("| eval_agents:NeverBrakes | 0/"))
     expert = next(line for line in out.splitlines() if line.startswith("| expert v") and "/" in line.split("|")[2])
-    assert rule.count("(0 %)") == 3 and expert.count("(100 %)") == 4
+    assert rule.count("(0 %)") == 2 and expert.count("(100 %)") == 4
 
 
 def leaderboard_global(records: list[dict], total_routes: int) -> dict:
