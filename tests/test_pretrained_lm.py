@@ -31,11 +31,12 @@ if not INSTALLED and not os.environ.get("PROMPTDRIVE_REQUIRE_SMOLLM2"):
 
 
 @pytest.fixture(scope="module")
-def smol(tiny_corpus):
-    """pd-train lm --lm smollm2 with rank-4 adapters, 2 steps of 2 rows."""
+def smol(tiny_corpus, tiny_driver):
+    """pd-train lm --lm smollm2 with rank-4 adapters on the tiny driver's frozen encoder, 2 steps of 2 rows."""
     out = tiny_corpus / "smol"
     assert pd_train(["lm", "--data", str(tiny_corpus / "corpus"), "--out", str(out), "--lm", "smollm2",
-                     "--lora.rank", "4", "--steps", "2", "--batch-size", "2", "--workers", "0", "--quiet"]) == 0
+                     "--lora.rank", "4", "--steps", "2", "--batch-size", "2", "--workers", "0", "--quiet",
+                     "--encoder-from", str(tiny_driver), "--freeze-encoder"]) == 0
     return out
 
 
@@ -44,8 +45,13 @@ def test_smollm2_trains_lora_adapters_from_a_pretrained_start(smol):
     step = checkpoint.latest(smol)
     state = json.loads((step / "state.json").read_text())
     assert state["lm_path"] == "smollm2" and state["lora"]["rank"] == 4
-    # The checkpoint holds what trained (adapters, the encoder, the projection), not the 135 M frozen weights.
-    assert (step / "model.safetensors").stat().st_size < 40e6
+    # The checkpoint holds the adapters, the projection and the encoder (frozen, but no base model holds it), not
+    # the 135 M frozen weights of the LM.
+    assert (step / "model.safetensors").stat().st_size < 40e6 and state["encoder_from"]["frozen"] is True
+    from safetensors.torch import load_file
+
+    names = load_file(str(step / "model.safetensors")).keys()
+    assert any(n.startswith("encoder.") for n in names) and not any(".base_layer." in n for n in names)
     # Pretrained: its first loss on the corpus's text is far below a fresh LM's ln(vocab) over 49 152 tokens.
     first = json.loads((smol / "metrics.jsonl").read_text().splitlines()[0])
     assert first["mle"] < 0.5 * math.log(49152), first

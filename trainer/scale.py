@@ -107,8 +107,11 @@ def merge_lora(model: nn.Module) -> None:
 
 
 def frozen_names(model: nn.Module) -> set[str]:
-    """State-dict names of the parameters that do not train (tied names included)."""
-    return {n for n, p in model.named_parameters(remove_duplicate=False) if not p.requires_grad}
+    """State-dict names of the base LM's parameters that do not train (tied names included): what a LoRA
+    checkpoint leaves to the base model. A frozen joint token encoder (--freeze-encoder) is not among them: no
+    base model holds it, so the checkpoint keeps it."""
+    return {n for n, p in model.named_parameters(remove_duplicate=False) if not p.requires_grad
+            and n.startswith("lm.")}
 
 
 # --- FSDP ------------------------------------------------------------------------------------------------------------
