@@ -50,6 +50,13 @@ def main(argv: list[str] | None = None) -> int:
         if args.batch_size < 1:
             raise BadValue(f"--batch-size must be at least 1, got {args.batch_size}")
         check_device(args.device)
+        from promptdrive.common.outputs import claim_output
+
+        from .mine import MINED
+
+        # Never into, onto or above what it reads: the checkpoint, and the corpus where one is given.
+        claim_output(args.out, MINED, {"checkpoint (--ckpt)": args.ckpt,
+                                       **({"corpus (--data)": args.data} if args.data is not None else {})})
         if args.closed_loop:
             from .benchmarks import BENCHMARKS
             from .dagger import mine_closed_loop

@@ -361,6 +361,19 @@ def test_an_lm_evaluations_model_content_covers_its_templates(tiny_lm, tmp_path)
     assert model_digest(spec) != before
 
 
+def test_an_lm_checkpoint_with_a_cut_tokenizer_is_refused_by_name(tiny_lm, tmp_path, capsys):
+    import shutil
+
+    ck = tmp_path / "ck"
+    shutil.copytree(tiny_lm / "ck", ck)
+    tokenizer = ck / "tokenizer.json"
+    tokenizer.write_bytes(tokenizer.read_bytes()[:200])
+    capsys.readouterr()
+    assert main(["offline", "--data", str(tiny_lm / "corpus"), "--ckpt", str(ck), "--max-rows", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "tokenizer.json: missing or not a readable tokenizer" in err and "Traceback" not in err, err
+
+
 @pytest.mark.slow
 def test_the_lm_agent_drives_from_the_corpus_prompt_and_brakes_on_an_unreadable_answer(tiny_lm, tmp_path):
     out = tmp_path / "lm"

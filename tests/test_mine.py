@@ -123,6 +123,11 @@ def test_pd_mine_runs_a_real_checkpoint_and_refuses_bad_input(corpus, tmp_path, 
     assert pd_mine(["--data", str(tmp_path / "nowhere"), "--ckpt", str(tmp_path / "ck"), "--out",
                     str(tmp_path / "y")]) == 2
     assert pd_mine(["--data", str(corpus), "--ckpt", str(tmp_path / "ck"), "--out", str(corpus)]) == 2  # the input
+    capsys.readouterr()
+    for flags in (["--data", str(corpus)], ["--closed-loop", "--bench", "smoke"]):  # never inside the checkpoint
+        assert pd_mine([*flags, "--ckpt", str(tmp_path / "ck"), "--out", str(tmp_path / "ck" / "mined")]) == 2
+        assert "lies inside the checkpoint (--ckpt)" in capsys.readouterr().err
+        assert not (tmp_path / "ck" / "mined").exists()
 
 
 def test_parts_of_other_settings_are_not_resumed_and_a_users_parts_folder_is_refused(corpus, tmp_path, monkeypatch):

@@ -78,7 +78,11 @@ class TextTokenizer:
     def load(cls, path: Path) -> TextTokenizer:
         from tokenizers import Tokenizer
 
-        return cls(Tokenizer.from_file(str(path)))
+        try:
+            return cls(Tokenizer.from_file(str(path)))
+        except Exception as e:  # noqa: BLE001 - tokenizers raises a bare Exception for a cut or garbled file
+            raise BadValue(f"{path}: missing or not a readable tokenizer ({e}); train the LM again into a new "
+                           "--out") from None
 
 
 def train_tokenizer(texts: Iterable[str], vocab_size: int) -> TextTokenizer:
