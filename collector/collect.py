@@ -4,7 +4,6 @@ end."""
 
 from __future__ import annotations
 
-import errno
 import hashlib
 import json
 import sys
@@ -21,11 +20,10 @@ from tqdm import tqdm
 from .config import CollectConfig, ConfigError, RouteSpec, plan_routes
 from .index import RouteRow
 from .infractions import INFRACTION_KINDS
-from promptdrive.common.outputs import atomic_path, write_json_atomic
 from promptdrive.common.engine import map_jobs
-from promptdrive.common.errors import PromptDriveError
+from promptdrive.common.errors import PromptDriveError, disk_full
 from .logformat import LOG_FORMAT_VERSION
-from promptdrive.common.outputs import OutputKind, claim_output, read_json_object
+from promptdrive.common.outputs import OutputKind, atomic_path, claim_output, read_json_object, write_json_atomic
 from .towns import TOWNS
 
 CONFIG_FILE = "config.json"
@@ -66,7 +64,7 @@ def _run_one(args: tuple[RouteSpec, CollectConfig, str, str]) -> RouteRow:
         row.log_bytes, row.log_sha256 = log_path.stat().st_size, file_sha256(log_path)
         row.log_format_version = LOG_FORMAT_VERSION
     except OSError as e:
-        if e.errno == errno.ENOSPC:
+        if disk_full(e):
             raise  # a full disk stops the run (collect says so); it is not this route's crash
         row = _crash_row(spec, e, started)
     except Exception as e:  # noqa: BLE001 - any crash of one route is recorded and the run goes on
@@ -213,7 +211,7 @@ def collect(config: CollectConfig, out: Path, workers: int, quiet: bool = False,
         for stale in (out / ROUTES_DIR).glob("*.tmp-*"):
             stale.unlink()
         bar.close()
-        full = isinstance(e, OSError) and e.errno == errno.ENOSPC
+        full = disk_full(e)
         if isinstance(e, OSError) and not full:
             raise
         try:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import errno
 import signal
+import sys
 import threading
 
 
@@ -29,10 +30,15 @@ def disk_full(e: BaseException) -> bool:
     return isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT)
 
 
-def disk_full_message(e: OSError) -> str:
+def full_disk_status(prog: str, e: OSError) -> int:
+    """A command's answer to an OSError: where the disk is full, one line and exit status 2; anything else is
+    raised again (a bug or a fault of its own keeps its traceback)."""
+    if not disk_full(e):
+        raise e
     where = f" writing {e.filename}" if e.filename else ""
-    return (f"the disk is full ({e.strerror}{where}); what was finished is kept and nothing is left half written: "
-            "free some space and rerun the same command")
+    print(f"{prog}: error: the disk is full ({e.strerror}{where}); what was finished is kept and nothing is left "
+          "half written: free some space and rerun the same command", file=sys.stderr)
+    return 2
 
 
 def stop_on_sigterm() -> None:

@@ -62,9 +62,7 @@ def claim_output(out: str | Path, kind: OutputKind, inputs: dict[str, str | Path
         name_max = os.pathconf(parent, "PC_NAME_MAX")
     except OSError as e:
         raise OutputRefused(f"{flag} {out}: cannot create {parent} ({e.strerror})") from None
-    if len(absolute.name.encode()) + NAME_SLACK > name_max:
-        raise OutputRefused(f"{flag} {out}: a name of {len(absolute.name.encode())} bytes is too long here (at most "
-                            f"{name_max - NAME_SLACK}, leaving room for the temporary names beside it)")
+    _check_name_length(out, absolute, name_max, flag)
     if not os.access(parent, os.W_OK):
         raise OutputRefused(f"{flag} {out}: {parent} is not writable")
     return absolute
@@ -91,11 +89,15 @@ def claim_output_file(out: str | Path, inputs: dict[str, str | Path], flag: str,
                             "a new file")
     if not absolute.parent.is_dir():
         raise OutputRefused(f"{flag} {out}: its folder {absolute.parent} does not exist")
-    name_max = os.pathconf(absolute.parent, "PC_NAME_MAX")
+    _check_name_length(out, absolute, os.pathconf(absolute.parent, "PC_NAME_MAX"), flag)
+    return absolute
+
+
+def _check_name_length(out, absolute: Path, name_max: int, flag: str) -> None:
+    """OutputRefused where the output's name leaves no room for the temporary names it is written under."""
     if len(absolute.name.encode()) + NAME_SLACK > name_max:
         raise OutputRefused(f"{flag} {out}: a name of {len(absolute.name.encode())} bytes is too long here (at most "
-                            f"{name_max - NAME_SLACK}, leaving room for the temporary name it is written under)")
-    return absolute
+                            f"{name_max - NAME_SLACK}, leaving room for the temporary names it is written under)")
 
 
 def read_json_object(path: Path) -> dict | None:

@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 from promptdrive.common.errors import (
-    BadValue, PromptDriveError, disk_full, disk_full_message, interrupted_status, stop_on_sigterm,
+    BadValue, PromptDriveError, full_disk_status, interrupted_status, stop_on_sigterm,
 )
 
 
@@ -115,10 +115,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"pd-describe: error: {e}", file=sys.stderr)
         return 2
     except OSError as e:
-        if not disk_full(e):
-            raise
-        print(f"pd-describe: error: {disk_full_message(e)}", file=sys.stderr)
-        return 2
+        return full_disk_status("pd-describe", e)
     except KeyboardInterrupt as e:
         kept = "" if out is None or not work_dir(out).exists() else (
             f"; the logs described so far are kept in {work_dir(out)}, and the same command resumes from them")

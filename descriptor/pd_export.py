@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 from promptdrive.common.errors import (
-    BadValue, PromptDriveError, disk_full, disk_full_message, interrupted_status, stop_on_sigterm,
+    BadValue, PromptDriveError, full_disk_status, interrupted_status, stop_on_sigterm,
 )
 
 from .export import KINDS, LEROBOT_DATA_FILE_MB, export
@@ -53,10 +53,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"pd-export: error: {e}", file=sys.stderr)
         return 2
     except OSError as e:
-        if not disk_full(e):
-            raise
-        print(f"pd-export: error: {disk_full_message(e)}", file=sys.stderr)
-        return 2
+        return full_disk_status("pd-export", e)
     except KeyboardInterrupt as e:
         print(f"\npd-export: interrupted; {args.out} is as it was", file=sys.stderr)
         return interrupted_status(e)

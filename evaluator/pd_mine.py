@@ -12,10 +12,10 @@ import argparse
 import sys
 from pathlib import Path
 
-from promptdrive.trainer.devices import check_device
 from promptdrive.common.errors import (
-    BadValue, PromptDriveError, disk_full, disk_full_message, interrupted_status, stop_on_sigterm,
+    BadValue, PromptDriveError, full_disk_status, interrupted_status, stop_on_sigterm,
 )
+from promptdrive.trainer.devices import check_device
 
 SPLITS = ("train", "validation", "test")
 
@@ -83,10 +83,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"pd-mine: error: {e}", file=sys.stderr)
         return 2
     except OSError as e:
-        if not disk_full(e):
-            raise
-        print(f"pd-mine: error: {disk_full_message(e)}", file=sys.stderr)
-        return 2
+        return full_disk_status("pd-mine", e)
     except KeyboardInterrupt as e:
         print(f"pd-mine: interrupted; the parts mined so far are kept in {args.out}/parts, and the same command "
               "resumes from them", file=sys.stderr)

@@ -26,12 +26,13 @@ import numpy as np
 from tqdm import tqdm
 
 from promptdrive.collector.reader import LogError, RouteLog
-from promptdrive.common.definitions import INFRACTIONS, LEADERBOARD_NAMES
+from promptdrive.collector.infractions import PENALTY
+from promptdrive.common.definitions import LEADERBOARD_NAMES
 from promptdrive.common.errors import BadValue
 from promptdrive.common.outputs import OutputKind, read_json_object, write_atomic
 
 from .abilities import ABILITY_LABELS
-from .table import COLUMNS, _load, _method, ability_rows, rows_of
+from .table import COLUMNS, ability_rows, load_results, method_of, rows_of
 
 REPORT_FILE = "report.json"
 WRITTEN_BY = "pd-eval report"
@@ -60,7 +61,7 @@ class Evaluation:
 
     @property
     def method(self) -> str:
-        return _method(self.data["promptdrive"])
+        return method_of(self.data["promptdrive"])
 
     @property
     def records(self) -> list[dict]:
@@ -232,8 +233,9 @@ def _bev_png(range_cm: np.ndarray, lidar) -> bytes:
     return png.tobytes()
 
 
-def _route_page(ev: Evaluation, record: dict, towns: _Towns, out: Path, report_root: Path) -> tuple[str, str]:
-    """The route's page (HTML) and a note for the index ("" when its log was read)."""
+def _route_page(ev: Evaluation, record: dict, towns: _Towns, page_dir: Path, report_root: Path) -> tuple[str, str]:
+    """The route's page (HTML), to be written into `page_dir` (its log is linked from there), and a note for the
+    index ("" when its log was read)."""
     rid = record["route_id"]
     log_path = ev.folder / record["log"] if record.get("log") else None
     s = record["scores"]
@@ -259,7 +261,7 @@ def _route_page(ev: Evaluation, record: dict, towns: _Towns, out: Path, report_r
     except LogError as e:
         note = f"log unreadable: {e.problem}"
         return _page(title, head + f'<p class="note missing">{_e(note)}</p>', depth=2), note
-    log_link = os.path.relpath(log_path, out.parent)
+    log_link = os.path.relpath(log_path, page_dir)
     parts = [head, f'<p>log: <a class="log" href="{_e(log_link)}">{_e(record["log"])}</a> (open it in Foxglove with '
              f'<a href="../../foxglove-layout.json">the layout</a>: Layouts → Import from file)</p>']
     infractions = sorted(log.infractions, key=lambda i: i["time"])
@@ -294,8 +296,7 @@ def _route_page(ev: Evaluation, record: dict, towns: _Towns, out: Path, report_r
 
 def _scores_over_time(frames, infractions: list[dict], length: float) -> list:
     rc = np.array([min(100.0, 100.0 * f.plan.progress_m / max(length, 1.0)) for f in frames])
-    penalties = [(i["time"], INFRACTIONS[i["kind"]].penalty) for i in infractions
-                 if INFRACTIONS[i["kind"]].penalty is not None]
+    penalties = [(i["time"], PENALTY[i["kind"]]) for i in infractions if i["kind"] in PENALTY]
     ip = np.array([100.0 * float(np.prod([p for ti, p in penalties if ti <= f.time] or [1.0])) for f in frames])
     return [("RC", "#1f77b4", rc), ("IP × 100", "#d62728", ip), ("DS", "#111111", rc * ip / 100.0)]
 
@@ -324,7 +325,7 @@ def _infractions(log: RouteLog, frames, ev: Evaluation, record: dict, infraction
     if not infractions:
         return "<h2>Infractions</h2>\n<p>none</p>"
     shown = infractions[:MAX_SHOWN_INFRACTIONS]
-    wanted: dict[int, float] = {}  # frame log time [ns] -> the time asked for
+    wanted: set[int] = set()  # the log times [ns] of the frames pictured
     times = []
     frame_times = [(f.log_time_ns, f.time) for f in frames]
     for inf in shown:
@@ -333,7 +334,7 @@ def _infractions(log: RouteLog, frames, ev: Evaluation, record: dict, infraction
             best = min(frame_times, key=lambda ft: (abs(ft[1] - at), ft[0])) if frame_times else None
             pair.append(best)
             if best is not None:
-                wanted[best[0]] = best[1]
+                wanted.add(best[0])
         times.append(pair)
     pictures: dict[int, tuple[str | None, str | None]] = {}
     lidar = None
@@ -387,9 +388,8 @@ def _passes(record: dict) -> bool:
 
 
 def _index(evals: list[Evaluation], notes: dict[tuple[str, str], str]) -> str:
-    folders = [e.folder for e in evals]
     labels = [f"{e.method} ({e.slug})" for e in evals]
-    rows = rows_of(folders)
+    rows = rows_of([e.data for e in evals])
     parts = [f"<p>{len(evals)} evaluation(s) of <b>{_e(evals[0].data['promptdrive']['benchmark'])}</b> v"
              f"{_e(evals[0].data['promptdrive']['benchmark_version'])} (checksum "
              f"{_e(evals[0].data['promptdrive']['benchmark_checksum'])}). DS, RC and IS: mean ± std over the seeds; "
@@ -403,7 +403,7 @@ def _index(evals: list[Evaluation], notes: dict[tuple[str, str], str]) -> str:
               _table(["evaluation", *towns],
                      [[label, *(f"{v:.2f}" for v in vs)] for label, vs in zip(labels, per_town)], id_="table-towns"),
               _bars(towns, [(label, e.colour, vs) for label, e, vs in zip(labels, evals, per_town)], "DS", 100.0)]
-    kinds, abilities = ability_rows(folders)
+    kinds, abilities = ability_rows([e.data for e in evals])
     if kinds:
         rates = [[(e.data["_checkpoint"]["global_record"].get("abilities", {}).get(k) or {}).get("rate", 0.0) * 100
                   for k in kinds] for e in evals]
@@ -498,7 +498,7 @@ def _slugs(folders: list[Path]) -> list[str]:
 
 def report(evals: list[Path], out: Path, quiet: bool = False) -> Path:
     """Write the report of `evals` into `out` (claimed by the caller), whole or not at all; returns index.html."""
-    data = _load(evals)
+    data = load_results(evals)
     benches = {(d["promptdrive"]["benchmark"], d["promptdrive"]["benchmark_checksum"]) for d in data}
     if len(benches) > 1:
         raise BadValue("pd-eval report: the evaluations are of different benchmarks ("
@@ -519,7 +519,7 @@ def report(evals: list[Path], out: Path, quiet: bool = False) -> Path:
             for e in evaluations:
                 (tmp / "routes" / e.slug).mkdir(parents=True)
                 for r in sorted(e.records, key=lambda r: (r["index"], r["seed"])):
-                    page, note = _route_page(e, r, towns, out / "routes" / e.slug / "x.html", tmp)
+                    page, note = _route_page(e, r, towns, out / "routes" / e.slug, tmp)
                     (tmp / "routes" / e.slug / f"{r['route_id']}.html").write_text(page)
                     if note:
                         notes[(e.slug, r["route_id"])] = note

@@ -11,7 +11,6 @@ The same command resumes a killed evaluation: finished records are kept, the res
 
 from __future__ import annotations
 
-import errno
 import sys
 import time
 from dataclasses import asdict
@@ -22,13 +21,12 @@ from tqdm import tqdm
 
 from promptdrive.collector.collect import DiskFull
 from promptdrive.collector.config import CollectConfig, RouteSpec
-from promptdrive.common.outputs import write_json_atomic
 from promptdrive.common.engine import map_jobs
 from promptdrive.collector.expert import EXPERT_VERSION
-from promptdrive.common.outputs import OutputKind, OutputRefused, claim_output, read_json_object
+from promptdrive.common.outputs import OutputKind, OutputRefused, claim_output, read_json_object, write_json_atomic
 from promptdrive.collector.reader import LogError, RouteLog
 from promptdrive.common.definitions import INFRACTION_KINDS, LEADERBOARD_NAMES
-from promptdrive.common.errors import PromptDriveError
+from promptdrive.common.errors import PromptDriveError, disk_full
 from promptdrive.common.hashing import json_digest
 
 from .abilities import ability_scores, encounters
@@ -92,7 +90,7 @@ def _eval_one(job: tuple) -> dict:
                         agent_timeout=agent_timeout, traffic_seed=traffic_seed(route, seed), dagger_beta=dagger_beta,
                         agent_privileged=spec.name in PRIVILEGED)
     except OSError as e:
-        if e.errno == errno.ENOSPC:
+        if disk_full(e):
             raise  # a full disk stops the evaluation (evaluate says so): it is no route's crash
         row = crash_row(route, e, started, _workers)
     except Exception as e:  # noqa: BLE001 - a crash of one route is recorded and the run goes on
@@ -315,7 +313,7 @@ def evaluate(bench: Benchmark, spec: AgentSpec, seeds: list[int], out: Path, wor
             bar.set_postfix_str(f"last {record['route_id']} DS {record['scores']['score_composed']:.1f}")
             bar.update(1)
     except OSError as e:
-        if e.errno != errno.ENOSPC:
+        if not disk_full(e):
             raise
         for stale in (out / LOGS_DIR).glob("*.tmp-*"):
             stale.unlink()

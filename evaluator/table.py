@@ -23,7 +23,8 @@ PLOTTED_INFRACTIONS = {k.leaderboard: k.label for k in INFRACTIONS.values()}
 _KIND_OF = {name: kind for kind, name in PLOTTED_INFRACTIONS.items()}
 
 
-def _load(evals: list[Path]) -> list[dict]:
+def load_results(evals: list[Path]) -> list[dict]:
+    """The verified results.json of each pd-eval run --out folder."""
     out = []
     for folder in evals:
         path = Path(folder) / RESULTS_FILE
@@ -42,7 +43,7 @@ def _load(evals: list[Path]) -> list[dict]:
     return out
 
 
-def _method(meta: dict) -> str:
+def method_of(meta: dict) -> str:
     """The agent's name, with the expert's version where the results record it."""
     name = meta["agent"]["name"]
     if name in PRIVILEGED:
@@ -52,16 +53,17 @@ def _method(meta: dict) -> str:
 
 def _label(data: dict) -> str:
     meta = data["promptdrive"]
-    return f"{_method(meta)} ({meta['benchmark']} v{meta['benchmark_version']})"
+    return f"{method_of(meta)} ({meta['benchmark']} v{meta['benchmark_version']})"
 
 
-def rows_of(evals: list[Path]) -> list[dict]:
+def rows_of(results: list[dict]) -> list[dict]:
+    """The table's row of each evaluation's results (load_results)."""
     rows = []
-    for data in _load(evals):
+    for data in results:
         g, meta = data["_checkpoint"]["global_record"], data["promptdrive"]
         m, s, inf = g["scores_mean"], seed_std(g), g["infractions"]
         rows.append({
-            "method": _method(meta), "benchmark": f"{meta['benchmark']} v{meta['benchmark_version']}",
+            "method": method_of(meta), "benchmark": f"{meta['benchmark']} v{meta['benchmark_version']}",
             "seeds": len(meta["seeds"]),
             "DS": f"{m['score_composed']:.2f} ± {s['score_composed']:.2f}",
             "RC": f"{m['score_route']:.2f} ± {s['score_route']:.2f}",
@@ -94,15 +96,14 @@ def is_table_csv(path: Path) -> bool:
         return False
 
 
-def ability_rows(evals: list[Path]) -> tuple[list[str], list[dict]]:
-    """The abilities any evaluation met (in ABILITIES' order), and per evaluation its method and, per ability,
-    "passed/encounters (rate %)" ("—" where it met none)."""
-    data = _load(evals)
+def ability_rows(data: list[dict]) -> tuple[list[str], list[dict]]:
+    """The abilities any of the results (load_results) met (in ABILITIES' order), and per evaluation its method and,
+    per ability, "passed/encounters (rate %)" ("—" where it met none)."""
     scores = [d["_checkpoint"]["global_record"].get("abilities", {}) for d in data]
     kinds = [k for k in ABILITIES if any(k in s for s in scores)]
     rows = []
     for d, s in zip(data, scores):
-        row = {"method": _method(d["promptdrive"])}
+        row = {"method": method_of(d["promptdrive"])}
         for k in kinds:
             row[k] = f"{s[k]['passed']}/{s[k]['encounters']} ({100 * s[k]['rate']:.0f} %)" if k in s else "—"
         rows.append(row)
@@ -110,10 +111,11 @@ def ability_rows(evals: list[Path]) -> tuple[list[str], list[dict]]:
 
 
 def table(evals: list[Path], csv_path: Path | None = None) -> str:
-    rows = rows_of(evals)
+    results = load_results(evals)
+    rows = rows_of(results)
     lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
     lines += ["| " + " | ".join(str(r[c]) for c in COLUMNS) + " |" for r in rows]
-    kinds, abilities = ability_rows(evals)
+    kinds, abilities = ability_rows(results)
     if kinds:  # Bench2Drive's view: encounters passed without an infraction, per ability
         lines += ["", "| method | " + " | ".join(ABILITY_LABELS[k] for k in kinds) + " |",
                   "|" + "---|" * (len(kinds) + 1)]
@@ -138,7 +140,7 @@ def plot(evals: list[Path], folder: Path) -> list[Path]:
         raise PromptDriveError("--plots needs matplotlib (pip install 'promptdrive[train]')") from None
     import numpy as np
 
-    data = _load(evals)
+    data = load_results(evals)
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     labels = [_label(d) for d in data]

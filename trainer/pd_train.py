@@ -73,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
               "pip install 'promptdrive[train]' (torch==2.13.0)", file=sys.stderr)
         return 2
     from promptdrive.trainer.devices import check_device
-    from promptdrive.common.errors import BadValue, PromptDriveError, disk_full, disk_full_message
+    from promptdrive.common.errors import BadValue, PromptDriveError, full_disk_status
 
     from .loop import RunSpec, train
 
@@ -109,10 +109,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"pd-train: error: {_message(e)}", file=sys.stderr)
         return 2
     except OSError as e:
-        if not disk_full(e):
-            raise
-        print(f"pd-train: error: {disk_full_message(e)}", file=sys.stderr)
-        return 2
+        return full_disk_status("pd-train", e)
     except KeyboardInterrupt as e:
         pointer = Path(args.out, "latest")
         kept = (f"the newest checkpoint, {pointer.read_text().strip()}, is kept" if pointer.is_file()
@@ -134,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
 def _train_planner(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from promptdrive.common.errors import BadValue, PromptDriveError, disk_full, disk_full_message, interrupted_status
+    from promptdrive.common.errors import BadValue, PromptDriveError, full_disk_status, interrupted_status
 
     from .planner import PlannerConfig, summary, train_planner
 
@@ -150,10 +147,7 @@ def _train_planner(args: argparse.Namespace) -> int:
         print(f"pd-train: error: {_message(e)}", file=sys.stderr)
         return 2
     except OSError as e:
-        if not disk_full(e):
-            raise
-        print(f"pd-train: error: {disk_full_message(e)}", file=sys.stderr)
-        return 2
+        return full_disk_status("pd-train", e)
     except KeyboardInterrupt as e:
         print("\npd-train: interrupted; no planner was written (it does not resume: run it again)", file=sys.stderr)
         return interrupted_status(e)
