@@ -141,19 +141,25 @@ def _finished(out: Path, spec: RouteSpec) -> tuple[RouteRow | None, str]:
     if row.log_format_version != LOG_FORMAT_VERSION:
         return None, (f"its log has format version {row.log_format_version}, this collector writes "
                       f"{LOG_FORMAT_VERSION}")
-    log = out / row.log
+    damage = log_damage(out / row.log, row.log, row.log_bytes, row.log_sha256, "the index row's")
+    return (None, damage) if damage else (row, "")
+
+
+def log_damage(log: Path, name: str, size: int | None, sha256: str | None, whose: str) -> str:
+    """"" when a finished log is whole, else why not: missing, or its size, MCAP end magic or sha256 not those
+    `whose` record holds (a size or hash of None is not checked). One check for every resume that keeps a log."""
     if not log.is_file():
-        return None, f"{row.log} is missing"
-    size = log.stat().st_size
-    if size != row.log_bytes:
-        return None, f"{row.log} is damaged ({size} bytes, {row.log_bytes} when written)"
+        return f"{name} is missing"
+    actual = log.stat().st_size
+    if size is not None and actual != size:
+        return f"{name} is damaged ({actual} bytes, {size} when written)"
     with open(log, "rb") as f:
-        f.seek(max(0, size - len(MCAP_MAGIC)))
+        f.seek(max(0, actual - len(MCAP_MAGIC)))
         if f.read() != MCAP_MAGIC:
-            return None, f"{row.log} is damaged (no MCAP end)"
-    if file_sha256(log) != row.log_sha256:
-        return None, f"{row.log} is damaged (its sha256 differs from the index row's)"
-    return row, ""
+            return f"{name} is damaged (no MCAP end)"
+    if sha256 is not None and file_sha256(log) != sha256:
+        return f"{name} is damaged (its sha256 differs from {whose})"
+    return ""
 
 
 def collect(config: CollectConfig, out: Path, workers: int, quiet: bool = False, engine: str = "pool",

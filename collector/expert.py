@@ -213,6 +213,7 @@ class Expert:
         self.standing_since: dict[str, float] = {}  # actor id -> time it has stood still since
         self.time = 0.0
         self.overtake: _Overtake | None = None
+        self.rollout = False  # a twin predicting the plan (twin()): it follows an overtake, never decides one
         self.events: list[dict] = []  # deadlocks and how they were resolved (the log's route metadata)
         if self.config.turn_speed is None:
             self.lane_speed, self.envelope, self.envelope_origin, self.curve_sign = self._speed_profile()
@@ -246,6 +247,7 @@ class Expert:
         import copy
 
         twin = copy.copy(self)
+        twin.rollout = True
         memo = {id(self.route): self.route, id(self.config): self.config}
         if self.roadmap is not None:
             memo[id(self.roadmap)] = self.roadmap
@@ -260,7 +262,10 @@ class Expert:
         steer, aim = self._steer(i, ego)
         constraints = self._constraints(i, s, frac, ego, actors, signal_states)
         binding = min(constraints, key=lambda c: c.target)
-        if self.overtake is None and binding.cause == "follow" and ego.speed < STANDING_SPEED:
+        # A deadlock is resolved by the expert once it stands: a rollout deciding it ahead of time plans a pass
+        # that starts wherever the car then is, and a car that follows such plans creeps up to the blocker,
+        # too close to pull out (the controller's ceiling, docs/evaluation.md).
+        if self.overtake is None and binding.cause == "follow" and ego.speed < STANDING_SPEED and not self.rollout:
             self._resolve_deadlock(i, ego, actors, binding, constraints)
         target = max(0.0, binding.target)
         throttle, brake, emergency = self._longitudinal(ego.speed, target, constraints)

@@ -152,3 +152,32 @@ def write_atomic(path: Path, data: str | bytes) -> None:
 def write_json_atomic(path: Path, data) -> None:
     """JSON as every output of the project writes it (indent 1, sorted keys, a final newline), atomically."""
     write_atomic(path, json.dumps(data, indent=1, sort_keys=True) + "\n")
+
+
+def files_under(root: Path) -> list[str]:
+    """Every file (and symlink) below `root`, as sorted paths relative to it."""
+    root = Path(root)
+    return sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_symlink() or p.is_file())
+
+
+def keep_foreign_files(old: Path, new: Path, ours: Callable[[str], bool], flag: str = "--out") -> list[str]:
+    """Before the whole `new` build replaces `old` (a rebuild in place), copy into it the files of `old` its build
+    did not write (`ours(relative path)` False: the user's notes, a README of theirs), so that a rebuild never
+    deletes them; returns their relative paths. Copies, not moves: until the swap the originals stay in `old`.
+    One whose path the new build writes is refused, naming it, before anything changes."""
+    foreign = [name for name in files_under(old) if not ours(name)]
+    clash = [name for name in foreign if (new / name).exists() or (new / name).is_symlink()]
+    if clash:
+        raise OutputRefused(f"{flag} {old}: holds {', '.join(clash[:5])}, which this build did not write before "
+                            "and writes now; move it out of the folder and rerun (nothing was replaced)")
+    for name in foreign:
+        target = new / name
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(old / name, target, follow_symlinks=False)
+    return foreign
+
+
+def foreign_note(out: Path, kept: list[str]) -> str:
+    """The line a rebuild prints when it kept files of the user's."""
+    shown = ", ".join(kept[:8]) + (f" and {len(kept) - 8} more" if len(kept) > 8 else "")
+    return f"{out}: kept {len(kept)} file(s) it did not write (yours): {shown}"

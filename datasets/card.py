@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import io
 import math
+import re
 import sys
 from collections import Counter, defaultdict
 from dataclasses import dataclass, field
@@ -242,6 +243,15 @@ def write_card(root: str | Path, info: CorpusInfo, name: str) -> None:
     stats = count(root, info)
     plots = draw_plots(stats, root)
     write_atomic(Path(root) / CARD_FILE, card_text(info, name, statistics_text(stats, plots)))
+
+
+def corpus_owns(name: str) -> bool:
+    """Whether a file at `name` (relative to a corpus) is one pd-describe writes: info.json, the card, its plots or
+    a shard (by SHARD_PATH's pattern, whatever its index). Anything else in a corpus folder is the user's, which a
+    rebuild in place keeps (common.outputs.keep_foreign_files)."""
+    if name in (INFO_FILE, CARD_FILE) or (name.startswith("card/") and name.endswith(".png")):
+        return True
+    return re.fullmatch(rf"data/({'|'.join(SPLITS)})-\d{{5}}\.parquet", name) is not None  # SHARD_PATH's names
 
 
 def upload_plan(corpus: str | Path) -> list[tuple[str, int]]:

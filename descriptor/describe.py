@@ -27,7 +27,7 @@ import json
 import os
 import shutil
 import sys
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -39,14 +39,14 @@ from promptdrive.common.hashing import sha256_of, uniform_of
 from promptdrive.common.engine import map_jobs
 from promptdrive.common.errors import BadValue, PromptDriveError
 from promptdrive.collector.logformat import DAGGER_LABELS, Frame
-from promptdrive.common.outputs import OutputKind, claim_output
+from promptdrive.common.outputs import OutputKind, claim_output, keep_foreign_files
 from promptdrive.collector.reader import LogError, RouteLog
 from promptdrive.common.definitions import COMMAND_NAMES, N_WAYPOINTS, WAYPOINT_DT
 from promptdrive.collector.sensors.codecs import (
     BevGrid, CalibrationError, CameraLayout, LidarSpec, bev_from_range_cm,
 )
 from promptdrive.datasets.mined import ErrorRule
-from promptdrive.datasets.card import write_card
+from promptdrive.datasets.card import corpus_owns, write_card
 from promptdrive.datasets.format import (
     CORPUS_FORMAT, CORPUS_VERSION, INFO_FILE, SCHEMA, SPLITS, CorpusInfo, ShardWriter, is_corpus, split_of,
 )
@@ -76,6 +76,7 @@ class Build:
     reused: int = 0
     skipped: int = 0
     frames: int = 0
+    kept_files: list[str] = field(default_factory=list)  # the user's files in the old corpus, kept in the new
 
 
 class BuildBusy(PromptDriveError):
@@ -252,6 +253,7 @@ def _build(run, out, logs, renderer, templates, test_towns, key, work, quiet, wo
         write_atomic(tmp / INFO_FILE, info.to_json())
         write_card(tmp, info, out.name)  # its statistics and plots read back from the closed shards
         if out.exists():
+            build.kept_files = keep_foreign_files(out, tmp, corpus_owns)
             out.rename(old)  # out is never half old, half new
         tmp.rename(out)
         shutil.rmtree(old, ignore_errors=True)

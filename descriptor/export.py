@@ -31,7 +31,10 @@ from tqdm import tqdm
 
 from promptdrive.collector import __version__
 from promptdrive.common.errors import BadValue, PromptDriveError
-from promptdrive.common.outputs import OutputKind, OutputRefused, claim_output, process_running, read_json_object
+from promptdrive.common.outputs import (
+    OutputKind, OutputRefused, claim_output, files_under, foreign_note, keep_foreign_files, process_running,
+    read_json_object,
+)
 from promptdrive.datasets.format import INFO_FILE, SPLITS, CorpusInfo, open_corpus, verify_shards
 
 from .render import COMMAND_TEXT, MM_TOKENS
@@ -85,11 +88,15 @@ def export(kind: str, corpus: str | Path, out: str | Path, quiet: bool = False, 
     try:
         written = _WRITERS[kind](corpus, info, tmp, bar, **options)
         bar.close()
-        meta = {"format": EXPORT_FORMAT, "kind": kind, "version": EXPORT_VERSION, "promptdrive": __version__,
-                "corpus": _corpus_record(corpus, info), **written}
-        (tmp / EXPORT_FILE).write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
         (tmp / TEMPORARY_MARK).unlink()
+        meta = {"format": EXPORT_FORMAT, "kind": kind, "version": EXPORT_VERSION, "promptdrive": __version__,
+                "corpus": _corpus_record(corpus, info), **written,
+                "contents": files_under(tmp)}  # what a rebuild in place may replace; anything else is kept
+        (tmp / EXPORT_FILE).write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
+        kept = keep_foreign_files(out, tmp, _owned_by_export(out, tmp), flag="OUT") if out.is_dir() else []
         _replace(tmp, out)
+        if kept:
+            print(f"pd-export: {foreign_note(out, kept)}", file=sys.stderr)
     except BaseException as e:
         bar.close()
         shutil.rmtree(tmp, ignore_errors=True)
@@ -105,6 +112,17 @@ def _corpus_record(corpus: Path, info: CorpusInfo) -> dict:
             "info_sha256": hashlib.sha256((corpus / INFO_FILE).read_bytes()).hexdigest(),
             "source_run": info.source_run, "source_config_hash": info.source_config_hash, "counts": info.counts,
             "templates": info.templates}
+
+
+def _owned_by_export(old: Path, new: Path):
+    """Which files of the export at `old` an export wrote: its export.json's `contents`; for one from before it
+    was recorded, those under the top-level names the new export writes."""
+    recorded = (read_json_object(old / EXPORT_FILE) or {}).get("contents")
+    if isinstance(recorded, list):
+        ours = {EXPORT_FILE, *recorded}
+        return lambda name: name in ours
+    tops = {p.name for p in new.iterdir()}
+    return lambda name: name.split("/", 1)[0] in tops
 
 
 def _replace(tmp: Path, out: Path) -> None:

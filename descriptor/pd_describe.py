@@ -17,6 +17,7 @@ from pathlib import Path
 from promptdrive.common.errors import (
     BadValue, PromptDriveError, full_disk_status, interrupted_status, stop_on_sigterm,
 )
+from promptdrive.common.outputs import foreign_note
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -124,6 +125,8 @@ def main(argv: list[str] | None = None) -> int:
     info = build.info
     for skipped in info.skipped_logs:
         print(f"pd-describe: skipped {skipped['path']}: {skipped['problem']}", file=sys.stderr)
+    if build.kept_files:
+        print(f"pd-describe: {foreign_note(out, build.kept_files)}", file=sys.stderr)
     counts = ", ".join(f"{s} {n}" for s, n in info.counts.items() if n)
     resumed = f"; reused {build.reused} logs of an interrupted build" if build.reused else ""
     if info.cruise_dropped:

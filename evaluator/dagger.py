@@ -14,7 +14,6 @@ routes never sees.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +23,7 @@ from promptdrive.common.controller import pid_controls
 from promptdrive.common.definitions import FAULTS, sample_id
 from promptdrive.common.errors import BadValue
 from promptdrive.collector.logformat import DAGGER_LABELS
-from promptdrive.common.outputs import claim_output
+from promptdrive.common.outputs import OutputRefused, claim_output, read_json_object, write_json_atomic
 from promptdrive.datasets.mined import mined_rows, read_mined, write_mined
 
 from .mine import CLOSED_LOOP_KEY, MINED
@@ -50,8 +49,15 @@ def mine_closed_loop(bench, ckpt: str, out: Path, seeds: list[int], beta: float 
     out = claim_output(out, MINED)
     path, _ = trained_checkpoint(ckpt, "driver")
     out.mkdir(parents=True, exist_ok=True)
-    (out / CLOSED_LOOP_KEY).write_text(json.dumps({"checkpoint": str(path), "benchmark": bench.name, "seeds": seeds,
-                                                   "beta": beta, "agent_hz": agent_hz}, sort_keys=True))
+    asked = {"checkpoint": str(path), "benchmark": bench.name, "seeds": seeds, "beta": beta, "agent_hz": agent_hz}
+    key = out / CLOSED_LOOP_KEY
+    before = read_json_object(key) if key.is_file() else None
+    if before is not None and before != asked:  # refused before anything is rewritten: the mining stays resumable
+        diff = ", ".join(sorted(k for k in asked.keys() | before.keys() if before.get(k) != asked.get(k)))
+        raise OutputRefused(f"--out {out} was mined in closed loop with other settings ({diff} differ); rerun "
+                            "with the same ones to resume, or give another --out")
+    if before is None:
+        write_json_atomic(key, asked)
     results = evaluate(bench, AgentSpec("driver", ckpt, device), seeds, out / eval_name, workers,
                        agent_hz=agent_hz, quiet=quiet, dagger_beta=beta)
     table = mined_table(sorted((out / eval_name / LOGS_DIR).glob("*.mcap")))

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from promptdrive.collector.collect import DiskFull
+from promptdrive.collector.collect import DiskFull, file_sha256, log_damage
 from promptdrive.collector.config import CollectConfig, RouteSpec
 from promptdrive.common.engine import map_jobs
 from promptdrive.collector.expert import EXPERT_VERSION
@@ -138,6 +138,9 @@ def record_of(route: RouteSpec, seed: int, spec: AgentSpec, row: dict, log: Path
         "parse_failures": row.get("parse_failures", 0), "uncertainty_triggers": row.get("uncertainty_triggers", 0),
         "abilities": met,
         "log": f"{LOGS_DIR}/{log.name}" if log is not None else "",
+        # What a resume checks the log against (a record of a log cut or changed since is driven again).
+        "log_bytes": log.stat().st_size if log is not None else None,
+        "log_sha256": file_sha256(log) if log is not None else None,
     }
 
 
@@ -282,8 +285,14 @@ def evaluate(bench: Benchmark, spec: AgentSpec, seeds: list[int], out: Path, wor
         if diff:
             raise OutputRefused(f"--out {out} holds an evaluation with other settings ({', '.join(diff)} differ); "
                                 "choose another --out or rerun with the same flags to resume")
-        done = {r["route_id"]: r for r in previous["_checkpoint"]["records"]
-                if r["log"] and (out / r["log"]).is_file()}
+        for r in previous["_checkpoint"]["records"]:
+            if not r["log"]:
+                continue  # a route that left no log is driven again
+            damage = log_damage(out / r["log"], r["log"], r.get("log_bytes"), r.get("log_sha256"), "its record's")
+            if damage:
+                print(f"pd-eval: {r['route_id']}: {damage}; the route is driven again", file=sys.stderr)
+                continue
+            done[r["route_id"]] = r
         for r in done.values():
             if "abilities" not in r:  # a record of results version 1: its encounters, from its log
                 try:

@@ -113,6 +113,22 @@ def test_rebuild_is_byte_identical_whatever_the_workers(corpus, run, tmp_path):
         (again / "info.json").read_text().replace(str(again), "")
 
 
+def test_a_rebuild_in_place_keeps_the_users_files_and_says_so(corpus, run, tmp_path, capsys):
+    out = tmp_path / "c"
+    shutil.copytree(corpus, out)
+    (out / "notes.md").write_text("my notes\n")
+    (out / "data" / "mine.csv").write_text("a,b\n")
+    (out / "data" / "validation-00099.parquet").write_bytes(b"a shard of an earlier build")  # ours: replaced
+    capsys.readouterr()
+    assert main([str(run), "--out", str(out), "--quiet", "--workers", "1"]) == 0
+    assert f"pd-describe: {out}: kept 2 file(s) it did not write (yours): data/mine.csv, notes.md" in \
+        capsys.readouterr().err
+    assert (out / "notes.md").read_text() == "my notes\n" and (out / "data" / "mine.csv").read_text() == "a,b\n"
+    assert not (out / "data" / "validation-00099.parquet").exists()
+    assert [a.read_bytes() for a in shards(corpus)] == [(out / a.relative_to(corpus)).read_bytes()
+                                                      for a in shards(corpus)]
+
+
 def test_a_corrupt_log_is_skipped_and_reported(run, tmp_path, capsys):
     broken = tmp_path / "broken"
     shutil.copytree(run, broken)

@@ -132,6 +132,13 @@ def test_closed_loop_mining_writes_error_data_that_describes_into_tasks(tiny_dri
     assert c3.error_data["frames"] == table.num_rows and int(c3.task_counts["1"]) >= table.num_rows
     again = mine_closed_loop(bench, ck, tmp_path / "m", [0], beta=0.5, agent_hz=5, quiet=True)
     assert again["rows"] == meta["rows"]  # the same command resumes (here: nothing left to drive)
+    from promptdrive.common.outputs import OutputRefused
+
+    key, results = tmp_path / "m" / "closed-loop.json", tmp_path / "m" / "eval" / "results.json"
+    kept = key.read_bytes(), results.read_bytes()
+    with pytest.raises(OutputRefused, match=r"other settings \(beta differ\)"):
+        mine_closed_loop(bench, ck, tmp_path / "m", [0], beta=0.3, agent_hz=5, quiet=True)
+    assert (key.read_bytes(), results.read_bytes()) == kept  # refused before anything was rewritten
     assert pd_mine(["--closed-loop", "--ckpt", ck, "--out", str(tmp_path / "x"),
                     "--beta", "1.5"]) == 2
     assert "--beta 1.5: must be in [0, 1)" in capsys.readouterr().err

@@ -2,6 +2,7 @@
 failures they earn, a raising or hanging agent fails its route without stopping the run, a killed evaluation
 resumes, the same seed gives the same results, and a trained driver drives from the sensors alone."""
 
+import hashlib
 import html
 import json
 import signal
@@ -24,11 +25,12 @@ def results(out: Path) -> dict:
 
 
 def stable(data: dict) -> dict:
-    """results.json without what a rerun may change: wall times and latencies (and the checksum over them)."""
+    """results.json without what a rerun may change: wall times and latencies (and the checksum over them), and the
+    logs' hashes and sizes (a log names its run, the --out folder)."""
     def clean(v):
         if isinstance(v, dict):
-            return {k: clean(x) for k, x in v.items() if k not in ("duration_system", "wall_time_s", "results_sha256")
-                    and "latency" not in k}
+            return {k: clean(x) for k, x in v.items() if k not in ("duration_system", "wall_time_s", "results_sha256",
+                                                                   "log_sha256", "log_bytes") and "latency" not in k}
         if isinstance(v, list):
             return [clean(x) for x in v]
         return v
@@ -215,6 +217,26 @@ def test_a_killed_evaluation_resumes_to_the_same_results(expert_eval, tmp_path):
     # Another agent into the same folder is refused.
     assert main(["run", "--agent", "eval_agents:StopsForever", "--bench", "smoke", "--seeds", "2", "--out",
                  str(out), "--quiet", "--sensors", "none"]) == 2
+
+
+def test_a_resume_drives_again_a_route_whose_log_was_cut(expert_eval, tmp_path, capsys):
+    """A finished route's log cut since (a copy interrupted, a full disk elsewhere) once kept its record (issue 24)."""
+    import shutil
+
+    out = tmp_path / expert_eval.name  # the same name: a log names its run
+    shutil.copytree(expert_eval, out)
+    record = results(out)["_checkpoint"]["records"][0]
+    log = out / record["log"]
+    whole = log.read_bytes()
+    assert record["log_sha256"] == hashlib.sha256(whole).hexdigest() and record["log_bytes"] == len(whole)
+    log.write_bytes(whole[: len(whole) // 2])
+    capsys.readouterr()
+    assert main(["run", "--agent", "expert", "--bench", "smoke", "--seeds", "2", "--out", str(out), "--quiet",
+                 "--sensors", "none"]) == 0
+    err = capsys.readouterr().err
+    assert f"{record['route_id']}: {record['log']} is damaged" in err and "driven again" in err
+    assert log.read_bytes() == whole  # driven again, to the same bytes
+    assert stable(results(out)) == stable(results(expert_eval))
 
 
 def test_table_prints_one_row_per_evaluation_and_saves_plots(expert_eval, tmp_path, capsys):

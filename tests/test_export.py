@@ -373,11 +373,27 @@ def test_a_failed_export_leaves_the_previous_one_as_it_was(corpus, tmp_path, cap
 def test_an_export_replaces_its_own_kind_only(corpus, tmp_path, capsys):
     out = tmp_path / "out"
     assert main(["llava", str(corpus), str(out), "--quiet"]) == 0
-    stale = out / "images" / "stale.jpg"
-    stale.write_bytes(b"left from before")
-    assert main(["llava", str(corpus), str(out), "--quiet"]) == 0
-    assert not stale.exists() and (out / EXPORT_FILE).is_file()  # replaced whole
+    # A file the previous export wrote and this one does not is replaced; a file of the user's is kept, and said.
+    meta = json.loads((out / EXPORT_FILE).read_text())
+    assert "images/stale.jpg" not in meta["contents"] and "train.json" in meta["contents"]
+    meta["contents"].append("images/stale.jpg")
+    (out / EXPORT_FILE).write_text(json.dumps(meta))
+    (out / "images" / "stale.jpg").write_bytes(b"an image of an earlier export")
+    (out / "images" / "mine.txt").write_text("my notes\n")
     capsys.readouterr()
+    assert main(["llava", str(corpus), str(out), "--quiet"]) == 0
+    assert f"pd-export: {out}: kept 1 file(s) it did not write (yours): images/mine.txt" in capsys.readouterr().err
+    assert not (out / "images" / "stale.jpg").exists() and (out / "images" / "mine.txt").read_text() == "my notes\n"
+    assert "images/mine.txt" not in json.loads((out / EXPORT_FILE).read_text())["contents"]
+    # A file of the user's where the new export writes (one the old export did not write): refused, nothing changed.
+    meta = json.loads((out / EXPORT_FILE).read_text())
+    meta["contents"].remove("train.json")
+    (out / EXPORT_FILE).write_text(json.dumps(meta))
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert main(["llava", str(corpus), str(out), "--quiet"]) == 2
+    assert "holds train.json, which this build did not write before and writes now" in capsys.readouterr().err
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+    assert not list(tmp_path.glob("out.tmp-*")) and not list(tmp_path.glob("out.old-*"))
     assert main(["chat", str(corpus), str(out), "--quiet"]) == 2
     assert "OUT" in capsys.readouterr().err and (out / "train.json").is_file()
     mine = tmp_path / "mine"

@@ -91,7 +91,7 @@ def test_no_verify_shards_skips_the_hashes_and_says_so(corpus, tmp_path, capsys)
 @pytest.mark.parametrize("fault, needle", [
     ("garbage", "sha256 differs from the one in state.json"),
     ("pickle", "sha256 differs from the one in state.json"),
-    ("unhashed", "not a readable safetensors file"),
+    ("unhashed", "records no sha256 of model.safetensors, optimizer.safetensors"),
 ])
 def test_a_damaged_checkpoint_is_refused_on_load(corpus, tmp_path, capsys, fault, needle):
     out = tmp_path / "ck"
@@ -103,12 +103,15 @@ def test_a_damaged_checkpoint_is_refused_on_load(corpus, tmp_path, capsys, fault
         raw = bytearray(weights.read_bytes())
         raw[-4096:] = os.urandom(4096)
         weights.write_bytes(bytes(raw))
-    else:
+    elif fault == "pickle":
         torch.save({"w": torch.zeros(3)}, weights)  # a pickle under the safetensors name
-        if fault == "unhashed":  # a checkpoint of before the hashes: the reader itself must refuse it
-            state = json.loads((step / "state.json").read_text())
-            state.pop("files")
-            (step / "state.json").write_text(json.dumps(state))
+    else:  # one flipped bit in a tensor (the file still loads) and state.json without its hashes
+        raw = bytearray(weights.read_bytes())
+        raw[-3] ^= 0x10
+        weights.write_bytes(bytes(raw))
+        state = json.loads((step / "state.json").read_text())
+        state.pop("files")
+        (step / "state.json").write_text(json.dumps(state))
     capsys.readouterr()
     assert pd_train([*args, "--steps", "3"]) == 2
     err = capsys.readouterr().err

@@ -192,7 +192,13 @@ def load(path: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer | 
 
 
 def _verify_files(path: Path, state: dict) -> None:
-    for name, digest in state.get("files", {}).items():
+    files = state.get("files")
+    unhashed = [n for n in WEIGHT_FILES if not isinstance(files, dict) or not isinstance(files.get(n), str)]
+    if unhashed:  # weights that cannot be verified are not loaded: a flipped bit in a tensor still loads
+        raise CheckpointProblem(f"{path / 'state.json'}: records no sha256 of {', '.join(unhashed)} (an edited "
+                                "state.json: pd-train writes one for every weight file), so its weights cannot be "
+                                "verified; resume from an older step-* or start a new --out")
+    for name, digest in files.items():
         if not (path / name).is_file():
             raise CheckpointProblem(f"{path / name}: missing (state.json lists it)")
         if sha256_of(path / name) != digest:
