@@ -38,6 +38,7 @@ def claim_output(out: str | Path, kind: OutputKind, inputs: dict[str, str | Path
     absolute = Path(os.path.abspath(out))
     if absolute.parent == absolute:
         raise OutputRefused(f"{flag} {out}: the file system's root; expected a folder of its own")
+    _check_name_length(out, absolute, flag)  # first: a name over the limit makes every later stat() raise
     real = absolute.resolve()
     for what, path in (inputs or {}).items():
         if path is None:
@@ -59,10 +60,8 @@ def claim_output(out: str | Path, kind: OutputKind, inputs: dict[str, str | Path
     parent = absolute.parent
     try:
         parent.mkdir(parents=True, exist_ok=True)
-        name_max = os.pathconf(parent, "PC_NAME_MAX")
     except OSError as e:
         raise OutputRefused(f"{flag} {out}: cannot create {parent} ({e.strerror})") from None
-    _check_name_length(out, absolute, name_max, flag)
     if not os.access(parent, os.W_OK):
         raise OutputRefused(f"{flag} {out}: {parent} is not writable")
     return absolute
@@ -76,6 +75,7 @@ def claim_output_file(out: str | Path, inputs: dict[str, str | Path], flag: str,
     if str(out) == "":
         raise OutputRefused(f"{flag}: empty path; expected a file")
     absolute = Path(os.path.abspath(out))
+    _check_name_length(out, absolute, flag)
     real = absolute.resolve()
     for what, path in inputs.items():
         source = Path(path).resolve()
@@ -89,12 +89,20 @@ def claim_output_file(out: str | Path, inputs: dict[str, str | Path], flag: str,
                             "a new file")
     if not absolute.parent.is_dir():
         raise OutputRefused(f"{flag} {out}: its folder {absolute.parent} does not exist")
-    _check_name_length(out, absolute, os.pathconf(absolute.parent, "PC_NAME_MAX"), flag)
     return absolute
 
 
-def _check_name_length(out, absolute: Path, name_max: int, flag: str) -> None:
-    """OutputRefused where the output's name leaves no room for the temporary names it is written under."""
+def _check_name_length(out, absolute: Path, flag: str) -> None:
+    """OutputRefused where a folder on the way is named past the file system's limit, or the output's own name
+    leaves no room for the temporary names it is written under (the limit of the nearest folder that exists)."""
+    existing = absolute.parent
+    while not os.path.isdir(existing) and existing.parent != existing:
+        existing = existing.parent
+    name_max = os.pathconf(existing, "PC_NAME_MAX")
+    for part in absolute.parent.parts:
+        if len(part.encode()) > name_max:
+            raise OutputRefused(f"{flag} {out}: a folder name of {len(part.encode())} bytes is too long here (at "
+                                f"most {name_max})")
     if len(absolute.name.encode()) + NAME_SLACK > name_max:
         raise OutputRefused(f"{flag} {out}: a name of {len(absolute.name.encode())} bytes is too long here (at most "
                             f"{name_max - NAME_SLACK}, leaving room for the temporary names it is written under)")

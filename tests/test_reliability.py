@@ -182,6 +182,40 @@ def test_an_out_name_too_long_is_refused(run, tmp_path, capsys):
     assert "too long here" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("command", ["collect", "describe", "train", "mine", "eval run", "eval report",
+                                     "eval table --csv", "eval table --plots", "eval offline --json", "export"])
+@pytest.mark.parametrize("where", ["name", "folder"])
+def test_every_output_named_past_the_file_systems_limit_is_one_line_and_exit_2(tiny_corpus, tiny_driver, tmp_path,
+                                                                               capsys, command, where):
+    """300 bytes: past NAME_MAX itself, where every stat() of the path raises (once a traceback, issue 24)."""
+    from promptdrive.descriptor.pd_export import main as pd_export
+    from promptdrive.evaluator.pd_eval import main as pd_eval
+    from promptdrive.evaluator.pd_mine import main as pd_mine
+
+    long = str(tmp_path / ("n" * 300)) if where == "name" else str(tmp_path / ("f" * 300) / "out")
+    corpus, ckpt = str(tiny_corpus / "corpus"), str(tiny_driver)
+    evaluation = tmp_path / "evaluation"
+    if command.startswith("eval ") and command != "eval run" and command != "eval offline --json":
+        assert pd_eval(["run", "--agent", "expert", "--bench", "smoke", "--seeds", "1", "--limit", "1", "--out",
+                        str(evaluation), "--quiet", "--sensors", "none"]) == 0
+    runs = {
+        "collect": lambda: pd_collect(["--routes", "1", "--quiet", "--out", long]),
+        "describe": lambda: pd_describe([str(tiny_corpus / "run"), "--out", long, "--quiet"]),
+        "train": lambda: pd_train(["driver", "--data", corpus, "--out", long, "--steps", "1", "--quiet"]),
+        "mine": lambda: pd_mine(["--data", corpus, "--ckpt", ckpt, "--out", long, "--quiet"]),
+        "eval run": lambda: pd_eval(["run", "--agent", "expert", "--out", long, "--quiet"]),
+        "eval report": lambda: pd_eval(["report", str(evaluation), "--out", long]),
+        "eval table --csv": lambda: pd_eval(["table", str(evaluation), "--csv", long + ".csv"]),
+        "eval table --plots": lambda: pd_eval(["table", str(evaluation), "--plots", long]),
+        "eval offline --json": lambda: pd_eval(["offline", "--data", corpus, "--ckpt", ckpt, "--json", long]),
+        "export": lambda: pd_export(["chat", corpus, long, "--quiet"]),
+    }
+    capsys.readouterr()
+    assert runs[command]() == 2
+    err = capsys.readouterr().err
+    assert "too long here" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+
+
 @pytest.mark.parametrize("setting, needle", [
     (["--train.checkpoint_every", "0"], "--train.checkpoint_every 0: must be at least 1"),
     (["--train.log_every", "0"], "--train.log_every 0: must be at least 1"),
