@@ -29,6 +29,8 @@ VARIANTS = {
     "cpu": [],
     "cpu-hidden": ["--encoder.last_control_input", "false"],
     "cpu-unweighted": ["--train.keyframe_weight", "1"],
+    # cpu-hidden, and taught to see what the expert reacts to (the affordance head on the facts' labels)
+    "cpu-see": ["--encoder.last_control_input", "false", "--encoder.affordance_head", "true"],
 }
 
 

@@ -657,6 +657,52 @@ def test_a_driver_with_the_last_control_hidden_does_not_read_it(corpus):
     assert not torch.equal(c["waypoints"], d["waypoints"])  # the same weights, reading it
 
 
+def test_affordance_labels_are_what_the_facts_say():
+    from promptdrive.trainer.data import AFFORDANCE_CAUSES, affordance_labels
+
+    facts = {"cause": "red_light", "traffic_light": "red", "traffic_light_distance": 12.0, "stop_sign_distance": None,
+             "lead_gap": 40.0}
+    cause, flags = affordance_labels(facts)
+    assert AFFORDANCE_CAUSES[cause] == "red_light" and flags.tolist() == [1.0, 0.0, 0.0]
+    cause, flags = affordance_labels(dict(facts, cause="follow", traffic_light="green", stop_sign_distance=8.0,
+                                          lead_gap=6.5))
+    assert AFFORDANCE_CAUSES[cause] == "follow" and flags.tolist() == [0.0, 1.0, 1.0]  # a green light is no stop
+    assert affordance_labels(dict(facts, traffic_light_distance=45.0))[1][0] == 0.0  # too far to count
+    cause, flags = affordance_labels(None)  # a row without facts: nothing to learn from
+    assert cause == -1 and flags.tolist() == [-1.0, -1.0, -1.0]
+
+
+def test_the_affordance_head_learns_from_the_facts_and_old_drivers_stay_loadable(corpus, tmp_path):
+    """encoder.affordance_head: a fourth kind of query, trained on the facts' labels; off, the model is the one
+    checkpoints were written of (the same parameter names and shapes)."""
+    from dataclasses import replace
+
+    from promptdrive.trainer.data import CorpusStream, driver_columns
+    from promptdrive.trainer.driver import affordance_loss, driver_loss
+
+    cfg = replace(PRESETS["tiny"].encoder, affordance_head=True)
+    batch = next(iter(CorpusStream(corpus, "train", driver_columns(cfg), 8, 0, 0.0, cfg.lidar_input, infinite=False,
+                                   workers=0)))
+    assert batch["cause"].shape == (8,) and batch["affordances"].shape == (8, 3) and (batch["cause"] >= 0).all()
+    torch.manual_seed(0)
+    model = DrivingModel(cfg)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    first = None
+    for _ in range(30):  # one batch, learnt: the labels reach the head through the loss
+        loss, parts = driver_loss(model(batch), batch, affordance_weight=1.0)
+        first = parts["affordance"] if first is None else first
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    with torch.no_grad():
+        assert float(affordance_loss(model(batch), batch)) < 0.5 * first
+    plain = DrivingModel(PRESETS["tiny"].encoder)
+    extra = set(model.state_dict()) - set(plain.state_dict())
+    assert extra == {"affordance_head.weight", "affordance_head.bias"}
+    assert plain.queries.shape[0] == model.queries.shape[0] - 1
+    assert "cause_logits" not in plain(batch) and "facts" not in driver_columns(PRESETS["tiny"].encoder)
+
+
 def test_an_lm_starts_from_a_trained_drivers_encoder_frozen_or_tuned(corpus, tmp_path, capsys):
     """pd-train lm --encoder-from DRIVER: its joint token encoder starts as the driver's (the paper trains the
     driving model first and prompts its joint tokens); --freeze-encoder keeps it so; state.json says where from."""

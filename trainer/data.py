@@ -20,6 +20,7 @@ import pyarrow.parquet as pq
 import torch
 from promptdrive.common.definitions import N_WAYPOINTS, STOPPED_SPEED, WAYPOINT_DT
 from promptdrive.common.errors import PromptDriveError
+from promptdrive.collector.expert import CAUSES
 from promptdrive.collector.sensors.codecs import (
     BevGrid, CalibrationError, CameraLayout, LidarSpec, bev, decode_jpeg, decode_ranges, points_from_ranges,
     range_image,
@@ -40,6 +41,12 @@ DRIVER_COLUMNS = ["sample_id", "camera", "lidar_range_cm", "speed", "command", "
                   "waypoints", "waypoints_valid", "steer", "throttle", "brake", "prev_steer", "prev_throttle",
                   "prev_brake", "error", "task", "perturbed"]
 LM_COLUMNS = DRIVER_COLUMNS + ["system", "prompt", "target", "facts"]
+# The driver's auxiliary perception labels (encoder.affordance_head), read from a row's facts: the cause of the
+# expert's speed (facts.cause, one of the expert's CAUSES) and whether a red or yellow light, a stop sign or a
+# vehicle in the lane is close ahead.
+AFFORDANCE_CAUSES = CAUSES
+AFFORDANCE_FLAGS = ("light_ahead", "stop_sign_ahead", "lead_ahead")
+LIGHT_AHEAD_M, STOP_SIGN_AHEAD_M, LEAD_AHEAD_M = 30.0, 20.0, 15.0  # [m] "close ahead" of each flag
 # The rows the driver trains on: task 1 (drive). A frame's re-query and correction rows (tasks 2, 3) repeat its
 # sensors and labels with another text, which only the LM reads.
 DRIVER_TASKS = (1,)
@@ -249,6 +256,28 @@ def is_keyframe(speed: float, throttle: float, brake: float, prev_brake: float, 
     return (speed < STOPPED_SPEED and throttle > 0.0) or ((brake > 0.0) != (prev_brake > 0.0))
 
 
+def driver_columns(encoder) -> list[str]:
+    """The corpus columns a driver of this EncoderConfig trains on."""
+    return DRIVER_COLUMNS + (["facts"] if encoder.affordance_head else [])
+
+
+def affordance_labels(facts: dict | None) -> tuple[np.int64, np.ndarray]:
+    """(cause index, the AFFORDANCE_FLAGS as 0/1) of a row's facts; (-1, all -1) for a row without facts."""
+    if facts is None:
+        return np.int64(-1), np.full(len(AFFORDANCE_FLAGS), -1.0, dtype=np.float32)
+
+    def within(value, metres: float) -> bool:
+        return value is not None and value < metres
+
+    cause = facts.get("cause")
+    flags = [facts.get("traffic_light") in ("red", "yellow") and within(facts.get("traffic_light_distance"),
+                                                                        LIGHT_AHEAD_M),
+             within(facts.get("stop_sign_distance"), STOP_SIGN_AHEAD_M),
+             within(facts.get("lead_gap"), LEAD_AHEAD_M)]
+    index = AFFORDANCE_CAUSES.index(cause) if cause in AFFORDANCE_CAUSES else -1
+    return np.int64(index), np.array(flags, dtype=np.float32)
+
+
 def target_prior(far_target: np.ndarray, speed: float) -> np.ndarray:
     """(4, 2) float32: the current speed held towards the target point (straight ahead when it is within 1 m)."""
     distance = float(np.hypot(*far_target))
@@ -310,6 +339,8 @@ def decode_row(row: dict, lidar_input: str, geometry: CorpusGeometry, degrees: f
                                              row.get("prev_brake", 0.0), bool(row.get("perturbed"))))
     # The uncertainty label (the base model's error data), -1 where the frame was not mined.
     out["uncertainty"] = np.float32(-1 if row.get("error") is None else row["error"])
+    if "facts" in row:
+        out["cause"], out["affordances"] = affordance_labels(row["facts"])
     for key in ("system", "prompt", "target", "facts"):
         if key in row:
             out[key] = row[key]

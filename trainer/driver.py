@@ -10,7 +10,7 @@ from torch import nn
 
 from promptdrive.common.definitions import N_WAYPOINTS
 
-from .data import COMMAND_SLOTS
+from .data import AFFORDANCE_CAUSES, AFFORDANCE_FLAGS, COMMAND_SLOTS
 from .encoder import JointTokenEncoder
 from .presets import EncoderConfig
 
@@ -25,7 +25,10 @@ class DrivingModel(nn.Module):
         self.command = nn.Embedding(COMMAND_SLOTS, d)
         # speed, far target x, y (and, with residual_prior, the last control's steer, throttle, brake)
         self.measurements = nn.Sequential(nn.Linear(6 if cfg.residual_prior else 3, d), nn.ReLU(), nn.Linear(d, d))
-        self.queries = nn.Parameter(torch.zeros(N_WAYPOINTS + 2, d))
+        self.affordance_head = (nn.Linear(d, len(AFFORDANCE_CAUSES) + len(AFFORDANCE_FLAGS)) if cfg.affordance_head
+                                else None)
+        # A query per waypoint, the controls, the uncertainty (and the affordances).
+        self.queries = nn.Parameter(torch.zeros(N_WAYPOINTS + 2 + int(cfg.affordance_head), d))
         layer = nn.TransformerDecoderLayer(d, cfg.encoder_heads, 4 * d, cfg.dropout, batch_first=True, norm_first=True)
         self.decoder = nn.TransformerDecoder(layer, 2)
         self.waypoint_head = nn.Linear(d, 2)  # a step from the previous waypoint
@@ -67,14 +70,20 @@ class DrivingModel(nn.Module):
             waypoints = waypoints + batch["prior"] + k.view(-1, N_WAYPOINTS, 2)
         c = self.control_head(h[:, N_WAYPOINTS])
         controls = torch.stack([torch.tanh(c[:, 0]), torch.sigmoid(c[:, 1]), torch.sigmoid(c[:, 2])], 1)
-        return {"waypoints": waypoints, "controls": controls,
-                "uncertainty_logit": self.uncertainty_head(h[:, N_WAYPOINTS + 1])[:, 0]}
+        out = {"waypoints": waypoints, "controls": controls,
+               "uncertainty_logit": self.uncertainty_head(h[:, N_WAYPOINTS + 1])[:, 0]}
+        if self.affordance_head is not None:
+            a = self.affordance_head(h[:, N_WAYPOINTS + 2])
+            out["cause_logits"], out["affordance_logits"] = a[:, :len(AFFORDANCE_CAUSES)], a[:, len(AFFORDANCE_CAUSES):]
+        return out
 
 
 def driver_loss(out: dict, batch: dict, waypoint_weight: float = 1.0, control_weight: float = 0.5,
-                uncertainty_weight: float = 0.1, keyframe_weight: float = 1.0) -> tuple[torch.Tensor, dict[str, float]]:
+                uncertainty_weight: float = 0.1, keyframe_weight: float = 1.0,
+                affordance_weight: float = 0.5) -> tuple[torch.Tensor, dict[str, float]]:
     """L1 on the valid waypoints and on the controls, binary cross-entropy on the uncertainty label where the row
-    has one (task 1 rows do not). A keyframe row (data.is_keyframe) counts `keyframe_weight` times in the L1s."""
+    has one (task 1 rows do not). A keyframe row (data.is_keyframe) counts `keyframe_weight` times in the L1s. With
+    an affordance head: + `affordance_weight` × (cross-entropy of the cause + BCE of the flags) where labelled."""
     valid = batch["waypoints_valid"] > 0
     wp = (out["waypoints"] - batch["waypoints"]).abs().mean((1, 2))
     if keyframe_weight == 1.0:
@@ -88,5 +97,21 @@ def driver_loss(out: dict, batch: dict, waypoint_weight: float = 1.0, control_we
     unc = (F.binary_cross_entropy_with_logits(out["uncertainty_logit"][labelled], batch["uncertainty"][labelled])
            if labelled.any() else out["uncertainty_logit"].sum() * 0)
     loss = waypoint_weight * wp_l1 + control_weight * ctl_l1 + uncertainty_weight * unc
-    return loss, {"waypoint_l1": float(wp_l1.detach()), "control_l1": float(ctl_l1.detach()),
-                  "uncertainty_bce": float(unc.detach()) + 0.0}
+    parts = {"waypoint_l1": float(wp_l1.detach()), "control_l1": float(ctl_l1.detach()),
+             "uncertainty_bce": float(unc.detach()) + 0.0}
+    if "cause_logits" in out:
+        aff = affordance_loss(out, batch)
+        loss = loss + affordance_weight * aff
+        parts["affordance"] = float(aff.detach())
+    return loss, parts
+
+
+def affordance_loss(out: dict, batch: dict) -> torch.Tensor:
+    """Cross-entropy of the cause plus BCE of the flags, over the rows (and flags) that have labels."""
+    cause, flags = batch["cause"], batch["affordances"]
+    labelled, known = cause >= 0, flags >= 0
+    ce = F.cross_entropy(out["cause_logits"][labelled], cause[labelled]) if labelled.any() else \
+        out["cause_logits"].sum() * 0
+    bce = F.binary_cross_entropy_with_logits(out["affordance_logits"][known], flags[known]) if known.any() else \
+        out["affordance_logits"].sum() * 0
+    return ce + bce

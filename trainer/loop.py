@@ -26,7 +26,7 @@ from tqdm import tqdm
 
 from . import checkpoint, rl, scale
 from .data import (
-    DRIVER_COLUMNS, DRIVER_TASKS, LM_COLUMNS, CorpusStream, make_loader, require_corpus,
+    DRIVER_TASKS, LM_COLUMNS, CorpusStream, driver_columns, make_loader, require_corpus,
 )
 from .driver import DrivingModel, driver_loss
 from .lm import (
@@ -94,6 +94,11 @@ def stream_tasks(kind: str) -> tuple[int, ...] | None:
     """The tasks whose rows a model trains on: the driver task 1's (it reads no language), the LM every row (the
     task is in its prompt)."""
     return DRIVER_TASKS if kind == "driver" else None
+
+
+def stream_columns(spec) -> list[str]:
+    """The corpus columns a model trains on."""
+    return LM_COLUMNS if spec.kind == "lm" else driver_columns(spec.preset.encoder)
 
 
 def _to(batch: dict, device: torch.device) -> dict:
@@ -325,7 +330,7 @@ class _Training:
         """The train stream from the run's position, and what state.json records of the run."""
         spec, cfg, info = self.spec, self.cfg, self.info
         tasks = stream_tasks(spec.kind)
-        self.stream = CorpusStream(spec.data, "train", LM_COLUMNS if spec.kind == "lm" else DRIVER_COLUMNS,
+        self.stream = CorpusStream(spec.data, "train", stream_columns(spec),
                                    cfg.batch_size, spec.seed, cfg.augment_deg if spec.kind == "driver" else 0.0,
                                    spec.preset.encoder.lidar_input, start_batch=self.step, rank=self.rank,
                                    world=self.world, workers=cfg.num_workers, tasks=tasks)
@@ -410,7 +415,7 @@ class _Training:
         cfg = self.cfg
         out = {k: v.float() for k, v in self.net(batch).items()}
         loss, parts = driver_loss(out, batch, cfg.waypoint_weight, cfg.control_weight, cfg.uncertainty_weight,
-                                  cfg.keyframe_weight)
+                                  cfg.keyframe_weight, cfg.affordance_weight)
         return loss, parts, []
 
     def _lm_loss(self, batch: dict) -> tuple[torch.Tensor, dict, list]:
@@ -508,7 +513,7 @@ def evaluate(spec: RunSpec, model: torch.nn.Module, device: torch.device, lidar_
     (`val_uncertainty_precision`, `val_uncertainty_recall`, `val_uncertainty_rows`; None without labelled rows,
     or without a predicted or a true error)."""
     cfg = spec.preset.train
-    stream = CorpusStream(spec.data, "validation", LM_COLUMNS if spec.kind == "lm" else DRIVER_COLUMNS,
+    stream = CorpusStream(spec.data, "validation", stream_columns(spec),
                           cfg.batch_size, spec.seed, 0.0, lidar_input, infinite=False, workers=0,
                           tasks=stream_tasks(spec.kind))
     model.eval()
@@ -516,6 +521,7 @@ def evaluate(spec: RunSpec, model: torch.nn.Module, device: torch.device, lidar_
     sums: dict = {}
     n = rows = valid_rows = 0
     hits = {"tp": 0, "fp": 0, "fn": 0, "labelled": 0}
+    seen = {"cause_right": 0, "cause_rows": 0, "light_found": 0, "lights": 0}  # the affordance head's, if any
     for batch in stream:
         if cfg.val_rows and rows >= cfg.val_rows:
             break
@@ -532,6 +538,12 @@ def evaluate(spec: RunSpec, model: torch.nn.Module, device: torch.device, lidar_
             hits["fp"] += int((said & ~truth).sum())
             hits["fn"] += int((~said & truth).sum())
             hits["labelled"] += int(labelled.sum())
+            if "cause_logits" in out:
+                known, light = batch["cause"] >= 0, batch["affordances"][:, 0] > 0.5
+                seen["cause_right"] += int((out["cause_logits"].argmax(1) == batch["cause"])[known].sum())
+                seen["cause_rows"] += int(known.sum())
+                seen["light_found"] += int(((out["affordance_logits"][:, 0] > 0) & light).sum())
+                seen["lights"] += int(light.sum())
             valid = batch["waypoints_valid"] > 0
             valid_rows += int(valid.sum())
             speed = batch["speed"][:, None]
@@ -558,6 +570,9 @@ def evaluate(spec: RunSpec, model: torch.nn.Module, device: torch.device, lidar_
     if spec.kind == "driver":
         out["val_rows"] = valid_rows
         out.update(uncertainty_scores(hits))
+        if seen["cause_rows"]:
+            out["val_cause_accuracy"] = seen["cause_right"] / seen["cause_rows"]
+            out["val_light_ahead_recall"] = seen["light_found"] / seen["lights"] if seen["lights"] else None
     return out
 
 
@@ -649,7 +664,7 @@ def check_memory(spec: RunSpec, model: torch.nn.Module, device: torch.device, li
     available = _available_bytes(device)
     if available is None or batch_size <= PROBE_ROWS:
         return
-    probe = CorpusStream(spec.data, "train", LM_COLUMNS if spec.kind == "lm" else DRIVER_COLUMNS, PROBE_ROWS,
+    probe = CorpusStream(spec.data, "train", stream_columns(spec), PROBE_ROWS,
                          spec.seed, 0.0, lidar_input, infinite=False, workers=0, tasks=stream_tasks(spec.kind))
     batch = _to(next(iter(probe)), device)
     if device.type == "cuda":
@@ -662,7 +677,7 @@ def check_memory(spec: RunSpec, model: torch.nn.Module, device: torch.device, li
         if spec.kind == "driver":
             out = {k: v.float() for k, v in model(batch).items()}
             loss, _ = driver_loss(out, batch, t.waypoint_weight, t.control_weight, t.uncertainty_weight,
-                                  t.keyframe_weight)
+                                  t.keyframe_weight, t.affordance_weight)
         else:
             loss, _ = model(batch)
     loss.backward()

@@ -40,6 +40,10 @@ class EncoderConfig:
     residual_prior: bool = False
     # The driver reads the last applied control (with residual_prior); false hides it (zeros): the copycat ablation.
     last_control_input: bool = True
+    # The driver also predicts, from its tokens, what the expert reacts to: the cause of its speed (lane, follow,
+    # red light, stop sign, ...) and whether a red or yellow light, a stop sign or a vehicle is close ahead;
+    # auxiliary labels from the rows' facts (trained with train.affordance_weight), so that it learns to see them.
+    affordance_head: bool = False
 
 
 @dataclass(frozen=True)
@@ -82,6 +86,7 @@ class TrainConfig:
     # The driver's L1s count a keyframe row (the expert drives off from a stop, or starts or stops braking) this
     # many times (1: every row alike), against the copycat problem
     keyframe_weight: float = 1.0
+    affordance_weight: float = 0.5  # the driver's loss, with encoder.affordance_head: + this × (CE + BCE) of its labels
     # fp32, or bf16 autocast (the trained weights, their gradients and AdamW stay fp32; a LoRA run holds its frozen
     # LM in bf16)
     precision: str = "fp32"
@@ -154,7 +159,8 @@ class Preset:
         for name, low, high in (("lr", 0.0, 10.0), ("weight_decay", 0.0, 10.0), ("lr_final_share", 0.0, 1.0),
                                 ("grad_clip", 0.0, 1e6), ("augment_deg", 0.0, 180.0), ("rl_weight", 0.0, 1e6),
                                 ("rl_clip", 0.0, 10.0), ("waypoint_weight", 0.0, 1e6), ("control_weight", 0.0, 1e6),
-                                ("uncertainty_weight", 0.0, 1e6), ("keyframe_weight", 1.0, 1e6)):
+                                ("uncertainty_weight", 0.0, 1e6), ("keyframe_weight", 1.0, 1e6),
+                                ("affordance_weight", 0.0, 1e6)):
             v = getattr(t, name)
             strict = name in ("lr", "grad_clip", "rl_clip")
             ok = math.isfinite(v) and (v > low if strict else v >= low) and v <= high
