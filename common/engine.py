@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import os
 import signal
+import sys
 import threading
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
@@ -87,11 +88,20 @@ def _pool_map(fn, jobs, workers, initializer, ordered) -> Iterator:
 
 
 def _run_in_worker(fn, initializer, job):
-    """A Ray task's body: the worker's initializer on its first job, then the job."""
+    """A Ray task's body: the worker's initializer on its first job, then the job; returns the node it ran on
+    with the result."""
+    import ray
+
     if initializer is not None and initializer not in _initialised:
         initializer()
         _initialised.add(initializer)
-    return fn(job)
+    return ray.get_runtime_context().get_node_id(), fn(job)
+
+
+def placement_line(nodes: dict[str, int]) -> str:
+    """How the jobs of a Ray run spread over the cluster's nodes (printed after a run on an existing cluster)."""
+    spread = ", ".join(f"{node[:12]} {n}" for node, n in sorted(nodes.items()))
+    return f"ray: {sum(nodes.values())} jobs ran on {len(nodes)} node{'s' if len(nodes) != 1 else ''} ({spread})"
 
 
 def _ray_map(fn, jobs, workers, ray_address, initializer, ordered, retries, max_calls, on_lost) -> Iterator:
@@ -105,6 +115,7 @@ def _ray_map(fn, jobs, workers, ray_address, initializer, ordered, retries, max_
         refs = [task.remote(fn_ref, initializer, job) for job in jobs]
         job_of = {ref: job for ref, job in zip(refs, jobs)}
         unfinished = set(refs)
+        nodes: dict[str, int] = {}  # jobs finished per node
         try:
             pending = list(refs)
             while pending:
@@ -115,7 +126,9 @@ def _ray_map(fn, jobs, workers, ray_address, initializer, ordered, retries, max_
                             ref = pending.pop(0)
                         else:
                             (ref,), pending = ray.wait(pending, num_returns=1)
-                        result = _result(ray, ref, job_of[ref], on_lost)
+                        node, result = _result(ray, ref, job_of[ref], on_lost)
+                        if node is not None:
+                            nodes[node] = nodes.get(node, 0) + 1
                 except KeyboardInterrupt as e:  # Ctrl-C or SIGTERM while waiting: the job may still run
                     if sigterm and not isinstance(e, Terminated):
                         raise Terminated() from None  # Ray's wait turns the handler's Terminated into Ctrl-C's
@@ -125,6 +138,8 @@ def _ray_map(fn, jobs, workers, ray_address, initializer, ordered, retries, max_
                     raise
                 unfinished.discard(ref)
                 yield result
+            if ray_address is not None:  # on a cluster: where the work went
+                print(placement_line(nodes), file=sys.stderr)
         finally:
             # The jobs still queued or running when the loop ends early, on a Ray that goes on after this run (a
             # Ray started here is shut down, which stops them). Only those: cancelling a task that is over crashes
@@ -168,7 +183,7 @@ def _result(ray, ref, job, on_lost):
     except (rx.WorkerCrashedError, rx.NodeDiedError, rx.ObjectLostError, rx.OutOfMemoryError) as e:
         if on_lost is None:
             raise JobLost(f"its worker died on every try ({type(e).__name__})") from e
-        return on_lost(job, e)
+        return None, on_lost(job, e)
 
 
 @contextmanager
