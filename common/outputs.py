@@ -41,7 +41,7 @@ def claim_output(out: str | Path, kind: OutputKind, inputs: dict[str, str | Path
     _check_name_length(out, absolute, flag)  # first: a name over the limit makes every later stat() raise
     real = absolute.resolve()
     for what, path in (inputs or {}).items():
-        if path is None:
+        if path is None or str(path).startswith("s3://"):  # an object store's input is no folder here
             continue
         source = Path(path).resolve()
         if real == source:
@@ -78,6 +78,8 @@ def claim_output_file(out: str | Path, inputs: dict[str, str | Path], flag: str,
     _check_name_length(out, absolute, flag)
     real = absolute.resolve()
     for what, path in inputs.items():
+        if str(path).startswith("s3://"):
+            continue
         source = Path(path).resolve()
         if real == source or source in real.parents:
             raise OutputRefused(f"{flag} {out}: {'is' if real == source else 'lies inside'} the {what} ({path}); "

@@ -22,6 +22,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from promptdrive.common.outputs import temporary_name
 from promptdrive.common.errors import PromptDriveError
+from promptdrive.common import storage
 from promptdrive.common.hashing import sha256_of
 
 # MAJOR.MINOR (docs/corpus.md): a major changes the rows, a minor only adds info.json fields.
@@ -331,11 +332,11 @@ class CorpusInfo:
 
 def open_corpus(root: str | Path) -> CorpusInfo:
     """Read a corpus's info.json and check its format version."""
-    path = Path(root) / INFO_FILE
-    if not path.is_file():
+    path = storage.join(root, INFO_FILE)
+    if storage.file_size(path) is None:
         raise NotACorpus(f"{path}: no corpus here (pd-describe writes {INFO_FILE})")
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(storage.read_bytes(path))
     except (OSError, ValueError) as e:
         raise NotACorpus(f"{path}: unreadable ({e})") from None
     if not isinstance(data, dict):
@@ -361,13 +362,13 @@ def verify_shards(root: str | Path, info: CorpusInfo, hashes: bool = True, split
     for shard in info.shards:
         if shard["split"] not in splits:
             continue
-        path = Path(root) / shard["path"]
-        if not path.is_file():
+        path = storage.join(root, shard["path"])
+        size = storage.file_size(path)
+        if size is None:
             raise CorpusIntegrityError(f"{path}: shard listed in info.json is missing")
-        size = path.stat().st_size
         if size != shard["bytes"]:
             raise CorpusIntegrityError(f"{path}: {size} bytes, info.json lists {shard['bytes']} (damaged or replaced)")
-        if hashes and sha256_of(path) != shard["sha256"]:
+        if hashes and storage.sha256(path) != shard["sha256"]:
             raise CorpusIntegrityError(f"{path}: sha256 differs from info.json's (damaged or replaced); rebuild the "
                                        "corpus with pd-describe")
         checked += size

@@ -39,6 +39,7 @@ from promptdrive.common.hashing import sha256_of, uniform_of
 from promptdrive.common.engine import map_jobs
 from promptdrive.common.errors import BadValue, PromptDriveError
 from promptdrive.collector.logformat import DAGGER_LABELS, Frame
+from promptdrive.common import storage
 from promptdrive.common.outputs import OutputKind, claim_output, keep_foreign_files
 from promptdrive.collector.reader import LogError, RouteLog
 from promptdrive.common.definitions import COMMAND_NAMES, N_WAYPOINTS, WAYPOINT_DT
@@ -134,7 +135,16 @@ def build_corpus(run: Path, out: Path, templates: Path | None = None, test_towns
     Logs are described by `workers` processes of `engine` (common/engine.py: the local pool or Ray tasks); the
     corpus does not depend on either.
 
-    A log that cannot be read is skipped whole and listed in info.json."""
+    A log that cannot be read is skipped whole and listed in info.json. An `out` of s3://bucket/prefix is built in
+    a local staging folder, then published there (descriptor/publish.py)."""
+    if storage.is_remote(out):
+        from .publish import claim_prefix, publish_corpus, staging_folder
+
+        claim_prefix(str(out))  # a prefix of the user's is refused before anything is described
+        staged = staging_folder(str(out))
+        build = build_corpus(run, staged, templates, test_towns, quiet, workers, sampling, engine, ray_address)
+        publish_corpus(staged, str(out), quiet)
+        return build
     run = Path(os.path.abspath(run))  # workers elsewhere (Ray) read the same paths
     out = claim_output(out, CORPUS, {"run being described": run})
     work = work_dir(out)

@@ -18,6 +18,7 @@ from promptdrive.common.errors import (
     BadValue, PromptDriveError, full_disk_status, interrupted_status, stop_on_sigterm,
 )
 from promptdrive.common.outputs import foreign_note
+from promptdrive.common.storage import is_remote, join, location
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -25,7 +26,8 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("source", type=Path, nargs="?", default=None,
                    help="a run folder (pd-collect --out) or, with --frame, one route log")
-    p.add_argument("--out", type=Path, default=None, help="corpus folder (default: corpora/<run name>); an "
+    p.add_argument("--out", type=location, default=None, help="corpus folder, or s3://bucket/prefix (default: "
+                   "corpora/<run name>); an "
                    "interrupted build keeps its finished logs in <out>.partial/ and the same command resumes it")
     p.add_argument("--templates", type=Path, default=None, help="template folder (default: the shipped prompts/)")
     p.add_argument("--test-towns", default="", help="comma-separated towns held out as the test split")
@@ -118,6 +120,10 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as e:
         return full_disk_status("pd-describe", e)
     except KeyboardInterrupt as e:
+        if out is not None and is_remote(out):
+            from .publish import staging_folder
+
+            out = staging_folder(str(out))  # where the described logs are kept until the publish
         kept = "" if out is None or not work_dir(out).exists() else (
             f"; the logs described so far are kept in {work_dir(out)}, and the same command resumes from them")
         print(f"\npd-describe: interrupted{kept}", file=sys.stderr)
@@ -137,8 +143,8 @@ def main(argv: list[str] | None = None) -> int:
         print("tasks:   " + ", ".join(f"task {t} {n}" for t, n in sorted(info.task_counts.items()))
               + f"  ({e['error_frames']} of {e['frames']} mined frames are errors; {e['error_rows']} error rows, "
               f"{e['keep_rows']} keep rows)")
-    print(f"shards:  {out / 'data'}")
-    print(f"card:    {out / 'README.md'}")
+    print(f"shards:  {join(out, 'data')}")
+    print(f"card:    {join(out, 'README.md')}")
     return 0
 
 

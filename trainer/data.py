@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import torch
+from promptdrive.common import storage
 from promptdrive.common.definitions import N_WAYPOINTS, STOPPED_SPEED, WAYPOINT_DT
 from promptdrive.common.errors import PromptDriveError
 from promptdrive.collector.expert import CAUSES
@@ -145,7 +146,7 @@ def task_rows(file: pq.ParquetFile, row_group: int, tasks: tuple[int, ...]) -> n
 
 def require_corpus(root: Path):
     """The corpus's info (its version checked), or a CorpusProblem naming the folder."""
-    if not Path(root).is_dir():
+    if not storage.is_remote(root) and not Path(root).is_dir():
         raise CorpusProblem(f"--data {root}: no such folder (build a corpus with pd-describe RUN --out {root})")
     info = open_corpus(root)
     horizon = {"count": N_WAYPOINTS, "dt": WAYPOINT_DT}
@@ -167,7 +168,6 @@ def verified_corpus(root: Path, splits: tuple[str, ...]):
 def split_units(root: str | Path, split: str, tasks: tuple[int, ...] | None = None) -> list[Unit]:
     """The units of `split`, in shard and row order (checks the corpus's version on the way); only the rows of
     `tasks` when given (task_rows)."""
-    root = Path(root)
     info = require_corpus(root)
     shards = [s for s in info.shards if s["split"] == split]
     if not shards:
@@ -175,11 +175,11 @@ def split_units(root: str | Path, split: str, tasks: tuple[int, ...] | None = No
         raise CorpusProblem(f"{root}: no {split!r} rows in this corpus ({have})")
     units = []
     for s in shards:
-        path = root / s["path"]
-        if not path.is_file():
+        path = storage.join(root, s["path"])
+        if storage.file_size(path) is None:
             raise CorpusProblem(f"{path}: shard listed in info.json is missing")
         try:
-            file = pq.ParquetFile(path)
+            file = pq.ParquetFile(storage.open_input(path))
         except (OSError, ValueError) as e:  # pyarrow's ArrowInvalid is a ValueError; reached with --no-verify-shards
             raise CorpusProblem(f"{path}: not a readable Parquet shard ({e})") from None
         meta = file.metadata
@@ -373,6 +373,7 @@ class CorpusStream(torch.utils.data.IterableDataset):
                  batch_size: int = 8, seed: int = 0, augment_deg: float = 0.0, lidar_input: str = "pillars",
                  infinite: bool = True, start_batch: int = 0, rank: int = 0, world: int = 1, workers: int = 1,
                  tasks: tuple[int, ...] | None = None):
+        self.root = root
         self.geometry = corpus_geometry(root, require_corpus(root))
         self.units = split_units(root, split, tasks)
         if len(self.units) < world:
@@ -414,7 +415,8 @@ class CorpusStream(torch.utils.data.IterableDataset):
                     continue
                 key = (unit.shard, unit.row_group)
                 if cached[0] != key:
-                    cached = (key, pq.ParquetFile(unit.shard).read_row_group(unit.row_group, columns=self.columns))
+                    shard = pq.ParquetFile(storage.open_input(unit.shard))
+                    cached = (key, shard.read_row_group(unit.row_group, columns=self.columns))
                 rows = unit.read(cached[1]).to_pylist()
                 order = (np.random.default_rng([self.seed, epoch, unit.index]).permutation(n)
                          if self.infinite else np.arange(n))
@@ -439,6 +441,9 @@ class CorpusStream(torch.utils.data.IterableDataset):
 def make_loader(stream: CorpusStream) -> torch.utils.data.DataLoader:
     # Its own generator: a loader's iterator draws its base seed from torch's global RNG otherwise, and a resumed run
     # (which starts one after restoring that RNG) would draw other dropout masks than the run it continues.
+    # Loader processes reading an object store are spawned, not forked: pyarrow's S3 client is not fork-safe.
+    spawn = stream.workers and storage.is_remote(stream.root)
     return torch.utils.data.DataLoader(stream, batch_size=None, num_workers=stream.workers,
                                        prefetch_factor=4 if stream.workers else None,
+                                       multiprocessing_context="spawn" if spawn else None,
                                        generator=torch.Generator().manual_seed(0))

@@ -19,6 +19,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import torch
 import torch.distributed as dist
+from promptdrive.common import storage
 from promptdrive.common.errors import BadValue, PromptDriveError
 from promptdrive.common.outputs import OutputKind, atomic_path, claim_output, write_atomic
 from promptdrive.datasets.format import open_corpus, verify_shards
@@ -485,7 +486,8 @@ def sequence_length(spec: RunSpec, model: MultiModalLM, rows: int = 64) -> int:
     takes for a batch's length (the text columns only are read)."""
     info = open_corpus(spec.data)
     shard = next(s for s in info.shards if s["split"] == "train")
-    table = pq.ParquetFile(spec.data / shard["path"]).read_row_group(0, columns=["system", "prompt", "target"])
+    table = pq.ParquetFile(storage.open_input(storage.join(spec.data, shard["path"]))).read_row_group(
+        0, columns=["system", "prompt", "target"])
     d = table.slice(0, rows).to_pydict()
     return max(len(model.context_ids(s, p)) + len(model.tokenizer.encode(t)[0]) + 1
                for s, p, t in zip(d["system"], d["prompt"], d["target"]))

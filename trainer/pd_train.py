@@ -19,6 +19,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from promptdrive.common.storage import location
+
 from .presets import PRESETS, add_preset_flags, preset_from_args, translate_set
 
 
@@ -30,7 +32,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("model", choices=("driver", "lm", "planner"), help="the base driving model, the LM, or the "
                    "object-level planner (the learning ceiling: objects, lights and route from the corpus's logs; "
                    "only --steps, --train.batch_size, --train.lr, --seed apply)")
-    p.add_argument("--data", type=Path, required=True, help="a corpus folder (pd-describe --out)")
+    p.add_argument("--data", type=location, required=True, help="a corpus folder (pd-describe --out), or its "
+                   "s3://bucket/prefix (streamed from the object store)")
     p.add_argument("--out", type=Path, required=True, help="checkpoints, metrics.jsonl and loss.png go here")
     p.add_argument("--preset", default="tiny", help="model and training sizes: tiny (a CPU, minutes), quick (the "
                    "tiny network's documented 15-minute CPU recipe), cpu (the driver's 40-minute two-core recipe: "
