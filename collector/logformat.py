@@ -245,6 +245,10 @@ class AgentFrame:
     latency_ms: float  # [ms] of its last call
     uncertainty_triggered: bool = False  # driver+lm: the LM was asked to correct the driver at this answer
     own_control: list[float] = field(default_factory=list)  # a driver's control head (steer, throttle, brake); []
+    # driver+lm, where the LM was asked: what the driver proposed (its waypoints' control through the PID, and the
+    # waypoints), which the LM's answer replaced; [] elsewhere
+    proposal: list[float] = field(default_factory=list)
+    proposal_waypoints: list[XY] = field(default_factory=list)
 
 
 @dataclass(kw_only=True)

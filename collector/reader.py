@@ -126,9 +126,18 @@ class RouteLog:
     def agent_answers(self) -> dict[int, dict]:
         """An evaluation log's /agent/output by frame log time [ns]: what the agent that drove answered (the control
         it held, its waypoints, an LM's text, re-queries, latency); {} for a log no agent drove."""
+        return self.messages_by_time(TOPIC_AGENT)
+
+    def expert_decisions(self) -> dict[int, dict]:
+        """/expert/decision by frame log time [ns]: what the expert would have done at each frame (its control,
+        reason and cause), also where another agent drove."""
+        return self.messages_by_time(TOPIC_EXPERT)
+
+    def messages_by_time(self, topic: str) -> dict[int, dict]:
+        """One JSON topic's messages by log time [ns]."""
         try:
             with open(self.path, "rb") as f:
-                return {t: json.loads(data) for t, _, data in _messages(f, (TOPIC_AGENT,), self._index)}
+                return {t: json.loads(data) for t, _, data in _messages(f, (topic,), self._index)}
         except _CUT as e:
             raise LogError(self.path, f"unreadable MCAP ({type(e).__name__}: {e})") from e
 

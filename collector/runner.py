@@ -379,7 +379,10 @@ class _AgentDriver:
             requeries=0 if out is None else out.requeries, parse_failed=bool(out and out.parse_failed),
             latency_ms=rounded(self.latencies[-1] * 1000, 2) if self.latencies else 0.0,
             uncertainty_triggered=bool(out and out.uncertainty_triggered),
-            own_control=[rounded(v, 5) for v in (out.extra.get("own_control", []) if out is not None else [])]),
+            own_control=[rounded(v, 5) for v in (out.extra.get("own_control", []) if out is not None else [])],
+            proposal=[rounded(v, 5) for v in (out.extra.get("proposal", []) if out is not None else [])],
+            proposal_waypoints=[[rounded(x), rounded(y)] for x, y in (
+                out.extra.get("proposal_waypoints", []) if out is not None else [])]),
             frame=frame)
 
     def stats(self) -> AgentStats:

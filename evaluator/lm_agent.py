@@ -194,9 +194,12 @@ class DriverLMAgent:
             joint = lm.model.encoder(observation_batch(obs, lm.preset, lm.geometry, lm.device))
             text = lm._answer(joint, system, prompt)
             read = lm._read(text, obs.speed)
+            proposal = {"proposal": [control.steer, control.throttle, control.brake],
+                        "proposal_waypoints": [tuple(p) for p in waypoints]}  # what the answer replaces (logged)
             if read is None:  # the correction is unreadable: the driver's own action stands
                 return AgentOutput(control, waypoints=waypoints, text=text, uncertainty=uncertainty,
-                                   parse_failed=True, uncertainty_triggered=True)
+                                   parse_failed=True, uncertainty_triggered=True, extra=proposal)
             out = lm.agreed(joint, context, obs.speed, text, read)
         out.uncertainty, out.uncertainty_triggered = uncertainty, True
+        out.extra.update(proposal)
         return out

@@ -81,6 +81,11 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("evals", type=Path, nargs="+", help="pd-eval run --out folders (of one benchmark)")
     rp.add_argument("--out", type=Path, required=True, help="the report's folder (open its index.html)")
     rp.add_argument("--quiet", action="store_true", help="no progress bar")
+    c = sub.add_parser("corrections", help="Table II per route: what driver+lm's corrections changed against the "
+                       "driver alone (corrections, against the expert, infractions avoided and caused)")
+    c.add_argument("driver", type=Path, help="the pd-eval run --out of --agent driver")
+    c.add_argument("corrected", type=Path, help="the pd-eval run --out of --agent driver+lm with the same driver")
+    c.add_argument("--md", type=Path, default=None, help="also write the table here")
     sub.add_parser("benchmarks", help="list the benchmarks")
     return p
 
@@ -137,6 +142,19 @@ def main(argv: list[str] | None = None) -> int:
             if args.plots is not None:
                 for path in plot(args.evals, args.plots):
                     print(f"wrote {path}", file=sys.stderr)
+            return 0
+        if args.command == "corrections":
+            from promptdrive.common.outputs import write_atomic
+
+            from .corrections import HEADER, compare, markdown
+
+            inputs = {"evaluation (driver)": args.driver, "evaluation (driver+lm)": args.corrected}
+            md_path = None if args.md is None else claim_output_file(
+                args.md, inputs, "--md", ours=lambda path: path.read_text(errors="replace").startswith(HEADER))
+            text = markdown(*compare(args.driver, args.corrected))
+            print(text, end="")
+            if md_path is not None:
+                write_atomic(md_path, text)
             return 0
         if args.command == "report":
             from .report import REPORT, report

@@ -617,6 +617,32 @@ def test_driver_plus_lm_drives_closed_loop_and_counts_its_corrections(tiny_lm, t
     assert r["agent_mode"] == "driver+lm" and r["agent_calls"] > 3
     assert r["uncertainty_triggers"] == r["agent_calls"]  # threshold 0: every answer is a correction
     assert data["_checkpoint"]["global_record"]["uncertainty_triggers"] == r["uncertainty_triggers"]
+    # Each correction logs the proposal it replaced; Table II per route compares with the driver alone.
+    from promptdrive.collector.reader import RouteLog
+
+    answers = RouteLog(out / r["log"]).agent_answers().values()
+    assert answers and all(len(a["proposal"]) == 3 and len(a["proposal_waypoints"]) == 4 for a in answers)
+    alone = tmp_path / "d"
+    assert main(["run", "--agent", "driver", "--ckpt", str(tiny_driver), "--bench", "smoke", "--seeds", "1",
+                 "--limit", "1", "--out", str(alone), "--quiet", "--agent-hz", "0.5"]) == 0
+    capsys.readouterr()
+    assert main(["corrections", str(alone), str(out), "--md", str(tmp_path / "t2.md")]) == 0
+    text = capsys.readouterr().out
+    assert text == (tmp_path / "t2.md").read_text() and text.startswith("| route | town | DS driver → +LM |")
+    from promptdrive.evaluator.corrections import compare
+
+    [row], totals = compare(alone, out)
+    base = results(alone)["_checkpoint"]["records"][0]
+    assert row["ds"] == (base["scores"]["score_composed"], r["scores"]["score_composed"])
+    assert 0 < row["corrections"] <= r["uncertainty_triggers"] and row["changed"] <= row["corrections"]
+    assert 0 < row["frames_compared"] == len(answers) and row["lm_closer"] <= row["frames_compared"]
+    for kind, n in row["avoided"].items():
+        assert base["infraction_counts"][kind] - r["infraction_counts"][kind] == n > 0
+    for kind, n in row["caused"].items():
+        assert r["infraction_counts"][kind] - base["infraction_counts"][kind] == n > 0
+    assert f"| {r['route_id']} |" in text and "| **all** |" in text
+    assert main(["corrections", str(out), str(alone)]) == 2  # the driver's evaluation comes first
+    assert "expected an evaluation of --agent driver, then one of --agent driver+lm" in capsys.readouterr().err
     assert main(["run", "--agent", "driver+lm", "--ckpt", str(tiny_driver), "--bench", "smoke",
                  "--out", str(tmp_path / "x")]) == 2
     assert "needs --lm-ckpt" in capsys.readouterr().err
