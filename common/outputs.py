@@ -35,6 +35,9 @@ def claim_output(out: str | Path, kind: OutputKind, inputs: dict[str, str | Path
     is or holds or lies inside one of `inputs` ({what: path}), or that exists, is not empty and is not a `kind`."""
     if str(out) == "":
         raise OutputRefused(f"{flag}: empty path; expected a folder")
+    if str(out).startswith("s3:/"):  # a Path folds s3:// into s3:/: without this, a local folder named "s3:"
+        raise OutputRefused(f"{flag} {out}: an object store; only a corpus is written there (pd-describe --out "
+                            "s3://bucket/prefix): give a local or mounted folder")
     absolute = Path(os.path.abspath(out))
     if absolute.parent == absolute:
         raise OutputRefused(f"{flag} {out}: the file system's root; expected a folder of its own")

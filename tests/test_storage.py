@@ -128,6 +128,11 @@ def test_a_prefix_of_the_users_is_refused_a_rebuild_keeps_their_objects_and_dama
     assert storage.list_files(mine) == {"notes.txt": 9}
     assert pd_describe([str(tiny_corpus / "run"), "--out", s3, "--quiet"]) == 2
     assert "a bucket's root" in capsys.readouterr().err
+    from promptdrive.collector.pd_collect import main as pd_collect
+
+    assert pd_collect(["--routes", "1", "--out", f"{s3}/runs/r1", "--quiet"]) == 2  # no local folder "s3:"
+    assert "an object store; only a corpus is written there" in capsys.readouterr().err
+    assert not Path("s3:").exists()
 
     url = f"{s3}/corpora/rebuilt"
     assert pd_describe([str(tiny_corpus / "run"), "--out", url, "--quiet", "--workers", "1"]) == 0
