@@ -31,6 +31,9 @@ VARIANTS = {
     "cpu-unweighted": ["--train.keyframe_weight", "1"],
     # cpu-hidden, and taught to see what the expert reacts to (the affordance head on the facts' labels)
     "cpu-see": ["--encoder.last_control_input", "false", "--encoder.affordance_head", "true"],
+    # cpu-see, and the rows where the expert reacts to a light, a sign, a yield or a lead weighted 3x
+    "cpu-react": ["--encoder.last_control_input", "false", "--encoder.affordance_head", "true",
+                  "--train.reacting_weight", "3"],
 }
 
 

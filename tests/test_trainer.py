@@ -637,6 +637,23 @@ def test_the_keyframe_weight_counts_keyframe_rows_that_many_times():
     assert parts["waypoint_l1"] == pytest.approx(float(wp[:3].mean()))
 
 
+def test_the_reacting_weight_counts_the_rows_where_the_expert_reacts_that_many_times():
+    from promptdrive.trainer.data import REACTING_CAUSES
+    from promptdrive.trainer.driver import driver_loss
+
+    gen = torch.Generator().manual_seed(1)
+    out = {"waypoints": torch.rand(3, 4, 2, generator=gen), "controls": torch.rand(3, 3, generator=gen),
+           "uncertainty_logit": torch.zeros(3)}
+    batch = {"waypoints": torch.rand(3, 4, 2, generator=gen), "controls": torch.rand(3, 3, generator=gen),
+             "waypoints_valid": torch.tensor([4, 4, 4]), "uncertainty": -torch.ones(3),
+             "keyframe": torch.tensor([1.0, 0.0, 0.0]), "reacting": torch.tensor([1.0, 1.0, 0.0])}
+    wp = (out["waypoints"] - batch["waypoints"]).abs().mean((1, 2))
+    _, parts = driver_loss(out, batch, keyframe_weight=2.0, reacting_weight=3.0)
+    # Row 0: a keyframe where the expert reacts (2 × 3), row 1 reacts (3), row 2 neither (1).
+    assert parts["waypoint_l1"] == pytest.approx(float((6 * wp[0] + 3 * wp[1] + wp[2]) / 10))
+    assert "red_light" in REACTING_CAUSES and "lane" not in REACTING_CAUSES
+
+
 def test_a_driver_with_the_last_control_hidden_does_not_read_it(corpus):
     from dataclasses import replace
 

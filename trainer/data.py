@@ -256,9 +256,14 @@ def is_keyframe(speed: float, throttle: float, brake: float, prev_brake: float, 
     return (speed < STOPPED_SPEED and throttle > 0.0) or ((brake > 0.0) != (prev_brake > 0.0))
 
 
-def driver_columns(encoder) -> list[str]:
-    """The corpus columns a driver of this EncoderConfig trains on."""
-    return DRIVER_COLUMNS + (["facts"] if encoder.affordance_head else [])
+REACTING_CAUSES = ("red_light", "yellow_light", "stop_sign", "yield", "follow")  # train.reacting_weight's rows
+
+
+def driver_columns(encoder, train=None) -> list[str]:
+    """The corpus columns a driver of this EncoderConfig (and TrainConfig) trains on: the facts too where its
+    labels or weights read them."""
+    reads_facts = encoder.affordance_head or (train is not None and train.reacting_weight != 1.0)
+    return DRIVER_COLUMNS + (["facts"] if reads_facts else [])
 
 
 def affordance_labels(facts: dict | None) -> tuple[np.int64, np.ndarray]:
@@ -341,6 +346,7 @@ def decode_row(row: dict, lidar_input: str, geometry: CorpusGeometry, degrees: f
     out["uncertainty"] = np.float32(-1 if row.get("error") is None else row["error"])
     if "facts" in row:
         out["cause"], out["affordances"] = affordance_labels(row["facts"])
+        out["reacting"] = np.float32(row["facts"] is not None and row["facts"].get("cause") in REACTING_CAUSES)
     for key in ("system", "prompt", "target", "facts"):
         if key in row:
             out[key] = row[key]

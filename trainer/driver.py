@@ -80,17 +80,20 @@ class DrivingModel(nn.Module):
 
 def driver_loss(out: dict, batch: dict, waypoint_weight: float = 1.0, control_weight: float = 0.5,
                 uncertainty_weight: float = 0.1, keyframe_weight: float = 1.0,
-                affordance_weight: float = 0.5) -> tuple[torch.Tensor, dict[str, float]]:
+                affordance_weight: float = 0.5, reacting_weight: float = 1.0) -> tuple[torch.Tensor, dict[str, float]]:
     """L1 on the valid waypoints and on the controls, binary cross-entropy on the uncertainty label where the row
-    has one (task 1 rows do not). A keyframe row (data.is_keyframe) counts `keyframe_weight` times in the L1s. With
+    has one (task 1 rows do not). A keyframe row (data.is_keyframe) counts `keyframe_weight` times in the L1s, a
+    row where the expert reacts to something (data.REACTING_CAUSES) `reacting_weight` times (both: the product). With
     an affordance head: + `affordance_weight` × (cross-entropy of the cause + BCE of the flags) where labelled."""
     valid = batch["waypoints_valid"] > 0
     wp = (out["waypoints"] - batch["waypoints"]).abs().mean((1, 2))
-    if keyframe_weight == 1.0:
+    if keyframe_weight == 1.0 and reacting_weight == 1.0:
         wp_l1 = wp[valid].mean() if valid.any() else wp.sum() * 0
         ctl_l1 = (out["controls"] - batch["controls"]).abs().mean()
     else:
         weight = 1.0 + (keyframe_weight - 1.0) * batch["keyframe"]
+        if reacting_weight != 1.0:
+            weight = weight * (1.0 + (reacting_weight - 1.0) * batch["reacting"])
         wp_l1 = (wp * weight)[valid].sum() / weight[valid].sum() if valid.any() else wp.sum() * 0
         ctl_l1 = ((out["controls"] - batch["controls"]).abs().mean(1) * weight).sum() / weight.sum()
     labelled = batch["uncertainty"] >= 0

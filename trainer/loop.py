@@ -99,7 +99,7 @@ def stream_tasks(kind: str) -> tuple[int, ...] | None:
 
 def stream_columns(spec) -> list[str]:
     """The corpus columns a model trains on."""
-    return LM_COLUMNS if spec.kind == "lm" else driver_columns(spec.preset.encoder)
+    return LM_COLUMNS if spec.kind == "lm" else driver_columns(spec.preset.encoder, spec.preset.train)
 
 
 def _to(batch: dict, device: torch.device) -> dict:
@@ -416,7 +416,7 @@ class _Training:
         cfg = self.cfg
         out = {k: v.float() for k, v in self.net(batch).items()}
         loss, parts = driver_loss(out, batch, cfg.waypoint_weight, cfg.control_weight, cfg.uncertainty_weight,
-                                  cfg.keyframe_weight, cfg.affordance_weight)
+                                  cfg.keyframe_weight, cfg.affordance_weight, cfg.reacting_weight)
         return loss, parts, []
 
     def _lm_loss(self, batch: dict) -> tuple[torch.Tensor, dict, list]:
@@ -679,7 +679,7 @@ def check_memory(spec: RunSpec, model: torch.nn.Module, device: torch.device, li
         if spec.kind == "driver":
             out = {k: v.float() for k, v in model(batch).items()}
             loss, _ = driver_loss(out, batch, t.waypoint_weight, t.control_weight, t.uncertainty_weight,
-                                  t.keyframe_weight, t.affordance_weight)
+                                  t.keyframe_weight, t.affordance_weight, t.reacting_weight)
         else:
             loss, _ = model(batch)
     loss.backward()

@@ -87,6 +87,9 @@ class TrainConfig:
     # many times (1: every row alike), against the copycat problem
     keyframe_weight: float = 1.0
     affordance_weight: float = 0.5  # the driver's loss, with encoder.affordance_head: + this × (CE + BCE) of its labels
+    # The driver's L1s count a row where the expert's speed is bound by what it reacts to (a red or yellow light, a
+    # stop sign, a yield, a lead: facts.cause) this many times (1: every row alike); with keyframe_weight, both
+    reacting_weight: float = 1.0
     # fp32, or bf16 autocast (the trained weights, their gradients and AdamW stay fp32; a LoRA run holds its frozen
     # LM in bf16)
     precision: str = "fp32"
@@ -160,7 +163,7 @@ class Preset:
                                 ("grad_clip", 0.0, 1e6), ("augment_deg", 0.0, 180.0), ("rl_weight", 0.0, 1e6),
                                 ("rl_clip", 0.0, 10.0), ("waypoint_weight", 0.0, 1e6), ("control_weight", 0.0, 1e6),
                                 ("uncertainty_weight", 0.0, 1e6), ("keyframe_weight", 1.0, 1e6),
-                                ("affordance_weight", 0.0, 1e6)):
+                                ("affordance_weight", 0.0, 1e6), ("reacting_weight", 1.0, 1e6)):
             v = getattr(t, name)
             strict = name in ("lr", "grad_clip", "rl_clip")
             ok = math.isfinite(v) and (v > low if strict else v >= low) and v <= high
