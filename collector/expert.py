@@ -152,14 +152,12 @@ class ExpertDecision:
     should_brake: bool = False
     blocker_id: str = ""  # the actor the expert yields to or follows
     aim: tuple[float, float] = (0.0, 0.0)  # [m] aim point in the ego frame
-    cause: str = "lane"  # what bounds the target speed: one of CAUSES
+    cause: str = "lane"  # what bounds the target speed: one of definitions.CAUSES
     cause_distance: float | None = None  # [m] front bumper to where that cause applies (None for the lane)
     emergency: bool = False  # braking harder than HARSH_DECEL because a constraint left no comfortable stop
 
 
 # What can bound the expert's target speed (the descriptor says why the car acts as it does from these).
-CAUSES = ("lane", "turn_left", "turn_right", "red_light", "yellow_light", "stop_sign", "follow", "yield", "goal",
-          "overtake")
 
 
 @dataclass
@@ -168,7 +166,7 @@ class _Constraint:
     reason: str
     kind: str = ""  # hazard class: cruise, red_light, stop_sign, vehicle, pedestrian, goal
     actor: str = ""
-    cause: str = "lane"  # one of CAUSES
+    cause: str = "lane"  # one of definitions.CAUSES
     distance: float | None = None  # [m] from the front bumper
     stop_in: float | None = None  # [m] the distance the target speed was planned over (to end_speed)
     end_speed: float = 0.0  # [m/s]

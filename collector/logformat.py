@@ -215,7 +215,7 @@ class ExpertFrame:
     target_speed: float  # [m/s]
     blocker_id: str  # the actor it follows or yields to ("" if none)
     aim: XY  # [m] ego frame, its aim point
-    cause: str  # what bounds the target speed (expert.CAUSES)
+    cause: str  # what bounds the target speed (definitions.CAUSES)
     emergency: bool  # braking past the comfortable bound
     # Steer, throttle, brake: its own, whoever drives. Appended within version 2 (the shipped sample log predates
     # it), so a log without it reads as [].
@@ -481,7 +481,7 @@ class Frame:
     objects: list[ObjectFrame]
     affordances: Affordances
     reason: str  # the expert's own note on its binding constraint (the descriptor writes its reasons from `cause`)
-    cause: str  # what bounds the expert's target speed (expert.CAUSES)
+    cause: str  # what bounds the expert's target speed (definitions.CAUSES)
     cause_distance: float | None  # [m] front bumper to where the cause applies, as the expert planned it
     blocker_id: str  # the actor the expert follows or yields to ("" if none)
     waypoints: list[list[float]]  # 4 future ego positions at 0.5 s spacing, ego frame [m]

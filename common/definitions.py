@@ -30,6 +30,11 @@ def light_colour(sumo_state: str) -> str | None:
     return SUMO_LIGHT_COLOUR.get(sumo_state)
 
 
+# What bounds the expert's target speed (its decision's `cause`, the facts' `cause`): shared by the collector, the
+# descriptor and the trainer's auxiliary labels.
+CAUSES = ("lane", "turn_left", "turn_right", "red_light", "yellow_light", "stop_sign", "follow", "yield", "goal",
+          "overtake")
+
 # Route commands: CARLA's RoadOption values.
 COMMANDS = {
     "void": -1,

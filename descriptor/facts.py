@@ -99,7 +99,7 @@ class Facts:
     brake: float = 0.0
     target_speed: float = 0.0  # [m/s]
     action: str = "keep"  # one of ACTIONS, from the controls
-    cause: str = "lane"  # what bounds the expert's speed (collector.expert.CAUSES)
+    cause: str = "lane"  # what bounds the expert's speed (definitions.CAUSES)
     cause_id: str | None = None  # the object the cause is about (follow, yield), if it is described
     goal_distance: float | None = None  # [m] front bumper to the route's end, when the goal is the cause
     reason: str = ""  # action:cause, e.g. "brake:red_light" (the text is the template's)

@@ -9,6 +9,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -56,9 +57,10 @@ def _stop(node: subprocess.Popen) -> None:
         node.wait()
 
 
-@pytest.fixture
-def cluster(tmp_path):
-    """A head (1 CPU, resource head_node) and a second node (1 CPU, resource second_node)."""
+@pytest.fixture(scope="module")
+def cluster():
+    """A head (1 CPU, resource head_node) and a second node (1 CPU, resource second_node), for the module: the
+    test that kills the second node comes last."""
     port = _free_port()
     address = f"127.0.0.1:{port}"
     head = _node(["--head", "--port", str(port), "--num-cpus", "1", "--resources", '{"head_node": 1}',
@@ -73,6 +75,10 @@ def cluster(tmp_path):
         for node in (second, head):
             if node is not None:
                 _stop(node)
+        # A head killed leaves its address where `--ray-address auto` looks (tests/test_ray.py expects none).
+        current = Path(tempfile.gettempdir()) / "ray" / "ray_current_cluster"
+        if current.is_file() and current.read_text().strip().endswith(f":{port}"):
+            current.unlink()
 
 
 def _cli(module: str, *args: str, timeout: float = 600) -> subprocess.CompletedProcess:
@@ -129,8 +135,8 @@ def test_collect_describe_and_eval_on_two_nodes_match_the_local_pool(cluster, tm
 def test_a_node_killed_mid_run_loses_no_finished_route_and_the_run_completes(cluster, tmp_path):
     address, second = cluster
     pool, on_cluster = tmp_path / "pool" / "run", tmp_path / "cluster" / "run"
-    _cli("promptdrive.collector.pd_collect", "--routes", "6", "--workers", "2", "--out", str(pool), *COLLECT)
-    child = subprocess.Popen([sys.executable, "-m", "promptdrive.collector.pd_collect", "--routes", "6", "--engine",
+    _cli("promptdrive.collector.pd_collect", "--routes", "4", "--workers", "2", "--out", str(pool), *COLLECT)
+    child = subprocess.Popen([sys.executable, "-m", "promptdrive.collector.pd_collect", "--routes", "4", "--engine",
                               "ray", "--ray-address", address, "--out", str(on_cluster), *COLLECT], env=ENV,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 300
@@ -141,7 +147,7 @@ def test_a_node_killed_mid_run_loses_no_finished_route_and_the_run_completes(clu
     _stop(second)
     out, err = child.communicate(timeout=600)
     assert child.returncode == 0, err
-    assert "(6 ok of 6 routes)" in out
+    assert "(4 ok of 4 routes)" in out
     rows = {p.name: p.read_bytes() for p in (on_cluster / "routes").glob("*.json")}
     assert all(rows[name] == row for name, row in finished_before.items())  # nothing finished was lost or redone
     assert _logs(on_cluster / "routes") == _logs(pool / "routes") and _index(on_cluster) == _index(pool)

@@ -19,9 +19,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import torch
 from promptdrive.common import storage
-from promptdrive.common.definitions import N_WAYPOINTS, STOPPED_SPEED, WAYPOINT_DT
+from promptdrive.common.definitions import CAUSES, N_WAYPOINTS, STOPPED_SPEED, WAYPOINT_DT
 from promptdrive.common.errors import PromptDriveError
-from promptdrive.collector.expert import CAUSES
 from promptdrive.collector.sensors.codecs import (
     BevGrid, CalibrationError, CameraLayout, LidarSpec, bev, decode_jpeg, decode_ranges, points_from_ranges,
     range_image,
