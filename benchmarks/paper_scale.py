@@ -95,7 +95,7 @@ def main() -> None:
     ]
     frames = sum(json.loads((root / "corpus" / "info.json").read_text())["counts"].values())
     scale = 1000 / args.routes
-    print("\n| stage | wall [s] | CPU [s] | CPU-s per 1000 routes | wall per 1000 routes [min] | frames/s per core |")
+    print("\n| stage | wall [s] | CPU [s] | CPU-s per 1000 routes | wall per 1000 routes [min] | frames per CPU-s |")
     print("|---|---|---|---|---|---|")
     for s in stages:
         print(f"| {s['stage']} | {s['wall_s']:.1f} | {s['cpu_s']:.1f} | {s['cpu_s'] * scale:.0f} | "

@@ -157,9 +157,6 @@ class ExpertDecision:
     emergency: bool = False  # braking harder than HARSH_DECEL because a constraint left no comfortable stop
 
 
-# What can bound the expert's target speed (the descriptor says why the car acts as it does from these).
-
-
 @dataclass
 class _Constraint:
     target: float  # [m/s]

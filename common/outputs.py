@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .errors import PromptDriveError
+from .storage import is_remote
 
 
 NAME_SLACK = 24  # bytes a temporary name may add to an output's name (".partial", ".tmp-<pid>")
@@ -44,7 +45,7 @@ def claim_output(out: str | Path, kind: OutputKind, inputs: dict[str, str | Path
     _check_name_length(out, absolute, flag)  # first: a name over the limit makes every later stat() raise
     real = absolute.resolve()
     for what, path in (inputs or {}).items():
-        if path is None or str(path).startswith("s3://"):  # an object store's input is no folder here
+        if path is None or is_remote(path):  # an object store's input is no folder here
             continue
         source = Path(path).resolve()
         if real == source:
@@ -81,7 +82,7 @@ def claim_output_file(out: str | Path, inputs: dict[str, str | Path], flag: str,
     _check_name_length(out, absolute, flag)
     real = absolute.resolve()
     for what, path in inputs.items():
-        if str(path).startswith("s3://"):
+        if is_remote(path):
             continue
         source = Path(path).resolve()
         if real == source or source in real.parents:

@@ -13,9 +13,10 @@ import hashlib
 from pathlib import Path
 
 from .errors import PromptDriveError
+from .hashing import sha256_of
 
 SCHEMES = ("s3://",)
-CHUNK = 8 << 20  # [bytes] read at a time when hashing
+CHUNK = 8 << 20  # [bytes] read at a time (hashing an object, uploading a file)
 
 _filesystems: dict[str, object] = {}  # per process and bucket: pyarrow's S3 file system (a client each)
 
@@ -99,12 +100,9 @@ def read_bytes(path: str | Path) -> bytes:
 
 def sha256(path: str | Path) -> str:
     """The sha256 of a file or object, streamed."""
-    digest = hashlib.sha256()
     if not is_remote(path):
-        with open(path, "rb") as f:
-            while block := f.read(CHUNK):
-                digest.update(block)
-        return digest.hexdigest()
+        return sha256_of(Path(path))
+    digest = hashlib.sha256()
     filesystem, key = _split(path)
     try:
         with filesystem.open_input_stream(key) as source:

@@ -88,12 +88,13 @@ def export(kind: str, corpus: str | Path, out: str | Path, quiet: bool = False, 
     try:
         written = _WRITERS[kind](corpus, info, tmp, bar, **options)
         bar.close()
-        (tmp / TEMPORARY_MARK).unlink()
+        # What a rebuild in place may replace; anything else is kept.
+        contents = [name for name in files_under(tmp) if name != TEMPORARY_MARK]
         meta = {"format": EXPORT_FORMAT, "kind": kind, "version": EXPORT_VERSION, "promptdrive": __version__,
-                "corpus": _corpus_record(corpus, info), **written,
-                "contents": files_under(tmp)}  # what a rebuild in place may replace; anything else is kept
+                "corpus": _corpus_record(corpus, info), **written, "contents": contents}
         (tmp / EXPORT_FILE).write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
         kept = keep_foreign_files(out, tmp, _owned_by_export(out, tmp), flag="OUT") if out.is_dir() else []
+        (tmp / TEMPORARY_MARK).unlink()
         _replace(tmp, out)
         if kept:
             print(f"pd-export: {foreign_note(out, kept)}", file=sys.stderr)

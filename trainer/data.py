@@ -345,7 +345,7 @@ def decode_row(row: dict, lidar_input: str, geometry: CorpusGeometry, degrees: f
     out["uncertainty"] = np.float32(-1 if row.get("error") is None else row["error"])
     if "facts" in row:
         out["cause"], out["affordances"] = affordance_labels(row["facts"])
-        out["reacting"] = np.float32(row["facts"] is not None and row["facts"].get("cause") in REACTING_CAUSES)
+        out["reacting"] = np.float32(out["cause"] >= 0 and AFFORDANCE_CAUSES[out["cause"]] in REACTING_CAUSES)
     for key in ("system", "prompt", "target", "facts"):
         if key in row:
             out[key] = row[key]

@@ -533,7 +533,8 @@ def evaluate(spec: RunSpec, model: torch.nn.Module, device: torch.device, lidar_
             with scale.autocast(device, cfg.precision):
                 out = {k: v.float() for k, v in model(batch).items()}
             # Unweighted: validation figures compare across keyframe weights.
-            loss, parts = driver_loss(out, batch, cfg.waypoint_weight, cfg.control_weight, cfg.uncertainty_weight)
+            loss, parts = driver_loss(out, batch, cfg.waypoint_weight, cfg.control_weight, cfg.uncertainty_weight,
+                                      affordance_weight=cfg.affordance_weight)
             labelled = batch["uncertainty"] >= 0
             said, truth = out["uncertainty_logit"][labelled] > 0, batch["uncertainty"][labelled] > 0.5  # p >= 0.5
             hits["tp"] += int((said & truth).sum())
