@@ -36,6 +36,7 @@ AIM_DISTANCE_MIN = 2.0  # [m] look-ahead of the aim point at rest (the expert's 
 AIM_TIME = 0.3  # [s] the look-ahead grows with speed
 STEER_ANGLE_SCALE = 90.0  # [deg] the aim angle that steers fully
 MIN_PLAN_LENGTH = 0.3  # [m] a plan shorter than this has no direction: steer straight
+MIN_RETIMED_PATH = 1.0  # [m] a path shorter than this is not re-timed along (plan_at_speed: the target's direction)
 BRAKE_HORIZON = 0.75  # [s] the brake reaches the desired speed in this (the time of |w0 − w1|'s midpoint)
 FULL_BRAKE_DECEL = 8.0  # [m/s^2] the car's deceleration at full brake (collector/vehicle_model.MAX_DECEL; tested)
 FULL_THROTTLE_ACCEL = 3.5  # [m/s^2] its acceleration from rest at full throttle (vehicle_model.MAX_ACCEL; tested)
@@ -108,6 +109,26 @@ def capped_plan(waypoints, speed: float) -> list[tuple[float, float]]:
         j = min(int(np.searchsorted(along, reach)), len(steps) - 1)
         share = (reach - (along[j] - steps[j])) / max(float(steps[j]), 1e-9)
         out.append(tuple(map(float, path[j] + share * (path[j + 1] - path[j]))))
+    return out
+
+
+def plan_at_speed(waypoints, speed: float, direction) -> list[tuple[float, float]]:
+    """The plan along the same path at `speed` [m/s]: waypoint k (k + 1) · speed · WAYPOINT_DT along the polyline
+    car → w0 → … (extended along its last segment), so that the controller drives the path at that speed; where the
+    path is shorter than MIN_RETIMED_PATH (a plan at a standstill has no direction to speak of), along `direction`
+    (a unit vector, ego frame); a hold (every waypoint on the car) under BRAKE_SPEED. How a driver that predicts its
+    speed apart from its path (a target-speed head) is driven."""
+    wp = np.asarray(waypoints, dtype=np.float64).reshape(-1, 2)
+    if speed < BRAKE_SPEED:
+        return [(0.0, 0.0)] * len(wp)
+    path = np.vstack([np.zeros((1, 2)), wp])
+    steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    heading = np.asarray(direction, dtype=np.float64)
+    out = []
+    for k in range(len(wp)):
+        reach = (k + 1) * speed * WAYPOINT_DT
+        point = aim_point(path, steps, reach) if steps.sum() >= MIN_RETIMED_PATH else None
+        out.append(tuple(map(float, point if point is not None else reach * heading)))
     return out
 
 

@@ -74,6 +74,23 @@ FAULTS = frozenset(k.name for k in INFRACTIONS.values() if k.fault)
 LEADERBOARD_NAMES = {k.name: k.leaderboard for k in INFRACTIONS.values()}
 
 
+class StandingClock:
+    """Seconds the car has stood still (under STANDING_SPEED, as the expert's stop-sign wait counts) up to now, 0
+    while it moves: what a car knows of its own recent past. The corpus's `stood_s` column and a driver's input in
+    closed loop come from the same clock."""
+
+    def __init__(self) -> None:
+        self.since: float | None = None
+
+    def update(self, time: float, speed: float) -> float:
+        if speed >= STANDING_SPEED:
+            self.since = None
+            return 0.0
+        if self.since is None:
+            self.since = time
+        return time - self.since
+
+
 def sample_id(run: str, route: int, index: int) -> str:
     """A frame's id in every corpus and mined table: run / route / frame index."""
     return f"{run}/{route:05d}/{index:05d}"

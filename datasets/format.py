@@ -31,7 +31,7 @@ from promptdrive.common.hashing import sha256_of
 # 3.0: tasks 2 and 3 from the base model's error data: a frame may have several rows (one per task; sample_id is
 #      the frame's, (sample_id, task) the row's); `uncertainty` became `error`, with `error_rule`, `proposal` and
 #      `deviations` beside it.
-CORPUS_VERSION = "4.1"
+CORPUS_VERSION = "4.2"
 CORPUS_FORMAT = "promptdrive-corpus"  # info.json's "format": what marks a folder as a corpus
 INFO_FILE = "info.json"
 CARD_FILE = "README.md"
@@ -104,10 +104,11 @@ SCHEMA = pa.schema([
     ("proposal", PROPOSAL),  # what the base model proposed at this frame
     ("deviations", DEVIATIONS),  # how far the proposal is from the expert
     ("instruction", INSTRUCTION),  # 4.1: the instruction in force (pd-describe --instructions), null elsewhere
+    ("stood_s", _F32),  # 4.2: [s] how long the ego had stood still at this frame (0 while it moves)
 ])
 # Columns a newer minor added: a corpus of an older minor of the same major lacks them, and its rows read as if
 # they were null.
-MINOR_COLUMNS = {"instruction": "4.1"}
+MINOR_COLUMNS = {"instruction": "4.1", "stood_s": "4.2"}
 
 
 class ColumnDoc(NamedTuple):
@@ -175,6 +176,9 @@ COLUMN_DOCS: dict[str, ColumnDoc] = {
     "prev_steer": ColumnDoc("", _CTRL, "", "the steer applied at the previous 20 Hz tick (0 at the first)"),
     "prev_throttle": ColumnDoc("", "[0, 1]", "", "the throttle applied at the previous tick"),
     "prev_brake": ColumnDoc("", "[0, 1]", "", "the brake applied at the previous tick"),
+    "stood_s": ColumnDoc("", "s", "", "how long the ego had stood still (under 0.1 m/s) at this frame, 0 while it "
+                         "moves; self status (common.definitions.StandingClock), never a label; null in corpora "
+                         "older than 4.2"),
     "facts": ColumnDoc("", "", "", "what the templates read (its fields below)"),
     "system": ColumnDoc("", "", "", "the system text"),
     "prompt": ColumnDoc("", "", "", "the prompt, `<mm_tokens>` where the sensor tokens go"),

@@ -42,7 +42,7 @@ from promptdrive.collector.logformat import DAGGER_LABELS, Frame
 from promptdrive.common import storage
 from promptdrive.common.outputs import OutputKind, claim_output, keep_foreign_files
 from promptdrive.collector.reader import LogError, RouteLog
-from promptdrive.common.definitions import COMMAND_NAMES, N_WAYPOINTS, WAYPOINT_DT
+from promptdrive.common.definitions import COMMAND_NAMES, N_WAYPOINTS, WAYPOINT_DT, StandingClock
 from promptdrive.collector.sensors.codecs import (
     BevGrid, CalibrationError, CameraLayout, LidarSpec, bev_from_range_cm,
 )
@@ -418,8 +418,10 @@ def describe_log(job: tuple) -> dict:
             rows = []
             in_force = episodes_in_force(log, renderer, sampling.instruction_seed, sampling.mislead_share,
                                          record["instructions"]) if sampling.instructions else {}
+            clock = StandingClock()  # over every frame of the log, the ones not kept too
             for frame in log.frames(sensors=False):  # the parent copies them from the log (full_batches)
                 facts = facts_of(frame)
+                stood = clock.update(frame.time, frame.ego.speed)
                 record["perturbed"] += frame.perturbed
                 if frame.perturbed and sampling.perturbed == "drop":
                     continue
@@ -434,7 +436,7 @@ def describe_log(job: tuple) -> dict:
                     counted = record["instructions"]["rows"]
                     counted[said.instruction.kind] = counted.get(said.instruction.kind, 0) + 1
                 rows.append(corpus_row(frame, facts, text, split, log.has_sensors, mined=mined, log=log_name,
-                                       said=said))
+                                       said=said, stood=stood))
                 record["task_rows"]["1"] += 1
                 if mined is not None:
                     counts = record["error_counts"]
@@ -442,7 +444,8 @@ def describe_log(job: tuple) -> dict:
                     counts["error_frames"] += mined.error
                     for task in sampling.mix.tasks_of(facts.sample_id, mined.error, mined.proposal.disagreement):
                         text = renderer.render_task(facts, task, mined.proposal, mined.fired)
-                        rows.append(corpus_row(frame, facts, text, split, log.has_sensors, task, mined, log_name))
+                        rows.append(corpus_row(frame, facts, text, split, log.has_sensors, task, mined, log_name,
+                                               stood=stood))
                         record["task_rows"][str(task)] += 1
                         counts["error_rows" if mined.error else "keep_rows"] += 1
                 record["sensor_frames"] += log.has_sensors
@@ -530,9 +533,9 @@ PART_SCHEMA = pa.schema([f for f in SCHEMA if f.name not in SENSOR_COLUMNS] + [(
 
 
 def corpus_row(frame: Frame, facts: Facts, text: Rendered, split: str, has_sensors: bool, task: int = TASK_DRIVE,
-               mined: MinedFrame | None = None, log: str = "", said=None) -> dict:
+               mined: MinedFrame | None = None, log: str = "", said=None, stood: float = 0.0) -> dict:
     """One row of a frame, by column name (PART_SCHEMA: the sensor columns come from the log, see full_batches):
-    its task's text, and the frame's error data when it was mined."""
+    its task's text, the frame's error data when it was mined, and `stood` [s] the car had stood still."""
     e = frame.ego
     facts_col = dict(facts.__dict__)  # the struct takes the FACTS fields and leaves the rest
     facts_col["objects"] = [o.__dict__ for o in facts.objects]
@@ -553,6 +556,7 @@ def corpus_row(frame: Frame, facts: Facts, text: Rendered, split: str, has_senso
         "template_hash": _combined_hash(text.template_hashes),
         **(mined.columns() if mined is not None else _NOT_MINED),
         "instruction": said.column() if said is not None else None,
+        "stood_s": stood,
     }
 
 

@@ -11,10 +11,12 @@ from pathlib import Path
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
+
 from promptdrive.collector.agent import Agent, AgentOutput, Observation, SparsePlan
 from promptdrive.collector.world import Control
 from promptdrive.common.controller import WaypointController
-from promptdrive.common.definitions import live_sample_id
+from promptdrive.common.definitions import StandingClock, live_sample_id
 from promptdrive.common.errors import PromptDriveError
 
 class AgentProblem(PromptDriveError, ValueError):
@@ -164,22 +166,51 @@ class DriverAgent:
         self.geometry = agent_geometry(state)
         self.checkpoint = str(path)
         self.controller = WaypointController()
+        self.clock = StandingClock()
+        self.odometer, self.last_time, self.go_from = 0.0, None, None
 
     def setup(self, plan: SparsePlan) -> None:
         self.geometry = agent_geometry(self.state, plan.calibration)
         self.controller = WaypointController()
+        self.clock = StandingClock()
+        self.odometer, self.last_time, self.go_from = 0.0, None, None  # [m], [s], [m] (_past_stop_sign)
 
     def predict(self, obs: Observation) -> tuple[list, Control, float]:
-        """(its waypoints, its control head's control, its uncertainty): what pd-mine records of it."""
+        """(the waypoints it drives, its control head's control, its uncertainty): what pd-mine records of it."""
         import torch
 
-        batch = observation_batch(obs, self.preset, self.geometry, self.device)
+        from promptdrive.trainer.driver import driven_plan
+
+        stood = self.clock.update(obs.time, obs.speed)
+        batch = observation_batch(obs, self.preset, self.geometry, self.device, stood=stood)
         with torch.no_grad():
             out = self.model(batch)
         self.outputs = out  # all of its heads' (driver+guard reads the affordances)
-        waypoints = [tuple(map(float, p)) for p in out["waypoints"][0].cpu().numpy()]
+        go_on = np.array([self._past_stop_sign(obs, stood)])
+        waypoints = [tuple(map(float, p)) for p in driven_plan(out, batch, go_on)[0]]
         own = Control(*map(float, out["controls"][0].cpu().numpy())).clipped()
         return waypoints, own, float(torch.sigmoid(out["uncertainty_logit"][0]))
+
+    def _past_stop_sign(self, obs: Observation, stood: float) -> bool:
+        """Whether a hold is over because a stop sign's stop is: once the car has stood STOP_SIGN_WAIT where its
+        cause head blames a stop sign, for STOP_SIGN_GO_M of driving a target-speed hold blamed on the sign is not
+        taken. One frame cannot tell a stop sign's wait from its end (the car stands at the same line, and the
+        expert's own rule counts the time stood, collector/expert.py); where the head blames anything else, the
+        hold stands."""
+        from promptdrive.collector.expert import STOP_SIGN_WAIT
+        from promptdrive.trainer.data import AFFORDANCE_CAUSES
+
+        dt = 0.0 if self.last_time is None else max(obs.time - self.last_time, 0.0)
+        self.last_time = obs.time
+        self.odometer += obs.speed * dt
+        if "cause_logits" not in self.outputs:
+            return False
+        blames_sign = AFFORDANCE_CAUSES[int(self.outputs["cause_logits"][0].argmax())] == "stop_sign"
+        if self.go_from is not None and self.odometer - self.go_from > STOP_SIGN_GO_M:
+            self.go_from = None
+        if self.go_from is None and blames_sign and stood >= STOP_SIGN_WAIT:
+            self.go_from = self.odometer
+        return self.go_from is not None and blames_sign
 
     def act(self, obs: Observation) -> AgentOutput:
         waypoints, own, uncertainty = self.predict(obs)
@@ -297,6 +328,7 @@ class _Line:
     given_up: bool = False  # stopped for (or too late for): not held again until LINE_REARM_S unseen
 
 
+STOP_SIGN_GO_M = 5.0  # [m] a driver that stood its stop at a sign goes on this far before the sign holds it again
 LINE_ERROR_M = 1.5  # [m] a line is stopped at this much short of where the head puts it (its error: ~0.3-1 m)
 LINE_REARM_S = 2.0  # [s] the head's flag off this long: the next light or sign seen is a new one
 LINE_PASSED_M = 3.0  # [m] past where the line was held: it is behind
@@ -372,9 +404,10 @@ def agent_geometry(state: dict, calibration: dict | None = None):
     return geometry
 
 
-def observation_batch(obs: Observation, preset, geometry, device) -> dict:
+def observation_batch(obs: Observation, preset, geometry, device, stood: float = 0.0) -> dict:
     """One observation as the trainer's batch of one row (the corpus row a frame would have become, without its
-    labels), decoded with `geometry` (agent_geometry), on `device`: what the driver and the LM's encoder read."""
+    labels), decoded with `geometry` (agent_geometry), on `device`: what the driver and the LM's encoder read.
+    `stood` [s]: how long the car has stood still (a StandingClock's)."""
     import torch
 
     from promptdrive.trainer.data import collate, decode_row
@@ -388,6 +421,6 @@ def observation_batch(obs: Observation, preset, geometry, device) -> dict:
            "far_target": list(obs.target_point), "waypoints_valid": 0, "speed": obs.speed,
            "command": obs.command, "steer": 0.0, "throttle": 0.0, "brake": 0.0, "error": None,
            "prev_steer": obs.last_control.steer, "prev_throttle": obs.last_control.throttle,
-           "prev_brake": obs.last_control.brake}
+           "prev_brake": obs.last_control.brake, "stood_s": stood, "target_speed": 0.0}
     batch = collate([decode_row(row, preset.encoder.lidar_input, geometry, 0.0)])
     return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}

@@ -56,7 +56,8 @@ def offline_metrics(ckpt: str, data: Path, split: str = "validation", max_rows: 
                     batch_size: int = 16) -> dict:
     import torch
 
-    from promptdrive.trainer.data import DRIVER_COLUMNS, DRIVER_TASKS, CorpusStream, verified_corpus
+    from promptdrive.trainer.data import DRIVER_TASKS, CorpusStream, driver_columns, verified_corpus
+    from promptdrive.trainer.driver import driven_plan
 
     from .agents import DriverAgent
 
@@ -66,7 +67,8 @@ def offline_metrics(ckpt: str, data: Path, split: str = "validation", max_rows: 
 
     agent = DriverAgent(ckpt, device)
     stops = StopCounts()
-    stream = CorpusStream(data, split, DRIVER_COLUMNS, batch_size, 0, 0.0, agent.preset.encoder.lidar_input,
+    encoder = agent.preset.encoder
+    stream = CorpusStream(data, split, driver_columns(encoder), batch_size, 0, 0.0, encoder.lidar_input,
                           infinite=False, workers=0, tasks=DRIVER_TASKS)  # a frame once, by its task-1 row
     preds: dict[str, list[np.ndarray]] = {}
     labels, controls, true_controls = [], [], []
@@ -83,9 +85,9 @@ def offline_metrics(ckpt: str, data: Path, split: str = "validation", max_rows: 
                             ("cv_target", batch["prior"].numpy()), ("cv_route", batch["route_prior"].numpy()),
                             ("stop", np.zeros((len(speed), 4, 2)))):
                 preds.setdefault(name, []).append(p[valid])
-            driver_waypoints, true_c = out["waypoints"].cpu().numpy(), batch["controls"].numpy()
+            driver_waypoints, true_c = driven_plan(out, batch), batch["controls"].numpy()
             for k in np.flatnonzero(speed[:, 0] < STOPPED_SPEED):
-                # Its waypoints through a fresh PID, as pd-mine reads its action (closed loop adds the history).
+                # The plan it drives through a fresh PID, as pd-mine reads its action (closed loop adds the history).
                 _, throttle, brake = WaypointController().control(driver_waypoints[k], float(speed[k, 0]))
                 stops.add(StopCounts.kind(true_c[k, 1], true_c[k, 2]), throttle, brake)
             labels.append(batch["waypoints"].numpy()[valid])

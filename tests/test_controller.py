@@ -172,3 +172,42 @@ def test_a_capped_plan_keeps_the_path_and_slows_it():
     assert np.linalg.norm(capped[1] - capped[0]) / WAYPOINT_DT == pytest.approx(2.0, abs=0.05)
     _, throttle, brake = WaypointController().control(capped.tolist(), 8.0)
     assert brake > 0.0 and throttle == 0.0  # at 8 m/s against a 2 m/s plan
+
+
+def test_a_plan_at_a_speed_keeps_the_path_and_spaces_it_by_that_speed():
+    """A driver with a target-speed head drives its path at the head's speed: every waypoint on the path's polyline
+    (extended along its last segment), k + 1 steps of speed · WAYPOINT_DT along it, faster or slower than the plan
+    was; a path too short to have a direction (the plan at a standstill) is driven along the given one; under the
+    brake speed it holds."""
+    from promptdrive.collector.geometry import point_segment_distance
+    from promptdrive.common.controller import BRAKE_SPEED, MIN_RETIMED_PATH, plan_at_speed
+
+    turn = [(3.0, 0.5), (5.5, 2.0), (7.0, 4.5), (7.5, 7.5)]
+    path = np.vstack([np.zeros((1, 2)), np.array(turn)])
+    lengths = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    for speed in (2.0, 4.0):  # 1 m and 2 m per step: both inside the path's 10.9 m
+        plan = np.array(plan_at_speed(turn, speed, (1.0, 0.0)))
+        for k, p in enumerate(plan):
+            dist, t = point_segment_distance(p, path[:-1], path[1:])
+            leg = int(np.argmin(dist))
+            assert dist[leg] < 1e-9
+            assert lengths[:leg].sum() + t[leg] * lengths[leg] == pytest.approx((k + 1) * speed * WAYPOINT_DT)
+        assert WaypointController().control(plan.tolist(), 0.0)[1] > 0.0  # from rest: throttle
+    # Faster than the path is long: on along its last segment.
+    fast = np.array(plan_at_speed(turn, 8.0, (1.0, 0.0)))
+    last = (path[-1] - path[-2]) / lengths[-1]
+    assert np.allclose(fast[-1], path[-1] + (4 * 8.0 * WAYPOINT_DT - lengths.sum()) * last)
+    # A standing plan (the path shorter than MIN_RETIMED_PATH): along the direction given, here 45° left.
+    direction = (math.sqrt(0.5), math.sqrt(0.5))
+    short = [(0.1 * MIN_RETIMED_PATH, 0.0)] * N_WAYPOINTS
+    along = np.array(plan_at_speed(short, 2.0, direction))
+    assert np.allclose(along, [((k + 1) * direction[0], (k + 1) * direction[1]) for k in range(N_WAYPOINTS)])
+    assert plan_at_speed(turn, 0.5 * BRAKE_SPEED, (1.0, 0.0)) == [(0.0, 0.0)] * N_WAYPOINTS
+
+
+def test_the_standing_clock_counts_only_the_time_stood():
+    from promptdrive.common.definitions import STANDING_SPEED, StandingClock
+
+    clock = StandingClock()
+    speeds = [3.0, 0.5 * STANDING_SPEED, 0.0, 0.0, 2.0, 0.0]
+    assert [clock.update(0.5 * k, v) for k, v in enumerate(speeds)] == [0.0, 0.0, 0.5, 1.0, 0.0, 0.0]

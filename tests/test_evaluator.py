@@ -371,6 +371,47 @@ def test_the_guard_stops_at_the_lines_the_drivers_head_sees():
                                           compass=0.0)) == []
 
 
+def test_a_driver_that_stood_its_stop_at_a_sign_goes_on_for_a_while():
+    """A target-speed head cannot tell a stop sign's wait from its end in one frame: once the car has stood
+    STOP_SIGN_WAIT where the cause head blames a sign, a hold blamed on the sign is not taken for STOP_SIGN_GO_M;
+    one blamed on anything else stands."""
+    import torch
+
+    from promptdrive.collector.agent import Observation
+    from promptdrive.collector.expert import STOP_SIGN_WAIT
+    from promptdrive.collector.world import Control
+    from promptdrive.evaluator.agents import STOP_SIGN_GO_M, DriverAgent
+    from promptdrive.trainer.data import AFFORDANCE_CAUSES
+
+    agent = DriverAgent.__new__(DriverAgent)  # its stop-sign memory alone, without a model
+    agent.odometer, agent.last_time, agent.go_from = 0.0, None, None
+
+    def go_on(time, speed, stood, cause="stop_sign"):
+        logits = torch.full((1, len(AFFORDANCE_CAUSES)), -5.0)
+        logits[0, AFFORDANCE_CAUSES.index(cause)] = 5.0
+        agent.outputs = {"cause_logits": logits}
+        return agent._past_stop_sign(Observation(time=time, speed=speed, last_control=Control(0.0, 0.0, 0.0),
+                                                 command="follow_lane", target_point=(50.0, 0.0), gps=(0.0, 0.0),
+                                                 compass=0.0), stood)
+
+    assert not go_on(0.0, 0.0, 0.5 * STOP_SIGN_WAIT)
+    assert not go_on(0.1, 0.0, STOP_SIGN_WAIT, cause="red_light")  # a red light's hold stands, however long
+    assert go_on(0.2, 0.0, STOP_SIGN_WAIT)
+    assert not go_on(0.3, 0.0, STOP_SIGN_WAIT, cause="follow")  # a lead ahead holds it meanwhile
+    time = 0.3
+    while agent.odometer < STOP_SIGN_GO_M - 0.5:  # driving off at 2 m/s past the sign the head still sees
+        time += 0.1
+        assert go_on(time, 2.0, 0.0)
+    for _ in range(5):
+        time += 0.1
+        go_on(time, 2.0, 0.0)
+    assert not go_on(time + 0.1, 2.0, 0.0)  # STOP_SIGN_GO_M on: the next sign holds it again
+    agent.outputs = {}
+    assert not agent._past_stop_sign(Observation(time=time + 1, speed=0.0, last_control=Control(0.0, 0.0, 0.0),
+                                                 command="follow_lane", target_point=(50.0, 0.0), gps=(0.0, 0.0),
+                                                 compass=0.0), 5.0)  # no cause head: nothing to release
+
+
 @pytest.mark.slow
 def test_the_guard_slows_a_plan_that_brakes_for_nothing_where_the_lidar_sees_something(tmp_path):
     """driver+guard's layer (the `rule` floor's LiDAR brake) under a plan blind to what is ahead, on grid-v1's

@@ -811,3 +811,80 @@ def test_an_lm_starts_from_a_trained_drivers_encoder_frozen_or_tuned(corpus, tmp
     assert main(["driver", "--data", str(corpus), "--out", str(tmp_path / "d2"), "--steps", "1", "--quiet",
                  "--workers", "0", "--encoder-from", str(driver)]) == 2
     assert "only an lm starts from a driver's encoder" in capsys.readouterr().err
+
+
+def test_target_speed_classes_are_two_hot_and_their_expectation_is_the_speed():
+    from promptdrive.trainer.driver import TARGET_SPEED_BINS, target_speed_classes
+
+    speeds = torch.tensor([0.0, 1.0, 7.5, 14.0, 20.0, -1.0])
+    classes = target_speed_classes(speeds)
+    assert torch.allclose(classes.sum(1), torch.ones(6))
+    assert ((classes > 0).sum(1) <= 2).all()
+    expected = classes @ torch.tensor(TARGET_SPEED_BINS)
+    assert torch.allclose(expected, torch.tensor([0.0, 1.0, 7.5, 14.0, 14.0, 0.0]))  # clipped to the bins
+    assert classes[2, 3] == pytest.approx(0.25) and classes[2, 4] == pytest.approx(0.75)  # 7.5 between 6 and 8
+
+
+def test_the_target_speed_head_reads_neither_the_speed_nor_the_last_control(corpus):
+    """The head that decides whether to go: the same weights give the same classes whatever speed and last control
+    the batch says (so a stop cannot predict its own continuation), and read the time stood unless it is hidden."""
+    from dataclasses import replace
+
+    from promptdrive.trainer.data import driver_columns
+
+    cfg = replace(PRESETS["tiny"].encoder, residual_prior=True, target_speed_head=True)
+    batch = first_batch(corpus, 2, driver_columns(cfg))
+    assert batch["target_speed"].shape == (2,) and batch["stood"].shape == (2,)
+    torch.manual_seed(0)
+    model = DrivingModel(cfg).eval()
+    moving = dict(batch, speed=torch.tensor([9.0, 0.0]), last_control=torch.tensor([[0.5, 0.0, 1.0], [0.0, 1.0, 0.0]]))
+    stood = dict(batch, stood=torch.tensor([3.0, 1.5]))
+    with torch.no_grad():
+        a, b, c = model(batch), model(moving), model(stood)
+        blind = DrivingModel(replace(cfg, stood_input=False)).eval()
+        blind.load_state_dict(model.state_dict())
+        d, e = blind(batch), blind(stood)
+    assert torch.equal(a["target_speed_logits"], b["target_speed_logits"])
+    assert not torch.equal(a["waypoints"], b["waypoints"])  # the path reads the speed
+    assert not torch.equal(a["target_speed_logits"], c["target_speed_logits"])
+    assert torch.equal(d["target_speed_logits"], e["target_speed_logits"])
+
+
+def test_the_target_speed_head_learns_and_the_agent_drives_its_path_at_that_speed(corpus):
+    from dataclasses import replace
+
+    from promptdrive.common.definitions import N_WAYPOINTS, WAYPOINT_DT
+    from promptdrive.trainer.data import driver_columns
+    from promptdrive.trainer.driver import TARGET_SPEED_BINS, driven_plan, driver_loss, target_speed_loss
+
+    cfg = replace(PRESETS["tiny"].encoder, target_speed_head=True)
+    batch = first_batch(corpus, 8, driver_columns(cfg))
+    torch.manual_seed(0)
+    model = DrivingModel(cfg)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    first = None
+    for _ in range(30):
+        loss, parts = driver_loss(model(batch), batch, target_speed_weight=1.0)
+        first = parts["target_speed_ce"] if first is None else first
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    with torch.no_grad():
+        assert float(target_speed_loss(model(batch), batch)) < 0.5 * first
+    # The plan driven. Standing, the head decides: its waypoints' path at its speed (a drive-off though the
+    # waypoints, a 2 m/s plan here, are slower), a hold where the 0 m/s class has the most, and `go_on` (a stop
+    # sign's stop done) drives on at its moving classes' speed. Moving, the head caps the waypoints: the slower wins.
+    n = len(TARGET_SPEED_BINS)
+    logits = torch.full((5, n), -20.0)
+    logits[0, 4] = logits[1, 0] = logits[2, 0] = logits[3, 4] = logits[4, 0] = 20.0
+    logits[2, 2] = 15.0  # a hold whose moving classes say 4 m/s
+    logits[4, 0], logits[4, 1] = 20.0, 19.0  # moving: a hold
+    straight = torch.tensor([[(1.0 * (k + 1), 0.0) for k in range(N_WAYPOINTS)]] * 5)
+    out = {"waypoints": straight, "target_speed_logits": logits}
+    batch = {"far_target": torch.tensor([[30.0, 0.0]] * 5), "speed": torch.tensor([0.0, 0.0, 0.0, 5.0, 5.0])}
+    plan = driven_plan(out, batch, np.array([False, False, True, False, False]))
+    assert np.allclose(plan[0], [(8.0 * WAYPOINT_DT * (k + 1), 0.0) for k in range(N_WAYPOINTS)])
+    assert np.allclose(plan[1], 0.0) and np.allclose(plan[4], 0.0)
+    assert np.allclose(plan[2], [(4.0 * WAYPOINT_DT * (k + 1), 0.0) for k in range(N_WAYPOINTS)], atol=1e-3)
+    assert np.allclose(plan[3], straight[3].numpy())  # moving at 8 m/s allowed: the 2 m/s plan stands
+    assert np.array_equal(driven_plan({"waypoints": straight}, {}), straight.numpy())  # no head: its waypoints

@@ -453,6 +453,18 @@ def labelled(corpus, tmp_path_factory):
         "train": [r for i, r in enumerate(rows) if i % 4], "validation": rows[::4]})
 
 
+def test_validation_reports_the_target_speed_heads_error_and_its_decisions_at_a_standstill(labelled, tmp_path):
+    from promptdrive.trainer.driver import TARGET_SPEED_BINS
+
+    assert main(["driver", "--data", str(labelled), "--out", str(tmp_path / "ck"), "--preset", "tiny", "--steps", "2",
+                 "--quiet", "--workers", "0", "--encoder.target_speed_head", "true", "--train.checkpoint_every", "2",
+                 "--train.val_rows", "0"]) == 0
+    last = read_metrics(tmp_path / "ck" / "metrics.jsonl")[-1]
+    assert 0.0 < last["val_target_speed_error_mps"] < max(TARGET_SPEED_BINS)
+    for key in ("val_standing_go_recall", "val_standing_false_go"):  # None where no standing row is of the kind
+        assert last[key] is None or 0.0 <= last[key] <= 1.0
+
+
 def test_the_uncertainty_head_trains_and_validation_reports_precision_and_recall(labelled, tmp_path, capsys):
     out = tmp_path / "ck"
     capsys.readouterr()

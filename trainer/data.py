@@ -268,7 +268,8 @@ def driver_columns(encoder, train=None) -> list[str]:
     """The corpus columns a driver of this EncoderConfig (and TrainConfig) trains on: the facts too where its
     labels or weights read them."""
     reads_facts = encoder.affordance_head or (train is not None and train.reacting_weight != 1.0)
-    return DRIVER_COLUMNS + (["facts"] if reads_facts else [])
+    return (DRIVER_COLUMNS + (["facts"] if reads_facts else [])
+            + (["target_speed", "stood_s"] if encoder.target_speed_head else []))
 
 
 def affordance_labels(facts: dict | None) -> tuple[np.int64, np.ndarray, np.ndarray]:
@@ -355,6 +356,9 @@ def decode_row(row: dict, lidar_input: str, geometry: CorpusGeometry, degrees: f
                                              row.get("prev_brake", 0.0), bool(row.get("perturbed"))))
     # The uncertainty label (the base model's error data), -1 where the frame was not mined.
     out["uncertainty"] = np.float32(-1 if row.get("error") is None else row["error"])
+    if "target_speed" in row:  # the target-speed head's label, and what it reads of the car's past
+        out["target_speed"] = np.float32(row["target_speed"])
+        out["stood"] = np.float32(row.get("stood_s") or 0.0)  # null in a corpus older than 4.2
     if "facts" in row:
         out["cause"], out["affordances"], out["affordance_distances"] = affordance_labels(row["facts"])
         out["reacting"] = np.float32(out["cause"] >= 0 and AFFORDANCE_CAUSES[out["cause"]] in REACTING_CAUSES)

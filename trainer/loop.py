@@ -20,6 +20,7 @@ import pyarrow.parquet as pq
 import torch
 import torch.distributed as dist
 from promptdrive.common import storage
+from promptdrive.common.definitions import STOPPED_SPEED
 from promptdrive.common.errors import BadValue, PromptDriveError
 from promptdrive.common.outputs import OutputKind, atomic_path, claim_output, write_atomic
 from promptdrive.datasets.format import open_corpus, verify_shards
@@ -416,7 +417,8 @@ class _Training:
         cfg = self.cfg
         out = {k: v.float() for k, v in self.net(batch).items()}
         loss, parts = driver_loss(out, batch, cfg.waypoint_weight, cfg.control_weight, cfg.uncertainty_weight,
-                                  cfg.keyframe_weight, cfg.affordance_weight, cfg.reacting_weight)
+                                  cfg.keyframe_weight, cfg.affordance_weight, cfg.reacting_weight,
+                                  cfg.target_speed_weight)
         return loss, parts, []
 
     def _lm_loss(self, batch: dict) -> tuple[torch.Tensor, dict, list]:
@@ -525,6 +527,8 @@ def evaluate(spec: RunSpec, model: torch.nn.Module, device: torch.device, lidar_
     hits = {"tp": 0, "fp": 0, "fn": 0, "labelled": 0}
     # the affordance head's, if any
     seen = {"cause_right": 0, "cause_rows": 0, "light_found": 0, "lights": 0, "light_m_error": 0.0}
+    # the target-speed head's, if any: its error, and at a standstill whether it goes where the expert goes or holds
+    speeds = {"error": 0.0, "rows": 0, "go": 0, "go_right": 0, "hold": 0, "hold_wrong": 0}
     for batch in stream:
         if cfg.val_rows and rows >= cfg.val_rows:
             break
@@ -535,7 +539,8 @@ def evaluate(spec: RunSpec, model: torch.nn.Module, device: torch.device, lidar_
                 out = {k: v.float() for k, v in model(batch).items()}
             # Unweighted: validation figures compare across keyframe weights.
             loss, parts = driver_loss(out, batch, cfg.waypoint_weight, cfg.control_weight, cfg.uncertainty_weight,
-                                      affordance_weight=cfg.affordance_weight)
+                                      affordance_weight=cfg.affordance_weight,
+                                      target_speed_weight=cfg.target_speed_weight)
             labelled = batch["uncertainty"] >= 0
             said, truth = out["uncertainty_logit"][labelled] > 0, batch["uncertainty"][labelled] > 0.5  # p >= 0.5
             hits["tp"] += int((said & truth).sum())
@@ -550,6 +555,8 @@ def evaluate(spec: RunSpec, model: torch.nn.Module, device: torch.device, lidar_
                 seen["lights"] += int(light.sum())
                 seen["light_m_error"] += float((out["affordance_distances"][:, 0] - batch["affordance_distances"][:, 0])
                                                .abs()[light].sum()) * LIGHT_AHEAD_M
+            if "target_speed_logits" in out:
+                count_target_speeds(speeds, out, batch)
             valid = batch["waypoints_valid"] > 0
             valid_rows += int(valid.sum())
             speed = batch["speed"][:, None]
@@ -581,7 +588,32 @@ def evaluate(spec: RunSpec, model: torch.nn.Module, device: torch.device, lidar_
             out["val_light_ahead_recall"] = seen["light_found"] / seen["lights"] if seen["lights"] else None
             # [m] where a red or yellow light is close ahead: the error of the head's distance to its stop line
             out["val_light_distance_error_m"] = seen["light_m_error"] / seen["lights"] if seen["lights"] else None
+        if speeds["rows"]:
+            out["val_target_speed_error_mps"] = speeds["error"] / speeds["rows"]
+            # standing rows: where the expert's target is to go (>= 1 m/s), the share the head's plan goes; where it
+            # holds (< BRAKE_SPEED), the share it goes anyway
+            out["val_standing_go_recall"] = speeds["go_right"] / speeds["go"] if speeds["go"] else None
+            out["val_standing_false_go"] = speeds["hold_wrong"] / speeds["hold"] if speeds["hold"] else None
     return out
+
+
+def count_target_speeds(counts: dict, out: dict, batch: dict) -> None:
+    """Adds a batch's target-speed figures to `counts` (validate's `speeds`)."""
+    from promptdrive.common.controller import BRAKE_SPEED
+
+    from .driver import HOLD_SHARE, target_speed_of
+
+    speed, hold = target_speed_of(out["target_speed_logits"])
+    label = batch["target_speed"]
+    counts["error"] += float((speed - label).abs().sum())
+    counts["rows"] += len(label)
+    goes = (hold < HOLD_SHARE) & (speed >= BRAKE_SPEED)
+    standing = batch["speed"] < STOPPED_SPEED
+    go, held = standing & (label >= 1.0), standing & (label < BRAKE_SPEED)
+    counts["go"] += int(go.sum())
+    counts["go_right"] += int((go & goes).sum())
+    counts["hold"] += int(held.sum())
+    counts["hold_wrong"] += int((held & goes).sum())
 
 
 def uncertainty_scores(hits: dict) -> dict:
@@ -685,7 +717,7 @@ def check_memory(spec: RunSpec, model: torch.nn.Module, device: torch.device, li
         if spec.kind == "driver":
             out = {k: v.float() for k, v in model(batch).items()}
             loss, _ = driver_loss(out, batch, t.waypoint_weight, t.control_weight, t.uncertainty_weight,
-                                  t.keyframe_weight, t.affordance_weight, t.reacting_weight)
+                                  t.keyframe_weight, t.affordance_weight, t.reacting_weight, t.target_speed_weight)
         else:
             loss, _ = model(batch)
     loss.backward()

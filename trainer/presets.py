@@ -44,6 +44,13 @@ class EncoderConfig:
     # red light, stop sign, ...) and whether a red or yellow light, a stop sign or a vehicle is close ahead;
     # auxiliary labels from the rows' facts (trained with train.affordance_weight), so that it learns to see them.
     affordance_head: bool = False
+    # The driver also predicts the expert's target speed (a class over TARGET_SPEED_BINS, TransFuser++'s split of
+    # speed from path) from its tokens, the command, the target point and how long the car has stood, never from its
+    # speed or last control (so that a stop cannot predict its own continuation); the agent drives its path at that
+    # speed (trained with train.target_speed_weight).
+    target_speed_head: bool = False
+    # The target-speed head reads how long the car has stood (the corpus's stood_s); false hides it (zeros).
+    stood_input: bool = True
 
 
 @dataclass(frozen=True)
@@ -87,6 +94,7 @@ class TrainConfig:
     # stop, or starts or stops braking) this many times (1: every row alike), against the copycat problem
     keyframe_weight: float = 1.0
     affordance_weight: float = 0.5  # the driver's loss, with encoder.affordance_head: + this × (CE + BCE) of its labels
+    target_speed_weight: float = 1.0  # the driver's loss, with encoder.target_speed_head: + this × CE of its class
     # The driver's L1s count a row where the expert's speed is bound by what it reacts to (a red or yellow light, a
     # stop sign, a yield, a lead: facts.cause) this many times (1: every row alike); with keyframe_weight, both
     reacting_weight: float = 1.0
