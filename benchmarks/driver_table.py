@@ -34,6 +34,12 @@ VARIANTS = {
     # cpu-see, and the rows where the expert reacts to a light, a sign, a yield or a lead weighted 3x
     "cpu-react": ["--encoder.last_control_input", "false", "--encoder.affordance_head", "true",
                   "--train.reacting_weight", "3"],
+    # cpu-see, and a target-speed head that reads neither the speed nor the last control, with the time stood
+    "cpu-speed": ["--encoder.last_control_input", "false", "--encoder.affordance_head", "true",
+                  "--encoder.target_speed_head", "true"],
+    # cpu-speed without the time stood
+    "cpu-speed-blind": ["--encoder.last_control_input", "false", "--encoder.affordance_head", "true",
+                        "--encoder.target_speed_head", "true", "--encoder.stood_input", "false"],
 }
 
 

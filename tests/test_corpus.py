@@ -5,6 +5,7 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
@@ -226,6 +227,25 @@ def other_run(tmp_path_factory):
     return out
 
 
+def test_stood_s_is_the_time_the_car_had_stood_in_its_log(corpus, run):
+    """4.2's self status: 0 while the car moves, and where it stands the time since it stopped, over every frame
+    of the log (those the sampling drops count too)."""
+    from promptdrive.collector.reader import RouteLog
+    from promptdrive.common.definitions import STANDING_SPEED, StandingClock
+
+    rows = pa.concat_tables([pq.read_table(p, columns=["log", "frame", "speed", "stood_s", "task"])
+                             for p in shards(corpus)]).to_pylist()
+    assert all(r["stood_s"] == 0.0 for r in rows if r["speed"] >= STANDING_SPEED)
+    standing = 0
+    for name in sorted({r["log"] for r in rows}):
+        clock = StandingClock()
+        expected = {f.index: clock.update(f.time, f.ego.speed) for f in RouteLog(run / name).frames(sensors=False)}
+        for r in (r for r in rows if r["log"] == name):
+            assert r["stood_s"] == pytest.approx(expected[r["frame"]], abs=1e-5)
+            standing += r["stood_s"] > 0
+    assert standing > 0  # the routes start from rest and meet lights: some rows stand a while
+
+
 def test_info_json_carries_the_logs_calibration_and_the_command_vocabulary(corpus, run):
     from dataclasses import asdict
 
@@ -234,7 +254,7 @@ def test_info_json_carries_the_logs_calibration_and_the_command_vocabulary(corpu
     from promptdrive.collector.sensors.codecs import BevGrid, CameraLayout, LidarSpec, decode_jpeg, range_image
 
     info = open_corpus(corpus)
-    assert info.version == "4.1" and info.waypoints == {"count": 4, "dt": 0.5}
+    assert info.version == "4.2" and info.waypoints == {"count": 4, "dt": 0.5}
     for log in sorted((run / "routes").glob("*.mcap")):
         assert info.sensors == RouteLog(log).sensors  # the promptdrive.sensors record, as the log holds it
     assert set(info.sensors) == {"camera", "lidar"} and info.sensors["lidar"]["beams"] == 32

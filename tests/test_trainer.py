@@ -232,8 +232,8 @@ def test_rows_decode_with_the_lidar_and_commands_info_json_records(corpus, tmp_p
 
 
 def test_a_corpus_of_an_older_minor_without_its_new_columns_still_trains(corpus, tmp_path):
-    """A 4.0 corpus has no `instruction` column (4.1 added it): its rows stream as they did, for the driver and
-    the LM."""
+    """A 4.0 corpus has no `instruction` column (4.1 added it) nor `stood_s` (4.2): its rows stream as they did,
+    for the driver and the LM; a target-speed head reads the time stood as 0."""
     import hashlib
     import shutil
 
@@ -252,6 +252,13 @@ def test_a_corpus_of_an_older_minor_without_its_new_columns_still_trains(corpus,
     for columns in (DRIVER_COLUMNS, LM_COLUMNS):
         batch = next(iter(CorpusStream(old, "train", columns, 4, 0, 0.0, "pillars", infinite=False, workers=0)))
         assert len(batch["sample_id"]) == 4
+    from dataclasses import replace
+
+    from promptdrive.trainer.data import driver_columns
+
+    speed_head = driver_columns(replace(PRESETS["tiny"].encoder, target_speed_head=True))
+    batch = next(iter(CorpusStream(old, "train", speed_head, 4, 0, 0.0, "pillars", infinite=False, workers=0)))
+    assert batch["stood"].tolist() == [0.0] * 4 and batch["target_speed"].shape == (4,)
 
 
 def test_a_corpus_without_its_geometry_is_not_trained(corpus, tmp_path):
