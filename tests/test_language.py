@@ -12,7 +12,7 @@ import pytest
 from promptdrive.collector.collect import collect
 from promptdrive.collector.config import CollectConfig
 from promptdrive.collector.reader import RouteLog
-from promptdrive.datasets.format import open_corpus
+from promptdrive.datasets.format import CORPUS_VERSION, open_corpus
 from promptdrive.descriptor.codec import NumberCodec
 from promptdrive.descriptor.facts import AHEAD_BEARINGS, action_of, facts_of, is_cruising
 from promptdrive.descriptor.language import (
@@ -207,8 +207,9 @@ def test_a_corpus_of_an_older_format_is_refused_naming_both_versions(corpus, tmp
     info = json.loads((old / "info.json").read_text())
     for older in ("1.0", "2.1"):  # 2.1: task 1 only, the label column named uncertainty
         (old / "info.json").write_text(json.dumps(dict(info, version=older)))
-        with pytest.raises(CorpusVersionError,
-                           match=rf"corpus format {older}, this PromptDrive reads 4\.1.*pd-describe"):
+        reads = re.escape(CORPUS_VERSION)
+        with pytest.raises(CorpusVersionError, match=rf"corpus format {older}, this PromptDrive reads {reads}.*"
+                                                     r"pd-describe"):
             open_corpus(old)
     (old / "info.json").write_text(json.dumps(dict(info, version="10.0")))
     with pytest.raises(CorpusVersionError, match="upgrade promptdrive"):  # versions compared as numbers

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 from dataclasses import fields
@@ -23,7 +24,7 @@ from promptdrive.collector.sensors.codecs import (
     LidarSpec, bev, decode_ranges, encode_ranges, points_from_ranges, range_image,
 )
 from promptdrive.collector.sensors.lidar import cast
-from promptdrive.datasets.format import INFO_FILE, CorpusInfo, ShardWriter, open_corpus, verify_shards
+from promptdrive.datasets.format import CORPUS_VERSION, INFO_FILE, CorpusInfo, ShardWriter, open_corpus, verify_shards
 from promptdrive.descriptor.codec import NumberCodec
 from promptdrive.descriptor.describe import describe_run
 from promptdrive.trainer import (
@@ -272,8 +273,9 @@ def test_a_corpus_without_its_geometry_is_not_trained(corpus, tmp_path):
     (old / INFO_FILE).write_text(json.dumps(info))
     opened = open_corpus(old)  # the rows are readable, the check of the shards too
     assert opened.sensors is None and verify_shards(old, opened) > 0
-    with pytest.raises(CorpusProblem, match=r"corpus format 4\.1 records no sensors or commands in info\.json "
-                                            r"\(format 4\.1 does\); rebuild it .*pd-describe"):
+    version = re.escape(CORPUS_VERSION)
+    with pytest.raises(CorpusProblem, match=rf"corpus format {version} records no sensors or commands in info\.json "
+                                            rf"\(format {version} does\); rebuild it .*pd-describe"):
         CorpusStream(old, workers=0)
 
 
