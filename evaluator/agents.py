@@ -165,15 +165,17 @@ class DriverAgent:
         self.state = state
         self.geometry = agent_geometry(state)
         self.checkpoint = str(path)
-        self.controller = WaypointController()
-        self.clock = StandingClock()
-        self.odometer, self.last_time, self.go_from = 0.0, None, None
+        self.start_route()
 
     def setup(self, plan: SparsePlan) -> None:
         self.geometry = agent_geometry(self.state, plan.calibration)
+        self.start_route()
+
+    def start_route(self) -> None:
+        """What it keeps along a route: the controller's PIDs, the time stood, the distance driven, and where a
+        stop sign's stop ended ([m] of the odometer; _past_stop_sign)."""
         self.controller = WaypointController()
-        self.clock = StandingClock()
-        self.odometer, self.last_time, self.go_from = 0.0, None, None  # [m], [s], [m] (_past_stop_sign)
+        self.clock, self.odometer, self.go_from = StandingClock(), Odometer(), None
 
     def predict(self, obs: Observation) -> tuple[list, Control, float]:
         """(the waypoints it drives, its control head's control, its uncertainty): what pd-mine records of it."""
@@ -200,16 +202,14 @@ class DriverAgent:
         from promptdrive.collector.expert import STOP_SIGN_WAIT
         from promptdrive.trainer.data import AFFORDANCE_CAUSES
 
-        dt = 0.0 if self.last_time is None else max(obs.time - self.last_time, 0.0)
-        self.last_time = obs.time
-        self.odometer += obs.speed * dt
+        driven = self.odometer.update(obs.time, obs.speed).distance
         if "cause_logits" not in self.outputs:
             return False
         blames_sign = AFFORDANCE_CAUSES[int(self.outputs["cause_logits"][0].argmax())] == "stop_sign"
-        if self.go_from is not None and self.odometer - self.go_from > STOP_SIGN_GO_M:
+        if self.go_from is not None and driven - self.go_from > STOP_SIGN_GO_M:
             self.go_from = None
         if self.go_from is None and blames_sign and stood >= STOP_SIGN_WAIT:
-            self.go_from = self.odometer
+            self.go_from = driven
         return self.go_from is not None and blames_sign
 
     def act(self, obs: Observation) -> AgentOutput:
@@ -244,7 +244,7 @@ class GuardedDriverAgent(DriverAgent):
         self.floor = RuleLightsAgent()  # its LiDAR corridor and its lamp finder are read, never its plan
         self.floor.setup(plan)
         self.outputs: dict = {}
-        self.time, self.driven = None, 0.0  # [s], [m] along the way
+        self.odometer = Odometer()
         self.lines = {"light": _Line(), "stop_sign": _Line()}
 
     def act(self, obs: Observation) -> AgentOutput:
@@ -278,9 +278,8 @@ class GuardedDriverAgent(DriverAgent):
         from promptdrive.common.definitions import STANDING_SPEED
         from promptdrive.trainer.data import AFFORDANCE_REACH_M
 
-        dt = 0.0 if self.time is None else max(obs.time - self.time, 0.0)
-        self.time = obs.time
-        self.driven += obs.speed * dt
+        odometer = self.odometer.update(obs.time, obs.speed)
+        dt, driven = odometer.dt, odometer.distance
         if "affordance_logits" not in self.outputs:
             return []
         seen = (torch.sigmoid(self.outputs["affordance_logits"][0, :2]) > 0.5).tolist()
@@ -297,10 +296,10 @@ class GuardedDriverAgent(DriverAgent):
                         2.0 * max(distance - STOP_LINE_MARGIN, 0.1)) > HARSH_DECEL:
                     line.given_up = True  # too late to stop for it: on through it
                     continue
-                line.at = self.driven + distance
+                line.at = driven + distance
             if line.at is None:
                 continue
-            left = line.at - self.driven
+            left = line.at - driven
             if name == "light":
                 lamp = self.floor.lamp_gap(obs)
                 line.clear = line.clear + dt if lamp is None else 0.0
@@ -315,6 +314,23 @@ class GuardedDriverAgent(DriverAgent):
             allowed = math.sqrt(2.0 * COMFORT_DECEL * max(left - STOP_LINE_MARGIN - LINE_ERROR_M, 0.0))
             limits.append((allowed, name, left))
         return limits
+
+
+@dataclass
+class Odometer:
+    """The distance driven along a route and the last call's time step, stepped once per agent call: every reader
+    of the same call (the driver's stop-sign memory, the guard's lines) gets the same step."""
+
+    time: float | None = None  # [s] of the last call
+    dt: float = 0.0  # [s] from the call before it
+    distance: float = 0.0  # [m]
+
+    def update(self, time: float, speed: float) -> Odometer:
+        if time != self.time:
+            self.dt = 0.0 if self.time is None else max(time - self.time, 0.0)
+            self.time = time
+            self.distance += speed * self.dt
+        return self
 
 
 @dataclass
@@ -421,6 +437,6 @@ def observation_batch(obs: Observation, preset, geometry, device, stood: float =
            "far_target": list(obs.target_point), "waypoints_valid": 0, "speed": obs.speed,
            "command": obs.command, "steer": 0.0, "throttle": 0.0, "brake": 0.0, "error": None,
            "prev_steer": obs.last_control.steer, "prev_throttle": obs.last_control.throttle,
-           "prev_brake": obs.last_control.brake, "stood_s": stood, "target_speed": 0.0}
+           "prev_brake": obs.last_control.brake, "stood_s": stood}
     batch = collate([decode_row(row, preset.encoder.lidar_input, geometry, 0.0)])
     return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}

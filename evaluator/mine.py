@@ -45,10 +45,9 @@ MINED = OutputKind("mined folder", f"one holds the {MINED_INFO} of pd-mine", _is
 
 
 def mine(data: str | Path, out: Path, predict, split: str = "train", batch_size: int = 32, lidar_input: str = "pillars",
-         source: dict | None = None, quiet: bool = False, columns: list[str] | None = None) -> dict:
+         source: dict | None = None, quiet: bool = False) -> dict:
     """Run `predict(batch) -> {waypoints (B,4,2), controls (B,3), uncertainty (B,)}` (numpy) over the split and
-    write the mined folder; resumes from its parts. `columns`: what predict reads (DRIVER_COLUMNS by default).
-    Returns mined.json's content."""
+    write the mined folder; resumes from its parts. Returns mined.json's content."""
     import torch
 
     from promptdrive.common import storage
@@ -67,7 +66,7 @@ def mine(data: str | Path, out: Path, predict, split: str = "train", batch_size:
         (parts / PARTS_KEY).write_text(json.dumps(key, sort_keys=True))
     done = _finished_parts(parts, quiet)
     start = len(done) * PART_BATCHES
-    stream = CorpusStream(data, split, columns or DRIVER_COLUMNS, batch_size, 0, 0.0, lidar_input, infinite=False,
+    stream = CorpusStream(data, split, DRIVER_COLUMNS, batch_size, 0, 0.0, lidar_input, infinite=False,
                           start_batch=start, workers=0, tasks=DRIVER_TASKS)  # a frame once, by its task-1 row
     total = stream.rows()
     rows, buffer, seen = sum(pq.ParquetFile(p).metadata.num_rows for p in done), [], 0
@@ -135,13 +134,11 @@ def _write_part(parts: Path, k: int, buffer: list[pa.Table]) -> int:
 
 
 def driver_predictor(ckpt: str, device: str = "cpu"):
-    """A pd-train driver checkpoint as mine()'s predict, with what mined.json records of it, its LiDAR input and
-    the columns it reads."""
+    """A pd-train driver checkpoint as mine()'s predict, with what mined.json records of it."""
     import torch
 
     from promptdrive.common.hashing import sha256_of
 
-    from promptdrive.trainer.data import driver_columns
     from promptdrive.trainer.driver import driven_plan
 
     from .agents import DriverAgent
@@ -158,4 +155,4 @@ def driver_predictor(ckpt: str, device: str = "cpu"):
 
     source = {"checkpoint": agent.checkpoint,
               "checkpoint_sha256": sha256_of(Path(agent.checkpoint) / "model.safetensors")}
-    return predict, source, agent.preset.encoder.lidar_input, driver_columns(agent.preset.encoder)
+    return predict, source, agent.preset.encoder.lidar_input

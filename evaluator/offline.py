@@ -56,7 +56,7 @@ def offline_metrics(ckpt: str, data: Path, split: str = "validation", max_rows: 
                     batch_size: int = 16) -> dict:
     import torch
 
-    from promptdrive.trainer.data import DRIVER_TASKS, CorpusStream, driver_columns, verified_corpus
+    from promptdrive.trainer.data import DRIVER_COLUMNS, DRIVER_TASKS, CorpusStream, verified_corpus
     from promptdrive.trainer.driver import driven_plan
 
     from .agents import DriverAgent
@@ -67,8 +67,7 @@ def offline_metrics(ckpt: str, data: Path, split: str = "validation", max_rows: 
 
     agent = DriverAgent(ckpt, device)
     stops = StopCounts()
-    encoder = agent.preset.encoder
-    stream = CorpusStream(data, split, driver_columns(encoder), batch_size, 0, 0.0, encoder.lidar_input,
+    stream = CorpusStream(data, split, DRIVER_COLUMNS, batch_size, 0, 0.0, agent.preset.encoder.lidar_input,
                           infinite=False, workers=0, tasks=DRIVER_TASKS)  # a frame once, by its task-1 row
     preds: dict[str, list[np.ndarray]] = {}
     labels, controls, true_controls = [], [], []

@@ -79,9 +79,8 @@ def main(argv: list[str] | None = None) -> int:
             raise BadValue("--data CORPUS is needed (or --closed-loop)")
         from .mine import driver_predictor, mine
 
-        predict, source, lidar_input, columns = driver_predictor(args.ckpt, args.device)
-        meta = mine(args.data, args.out, predict, args.split, args.batch_size, lidar_input, source, args.quiet,
-                    columns)
+        predict, source, lidar_input = driver_predictor(args.ckpt, args.device)
+        meta = mine(args.data, args.out, predict, args.split, args.batch_size, lidar_input, source, args.quiet)
     except PromptDriveError as e:
         print(f"pd-mine: error: {e}", file=sys.stderr)
         return 2

@@ -380,11 +380,11 @@ def test_a_driver_that_stood_its_stop_at_a_sign_goes_on_for_a_while():
     from promptdrive.collector.agent import Observation
     from promptdrive.collector.expert import STOP_SIGN_WAIT
     from promptdrive.collector.world import Control
-    from promptdrive.evaluator.agents import STOP_SIGN_GO_M, DriverAgent
+    from promptdrive.evaluator.agents import STOP_SIGN_GO_M, DriverAgent, Odometer
     from promptdrive.trainer.data import AFFORDANCE_CAUSES
 
     agent = DriverAgent.__new__(DriverAgent)  # its stop-sign memory alone, without a model
-    agent.odometer, agent.last_time, agent.go_from = 0.0, None, None
+    agent.odometer, agent.go_from = Odometer(), None
 
     def go_on(time, speed, stood, cause="stop_sign"):
         logits = torch.full((1, len(AFFORDANCE_CAUSES)), -5.0)
@@ -399,7 +399,7 @@ def test_a_driver_that_stood_its_stop_at_a_sign_goes_on_for_a_while():
     assert go_on(0.2, 0.0, STOP_SIGN_WAIT)
     assert not go_on(0.3, 0.0, STOP_SIGN_WAIT, cause="follow")  # a lead ahead holds it meanwhile
     time = 0.3
-    while agent.odometer < STOP_SIGN_GO_M - 0.5:  # driving off at 2 m/s past the sign the head still sees
+    while agent.odometer.distance < STOP_SIGN_GO_M - 0.5:  # driving off at 2 m/s past the sign the head still sees
         time += 0.1
         assert go_on(time, 2.0, 0.0)
     for _ in range(5):

@@ -77,6 +77,24 @@ def first_batch(corpus: Path, n: int, columns=DRIVER_COLUMNS, lidar_input="pilla
     return next(iter(CorpusStream(corpus, "train", columns, n, infinite=False, workers=0, lidar_input=lidar_input)))
 
 
+def fit_one_batch(cfg, batch: dict, part: str, steps: int = 30, **weights) -> tuple[DrivingModel, float]:
+    """A driving model of `cfg` trained `steps` AdamW steps on one batch (driver_loss with `weights`), and the
+    loss part `part` at its first step."""
+    from promptdrive.trainer.driver import driver_loss
+
+    torch.manual_seed(0)
+    model = DrivingModel(cfg)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    first = None
+    for _ in range(steps):
+        loss, parts = driver_loss(model(batch), batch, **weights)
+        first = parts[part] if first is None else first
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    return model, first
+
+
 def test_paper_sizes_every_module_one_forward_pass(corpus):
     cfg = PRESETS["paper"].encoder
     batch = first_batch(corpus, 1, LM_COLUMNS)
@@ -752,23 +770,15 @@ def test_the_affordance_head_learns_from_the_facts_and_old_drivers_stay_loadable
     from dataclasses import replace
 
     from promptdrive.trainer.data import CorpusStream, driver_columns
-    from promptdrive.trainer.driver import affordance_loss, driver_loss
+    from promptdrive.trainer.driver import affordance_loss
 
     cfg = replace(PRESETS["tiny"].encoder, affordance_head=True)
     batch = next(iter(CorpusStream(corpus, "train", driver_columns(cfg), 8, 0, 0.0, cfg.lidar_input, infinite=False,
                                    workers=0)))
     assert batch["cause"].shape == (8,) and batch["affordances"].shape == (8, 3) and (batch["cause"] >= 0).all()
     assert batch["affordance_distances"].shape == (8, 2)
-    torch.manual_seed(0)
-    model = DrivingModel(cfg)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
-    first = None
-    for _ in range(30):  # one batch, learnt: the labels reach the head through the loss
-        loss, parts = driver_loss(model(batch), batch, affordance_weight=1.0)
-        first = parts["affordance"] if first is None else first
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
+    # one batch, learnt: the labels reach the head through the loss
+    model, first = fit_one_batch(cfg, batch, "affordance", affordance_weight=1.0)
     with torch.no_grad():
         assert float(affordance_loss(model(batch), batch)) < 0.5 * first
     plain = DrivingModel(PRESETS["tiny"].encoder)
@@ -864,20 +874,11 @@ def test_the_target_speed_head_learns_and_the_agent_drives_its_path_at_that_spee
 
     from promptdrive.common.definitions import N_WAYPOINTS, WAYPOINT_DT
     from promptdrive.trainer.data import driver_columns
-    from promptdrive.trainer.driver import TARGET_SPEED_BINS, driven_plan, driver_loss, target_speed_loss
+    from promptdrive.trainer.driver import TARGET_SPEED_BINS, driven_plan, target_speed_loss
 
     cfg = replace(PRESETS["tiny"].encoder, target_speed_head=True)
     batch = first_batch(corpus, 8, driver_columns(cfg))
-    torch.manual_seed(0)
-    model = DrivingModel(cfg)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
-    first = None
-    for _ in range(30):
-        loss, parts = driver_loss(model(batch), batch, target_speed_weight=1.0)
-        first = parts["target_speed_ce"] if first is None else first
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
+    model, first = fit_one_batch(cfg, batch, "target_speed_ce", target_speed_weight=1.0)
     with torch.no_grad():
         assert float(target_speed_loss(model(batch), batch)) < 0.5 * first
     # The plan driven. Standing, the head decides: its waypoints' path at its speed (a drive-off though the

@@ -41,7 +41,7 @@ PILLAR_FEATURES = 9  # x, y, z, offsets from the pillar's mean (3) and from its 
 
 DRIVER_COLUMNS = ["sample_id", "camera", "lidar_range_cm", "speed", "command", "far_target", "route_ahead",
                   "waypoints", "waypoints_valid", "steer", "throttle", "brake", "prev_steer", "prev_throttle",
-                  "prev_brake", "error", "task", "perturbed"]
+                  "prev_brake", "error", "task", "perturbed", "stood_s"]
 LM_COLUMNS = DRIVER_COLUMNS + ["system", "prompt", "target", "facts"]
 # The driver's auxiliary perception labels (encoder.affordance_head), read from a row's facts: the cause of the
 # expert's speed (facts.cause, one of the expert's CAUSES) and whether a red or yellow light, a stop sign or a
@@ -269,7 +269,7 @@ def driver_columns(encoder, train=None) -> list[str]:
     labels or weights read them."""
     reads_facts = encoder.affordance_head or (train is not None and train.reacting_weight != 1.0)
     return (DRIVER_COLUMNS + (["facts"] if reads_facts else [])
-            + (["target_speed", "stood_s"] if encoder.target_speed_head else []))
+            + (["target_speed"] if encoder.target_speed_head else []))
 
 
 def affordance_labels(facts: dict | None) -> tuple[np.int64, np.ndarray, np.ndarray]:
@@ -356,9 +356,9 @@ def decode_row(row: dict, lidar_input: str, geometry: CorpusGeometry, degrees: f
                                              row.get("prev_brake", 0.0), bool(row.get("perturbed"))))
     # The uncertainty label (the base model's error data), -1 where the frame was not mined.
     out["uncertainty"] = np.float32(-1 if row.get("error") is None else row["error"])
-    if "target_speed" in row:  # the target-speed head's label, and what it reads of the car's past
+    out["stood"] = np.float32(row.get("stood_s") or 0.0)  # what the car knows of its past (none before 4.2)
+    if "target_speed" in row:  # the target-speed head's label
         out["target_speed"] = np.float32(row["target_speed"])
-        out["stood"] = np.float32(row.get("stood_s") or 0.0)  # null in a corpus older than 4.2
     if "facts" in row:
         out["cause"], out["affordances"], out["affordance_distances"] = affordance_labels(row["facts"])
         out["reacting"] = np.float32(out["cause"] >= 0 and AFFORDANCE_CAUSES[out["cause"]] in REACTING_CAUSES)
