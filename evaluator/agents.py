@@ -225,9 +225,10 @@ class GuardedDriverAgent(DriverAgent):
 
     - Obstacles: where the LiDAR shows something in the corridor the plan is about to sweep, the `rule` floor's
       brake (evaluator/rule_agents.py).
-    - Lines, where the driver has an affordance head (encoder.affordance_head). A red or yellow light or a stop
-      sign the head sees puts a stop line where the head says, remembered along the distance driven (the head
-      loses a sign or a light head that the camera no longer shows, close to the line). It stops there, LINE_ERROR_M
+    - Lines. A red or yellow light or a stop sign the driver's affordance head sees (encoder.affordance_head) puts
+      a stop line where the head says, and so does a red or amber lamp the `rule+lights` floor's lamp finder sees
+      where the head sees no light; a line is remembered along the distance driven (the head loses a sign or a
+      light head that the camera no longer shows, close to the line). It stops there, LINE_ERROR_M
       short, unless the stop would be harsher than the expert's emergency bound when the light is first seen (then
       it is too late: it goes on, as the expert does on yellow). A light's stop ends when the camera shows no red
       or amber lamp for LAMP_CLEAR_S while the car stands (the `rule+lights` floor's lamp finder); a stop sign's
@@ -270,7 +271,8 @@ class GuardedDriverAgent(DriverAgent):
         return AgentOutput(control, waypoints=guarded, uncertainty=uncertainty, extra=extra)
 
     def _line_limits(self, obs: Observation) -> list[tuple[float, str, float]]:
-        """The stop lines its affordance head has seen, as (speed allowed, reason, distance to the line [m])."""
+        """The stop lines its affordance head or the lamp finder has seen, as (speed allowed, reason, distance to
+        the line [m])."""
         import torch
 
         from promptdrive.collector.expert import COMFORT_DECEL, HARSH_DECEL, STOP_LINE_MARGIN, STOP_SIGN_WAIT
@@ -278,13 +280,19 @@ class GuardedDriverAgent(DriverAgent):
         from promptdrive.common.definitions import STANDING_SPEED
         from promptdrive.trainer.data import AFFORDANCE_REACH_M
 
+        from .rule_agents import STOP_GAP
+
         odometer = self.odometer.update(obs.time, obs.speed)
         dt, driven = odometer.dt, odometer.distance
-        if "affordance_logits" not in self.outputs:
-            return []
-        seen = (torch.sigmoid(self.outputs["affordance_logits"][0, :2]) > 0.5).tolist()
-        distances = [float(v) * reach for v, reach in zip(self.outputs["affordance_distances"][0],
-                                                           AFFORDANCE_REACH_M)]
+        if "affordance_logits" in self.outputs:
+            seen = (torch.sigmoid(self.outputs["affordance_logits"][0, :2]) > 0.5).tolist()
+            distances = [float(v) * reach for v, reach in zip(self.outputs["affordance_distances"][0],
+                                                               AFFORDANCE_REACH_M)]
+        else:
+            seen, distances = [False, False], [0.0, 0.0]
+        lamp = self.floor.lamp_gap(obs)  # the rule+lights floor's: a red or amber lamp on the kerb side
+        if lamp is not None and not seen[0]:
+            seen[0], distances[0] = True, lamp - STOP_GAP  # a lamp the head missed: its stop line from the camera
         standing = obs.speed < STANDING_SPEED
         limits = []
         for (name, line), now_seen, distance in zip(self.lines.items(), seen, distances):
@@ -301,7 +309,6 @@ class GuardedDriverAgent(DriverAgent):
                 continue
             left = line.at - driven
             if name == "light":
-                lamp = self.floor.lamp_gap(obs)
                 line.clear = line.clear + dt if lamp is None else 0.0
                 done = line.clear >= LAMP_CLEAR_S - 1e-6 and standing  # (a sum of ticks)
             else:

@@ -319,11 +319,13 @@ def test_the_guard_stops_at_the_lines_the_drivers_head_sees():
     from promptdrive.collector.expert import COMFORT_DECEL, STOP_LINE_MARGIN, STOP_SIGN_WAIT
     from promptdrive.collector.world import Control
     from promptdrive.evaluator.agents import LAMP_CLEAR_S, LINE_ERROR_M, LINE_REARM_S
+    from promptdrive.evaluator.rule_agents import STOP_GAP
     from promptdrive.trainer.data import AFFORDANCE_REACH_M
 
     agent = GuardedBlindPlan()
-    agent.setup(SparsePlan(targets=[(100.0, 0.0)], gps=[(0.0, 0.0)], commands=["follow_lane"], calibration={},
-                           route_length=100.0))
+    plan = SparsePlan(targets=[(100.0, 0.0)], gps=[(0.0, 0.0)], commands=["follow_lane"], calibration={},
+                      route_length=100.0)
+    agent.setup(plan)
     clock = [0.0]
 
     def limits(dt, speed, light=None, sign=None):
@@ -365,8 +367,14 @@ def test_the_guard_stops_at_the_lines_the_drivers_head_sees():
     assert limits(0.1, 2.0, sign=1.0) == []  # stood: it goes, though the head still sees the sign
     assert limits(LINE_REARM_S + 0.1, 6.0) == []
     assert [r for _, r, _ in limits(0.1, 6.0, sign=15.0)] == ["stop_sign"]  # the next sign holds again
-    agent.outputs = {}  # a driver without an affordance head: no lines
-    assert agent._line_limits(Observation(time=clock[0] + 1.0, speed=6.0, last_control=Control(0.0, 0.0, 0.0),
+    # A lamp the head does not see (the finder's gap counts STOP_GAP before the line): a light line at its line.
+    agent.setup_guard(plan)
+    agent.floor.lamp_gap = lambda obs: 20.0 + STOP_GAP
+    assert limits(0.1, 6.0) == [(at_line(20.0), "light", 20.0)]
+    assert limits(0.1, 6.0, light=18.0) == [(at_line(18.0), "light", 18.0)]  # the head's distance where it sees
+    agent.floor.lamp_gap = lambda obs: None
+    agent.outputs = {}  # a driver without an affordance head: only the lamp finder's lines
+    assert agent._line_limits(Observation(time=clock[0] + 5.0, speed=6.0, last_control=Control(0.0, 0.0, 0.0),
                                           command="follow_lane", target_point=(50.0, 0.0), gps=(0.0, 0.0),
                                           compass=0.0)) == []
 

@@ -788,6 +788,28 @@ def test_the_affordance_head_learns_from_the_facts_and_old_drivers_stay_loadable
     assert "cause_logits" not in plain(batch) and "facts" not in driver_columns(PRESETS["tiny"].encoder)
 
 
+def test_the_affordance_positive_weight_counts_a_set_flag_that_many_times():
+    """train.affordance_positive_weight: the flags' BCE is a weighted mean in which a set flag counts w times;
+    unset labels (-1) count in neither."""
+    import torch.nn.functional as F
+
+    from promptdrive.trainer.driver import affordance_loss
+
+    logits = torch.tensor([[2.0, -1.0, 0.5], [-0.3, 1.5, -2.0]])
+    flags = torch.tensor([[1.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+    out = {"cause_logits": torch.zeros(2, 3), "affordance_logits": logits,
+           "affordance_distances": torch.full((2, 2), 0.5)}
+    batch = {"cause": torch.tensor([-1, -1]), "affordances": flags,
+             "affordance_distances": torch.full((2, 2), -1.0)}
+    known = flags >= 0
+    each = F.binary_cross_entropy_with_logits(logits[known], flags[known], reduction="none")
+    weight = torch.where(flags[known] > 0.5, 4.0, 1.0)
+    assert float(affordance_loss(out, batch, 4.0)) == pytest.approx(float((each * weight).sum() / weight.sum()))
+    assert float(affordance_loss(out, batch)) == pytest.approx(float(each.mean()))
+    # the set flags are the ones the model gets wrong least here, so counting them more lowers the loss
+    assert float(affordance_loss(out, batch, 4.0)) < float(affordance_loss(out, batch))
+
+
 def test_an_lm_starts_from_a_trained_drivers_encoder_frozen_or_tuned(corpus, tmp_path, capsys):
     """pd-train lm --encoder-from DRIVER: its joint token encoder starts as the driver's (the paper trains the
     driving model first and prompts its joint tokens); --freeze-encoder keeps it so; state.json says where from."""

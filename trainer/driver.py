@@ -109,12 +109,14 @@ class DrivingModel(nn.Module):
 def driver_loss(out: dict, batch: dict, waypoint_weight: float = 1.0, control_weight: float = 0.5,
                 uncertainty_weight: float = 0.1, keyframe_weight: float = 1.0,
                 affordance_weight: float = 0.5, reacting_weight: float = 1.0,
-                target_speed_weight: float = 1.0) -> tuple[torch.Tensor, dict[str, float]]:
+                target_speed_weight: float = 1.0,
+                affordance_positive_weight: float = 1.0) -> tuple[torch.Tensor, dict[str, float]]:
     """L1 on the valid waypoints and on the controls, binary cross-entropy on the uncertainty label where the row
     has one (task 1 rows do not). A keyframe row (data.is_keyframe) counts `keyframe_weight` times in the L1s, a
     row where the expert reacts to something (data.REACTING_CAUSES) `reacting_weight` times (both: the product). With
-    an affordance head: + `affordance_weight` × (cross-entropy of the cause + BCE of the flags) where labelled; with
-    a target-speed head: + `target_speed_weight` × its cross-entropy."""
+    an affordance head: + `affordance_weight` × (cross-entropy of the cause + BCE of the flags, a positive flag
+    counted `affordance_positive_weight` times) where labelled; with a target-speed head: + `target_speed_weight` ×
+    its cross-entropy."""
     valid = batch["waypoints_valid"] > 0
     wp = (out["waypoints"] - batch["waypoints"]).abs().mean((1, 2))
     if keyframe_weight == 1.0 and reacting_weight == 1.0:
@@ -137,7 +139,7 @@ def driver_loss(out: dict, batch: dict, waypoint_weight: float = 1.0, control_we
         loss = loss + target_speed_weight * speed_ce
         parts["target_speed_ce"] = float(speed_ce.detach())
     if "cause_logits" in out:
-        aff = affordance_loss(out, batch)
+        aff = affordance_loss(out, batch, affordance_positive_weight)
         loss = loss + affordance_weight * aff
         parts["affordance"] = float(aff.detach())
     return loss, parts
@@ -203,15 +205,19 @@ def driven_plan(out: dict, batch: dict, go_on: np.ndarray | None = None) -> np.n
     return np.asarray(plans, dtype=np.float32)
 
 
-def affordance_loss(out: dict, batch: dict) -> torch.Tensor:
-    """Cross-entropy of the cause plus BCE of the flags plus L1 of the distances (shares of their reach), over the
-    rows (and flags, distances) that have labels."""
+def affordance_loss(out: dict, batch: dict, positive_weight: float = 1.0) -> torch.Tensor:
+    """Cross-entropy of the cause plus BCE of the flags (a set flag counted `positive_weight` times) plus L1 of the
+    distances (shares of their reach), over the rows (and flags, distances) that have labels."""
     cause, flags = batch["cause"], batch["affordances"]
     labelled, known = cause >= 0, flags >= 0
     ce = F.cross_entropy(out["cause_logits"][labelled], cause[labelled]) if labelled.any() else \
         out["cause_logits"].sum() * 0
-    bce = F.binary_cross_entropy_with_logits(out["affordance_logits"][known], flags[known]) if known.any() else \
-        out["affordance_logits"].sum() * 0
+    if known.any():
+        weight = 1.0 + (positive_weight - 1.0) * flags[known]
+        bce = (F.binary_cross_entropy_with_logits(out["affordance_logits"][known], flags[known], reduction="none")
+               * weight).sum() / weight.sum()
+    else:
+        bce = out["affordance_logits"].sum() * 0
     distances, set_ = batch["affordance_distances"], batch["affordance_distances"] >= 0
     l1 = F.l1_loss(out["affordance_distances"][set_], distances[set_]) if set_.any() else \
         out["affordance_distances"].sum() * 0

@@ -418,7 +418,7 @@ class _Training:
         out = {k: v.float() for k, v in self.net(batch).items()}
         loss, parts = driver_loss(out, batch, cfg.waypoint_weight, cfg.control_weight, cfg.uncertainty_weight,
                                   cfg.keyframe_weight, cfg.affordance_weight, cfg.reacting_weight,
-                                  cfg.target_speed_weight)
+                                  cfg.target_speed_weight, cfg.affordance_positive_weight)
         return loss, parts, []
 
     def _lm_loss(self, batch: dict) -> tuple[torch.Tensor, dict, list]:
@@ -526,7 +526,8 @@ def evaluate(spec: RunSpec, model: torch.nn.Module, device: torch.device, lidar_
     n = rows = valid_rows = 0
     hits = {"tp": 0, "fp": 0, "fn": 0, "labelled": 0}
     # the affordance head's, if any
-    seen = {"cause_right": 0, "cause_rows": 0, "light_found": 0, "lights": 0, "light_m_error": 0.0}
+    seen = {"cause_right": 0, "cause_rows": 0, "light_m_error": 0.0}
+    flagged = {name: {"tp": 0, "fp": 0, "fn": 0} for name in ("light_ahead", "stop_sign")}  # the first two flags
     # the target-speed head's, if any: its error, and at a standstill whether it goes where the expert goes or holds
     speeds = {"error": 0.0, "rows": 0, "go": 0, "go_right": 0, "hold": 0, "hold_wrong": 0}
     for batch in stream:
@@ -551,8 +552,11 @@ def evaluate(spec: RunSpec, model: torch.nn.Module, device: torch.device, lidar_
                 known, light = batch["cause"] >= 0, batch["affordances"][:, 0] > 0.5
                 seen["cause_right"] += int((out["cause_logits"].argmax(1) == batch["cause"])[known].sum())
                 seen["cause_rows"] += int(known.sum())
-                seen["light_found"] += int(((out["affordance_logits"][:, 0] > 0) & light).sum())
-                seen["lights"] += int(light.sum())
+                for k, counts in enumerate(flagged.values()):
+                    said, truth = out["affordance_logits"][:, k] > 0, batch["affordances"][:, k] > 0.5
+                    counts["tp"] += int((said & truth).sum())
+                    counts["fp"] += int((said & ~truth & (batch["affordances"][:, k] >= 0)).sum())
+                    counts["fn"] += int((~said & truth).sum())
                 seen["light_m_error"] += float((out["affordance_distances"][:, 0] - batch["affordance_distances"][:, 0])
                                                .abs()[light].sum()) * LIGHT_AHEAD_M
             if "target_speed_logits" in out:
@@ -585,9 +589,12 @@ def evaluate(spec: RunSpec, model: torch.nn.Module, device: torch.device, lidar_
         out.update(uncertainty_scores(hits))
         if seen["cause_rows"]:
             out["val_cause_accuracy"] = seen["cause_right"] / seen["cause_rows"]
-            out["val_light_ahead_recall"] = seen["light_found"] / seen["lights"] if seen["lights"] else None
+            for name, c in flagged.items():  # p >= 0.5
+                out[f"val_{name}_recall"] = c["tp"] / (c["tp"] + c["fn"]) if c["tp"] + c["fn"] else None
+                out[f"val_{name}_precision"] = c["tp"] / (c["tp"] + c["fp"]) if c["tp"] + c["fp"] else None
+            lights = flagged["light_ahead"]["tp"] + flagged["light_ahead"]["fn"]
             # [m] where a red or yellow light is close ahead: the error of the head's distance to its stop line
-            out["val_light_distance_error_m"] = seen["light_m_error"] / seen["lights"] if seen["lights"] else None
+            out["val_light_distance_error_m"] = seen["light_m_error"] / lights if lights else None
         if speeds["rows"]:
             out["val_target_speed_error_mps"] = speeds["error"] / speeds["rows"]
             # standing rows: where the expert's target is to go (>= 1 m/s), the share the head's plan goes; where it
@@ -717,7 +724,8 @@ def check_memory(spec: RunSpec, model: torch.nn.Module, device: torch.device, li
         if spec.kind == "driver":
             out = {k: v.float() for k, v in model(batch).items()}
             loss, _ = driver_loss(out, batch, t.waypoint_weight, t.control_weight, t.uncertainty_weight,
-                                  t.keyframe_weight, t.affordance_weight, t.reacting_weight, t.target_speed_weight)
+                                  t.keyframe_weight, t.affordance_weight, t.reacting_weight, t.target_speed_weight,
+                                  t.affordance_positive_weight)
         else:
             loss, _ = model(batch)
     loss.backward()

@@ -94,6 +94,9 @@ class TrainConfig:
     # stop, or starts or stops braking) this many times (1: every row alike), against the copycat problem
     keyframe_weight: float = 1.0
     affordance_weight: float = 0.5  # the driver's loss, with encoder.affordance_head: + this × (CE + BCE) of its labels
+    # The affordance flags' BCE counts a positive (a light, stop sign or lead close ahead) this many times: they are
+    # rare beside the rows without one, and the guard needs them found (docs/evaluation.md, eighth step)
+    affordance_positive_weight: float = 1.0
     target_speed_weight: float = 1.0  # the driver's loss, with encoder.target_speed_head: + this × CE of its class
     # The driver's L1s count a row where the expert's speed is bound by what it reacts to (a red or yellow light, a
     # stop sign, a yield, a lead: facts.cause) this many times (1: every row alike); with keyframe_weight, both
@@ -171,7 +174,8 @@ class Preset:
                                 ("grad_clip", 0.0, 1e6), ("augment_deg", 0.0, 180.0), ("rl_weight", 0.0, 1e6),
                                 ("rl_clip", 0.0, 10.0), ("waypoint_weight", 0.0, 1e6), ("control_weight", 0.0, 1e6),
                                 ("uncertainty_weight", 0.0, 1e6), ("keyframe_weight", 1.0, 1e6),
-                                ("affordance_weight", 0.0, 1e6), ("reacting_weight", 1.0, 1e6)):
+                                ("affordance_weight", 0.0, 1e6), ("reacting_weight", 1.0, 1e6),
+                                ("affordance_positive_weight", 1.0, 1e6)):
             v = getattr(t, name)
             strict = name in ("lr", "grad_clip", "rl_clip")
             ok = math.isfinite(v) and (v > low if strict else v >= low) and v <= high
