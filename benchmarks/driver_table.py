@@ -40,6 +40,10 @@ VARIANTS = {
     # cpu-speed without the time stood
     "cpu-speed-blind": ["--encoder.last_control_input", "false", "--encoder.affordance_head", "true",
                         "--encoder.target_speed_head", "true", "--encoder.stood_input", "false"],
+    # cpu-speed-blind, its affordance flags learnt harder: 4x weight on the loss, a set flag counted 4x
+    "cpu-speed-blind-aff": ["--encoder.last_control_input", "false", "--encoder.affordance_head", "true",
+                            "--encoder.target_speed_head", "true", "--encoder.stood_input", "false",
+                            "--train.affordance_weight", "2.0", "--train.affordance_positive_weight", "4.0"],
 }
 
 

@@ -30,26 +30,32 @@ from .mine import CLOSED_LOOP_KEY, MINED
 
 BEFORE_INFRACTION_S = 2.0  # [s] frames this close before an infraction are marked
 EVAL_DIR = "eval"
+DAGGER_AGENTS = ("driver", "driver+guard")  # the pd-eval agents a DAgger rollout can drive with
 
 
 def mine_closed_loop(bench, ckpt: str, out: Path, seeds: list[int], beta: float = 0.5, workers: int = 1,
                      agent_hz: float = 10.0, device: str = "cpu", quiet: bool = False,
-                     eval_name: str = EVAL_DIR) -> dict:
+                     eval_name: str = EVAL_DIR, agent: str = "driver") -> dict:
     """Drive `bench` with the driver checkpoint under DAgger mixing `beta`, then mine the logs; returns mined.json.
     Resumes: the evaluation resumes route by route, and the table is made again from the logs. `eval_name`: the
     evaluation's folder in `out`, which names its runs (`<eval_name>-seedN`): DAgger iterations name theirs apart,
-    so that their sample ids differ."""
+    so that their sample ids differ. `agent`: the DAGGER_AGENTS kind that drives (driver+guard: the states the
+    guarded driver reaches)."""
     from promptdrive.common.hashing import sha256_of
 
     from .agents import AgentSpec, trained_checkpoint
     from .run import LOGS_DIR, evaluate
 
+    if agent not in DAGGER_AGENTS:
+        raise BadValue(f"--agent {agent!r}: expected one of {', '.join(DAGGER_AGENTS)}")
     if not 0.0 <= beta < 1.0:
         raise BadValue(f"--beta {beta}: must be in [0, 1) (the share of agent calls the expert takes over)")
     out = claim_output(out, MINED)
     path, _ = trained_checkpoint(ckpt, "driver")
     out.mkdir(parents=True, exist_ok=True)
     asked = {"checkpoint": str(path), "benchmark": bench.name, "seeds": seeds, "beta": beta, "agent_hz": agent_hz}
+    if agent != "driver":  # (folders mined before the choice existed resume as they were)
+        asked["agent"] = agent
     key = out / CLOSED_LOOP_KEY
     before = read_json_object(key) if key.is_file() else None
     if before is not None and before != asked:  # refused before anything is rewritten: the mining stays resumable
@@ -58,13 +64,14 @@ def mine_closed_loop(bench, ckpt: str, out: Path, seeds: list[int], beta: float 
                             "with the same ones to resume, or give another --out")
     if before is None:
         write_json_atomic(key, asked)
-    results = evaluate(bench, AgentSpec("driver", ckpt, device), seeds, out / eval_name, workers,
+    results = evaluate(bench, AgentSpec(agent, ckpt, device), seeds, out / eval_name, workers,
                        agent_hz=agent_hz, quiet=quiet, dagger_beta=beta)
     table = mined_table(sorted((out / eval_name / LOGS_DIR).glob("*.mcap")))
     g = results["_checkpoint"]["global_record"]
     write_mined(out, table, {
         "kind": "closed-loop", "benchmark": bench.name, "benchmark_checksum": bench.checksum, "seeds": seeds,
-        "beta": beta, "agent_hz": agent_hz, "before_infraction": int(np.sum(table.column("before_infraction"))),
+        "beta": beta, "agent": agent, "agent_hz": agent_hz,
+        "before_infraction": int(np.sum(table.column("before_infraction"))),
         "driving_score": g.get("scores_mean", {}).get("score_composed"), "split": "closed-loop",
         "checkpoint": str(path), "checkpoint_sha256": sha256_of(Path(path) / "model.safetensors"),
         "corpus": None, "corpus_info_sha256": None, "eval": str(out / eval_name)})

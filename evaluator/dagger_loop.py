@@ -45,6 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-bench", default="long", help="the benchmark every driver is evaluated on (NAME:K: its "
                    "first K routes)")
     p.add_argument("--eval-seeds", type=int, default=1, help="evaluation seeds")
+    p.add_argument("--agent", default="driver", help="the agent every iteration mines and is evaluated with: driver "
+                   "or driver+guard (its safety layer over the same checkpoint)")
     p.add_argument("--agent-hz", type=float, default=10.0, help="driver calls per simulated second")
     p.add_argument("--workers", type=int, default=2, help="simulator and describing processes")
     p.add_argument("--preset", default="quick", help="pd-train preset")
@@ -73,6 +75,10 @@ class Loop:
             raise BadValue("--iterations must be at least 0, --seeds, --eval-seeds and --workers at least 1")
         if not 0.0 <= args.beta < 1.0 or not 0.0 <= args.beta_decay <= 1.0:
             raise BadValue(f"--beta {args.beta} must be in [0, 1) and --beta-decay {args.beta_decay} in [0, 1]")
+        from .dagger import DAGGER_AGENTS
+
+        if args.agent not in DAGGER_AGENTS:
+            raise BadValue(f"--agent {args.agent!r}: expected one of {', '.join(DAGGER_AGENTS)}")
         if not (args.run / "routes").is_dir():
             raise BadValue(f"--run {args.run}: not a pd-collect run (no routes/ folder)")
         self.args = args
@@ -80,8 +86,9 @@ class Loop:
         self.out.mkdir(parents=True, exist_ok=True)
         base_steps = args.steps or PRESETS[args.preset].train.steps
         self.steps = [base_steps] + [args.iteration_steps or max(1, base_steps // 2)] * args.iterations
+        # (the default agent is left out: loops begun before the choice existed resume as they were)
         self.settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in sorted(vars(args).items())
-                         if k not in ("quiet", "workers", "iterations")}
+                         if k not in ("quiet", "workers", "iterations") and (k, v) != ("agent", "driver")}
         state = read_json_object(self.out / LOOP_FILE) or {"settings": self.settings, "stages": {}}
         if state["settings"] != self.settings:
             changed = sorted(k for k in self.settings if state["settings"].get(k) != self.settings[k])
@@ -128,7 +135,8 @@ class Loop:
                 beta = a.beta * a.beta_decay ** (i - 1)
                 self.stage(f"mine-{i}", lambda i=i, beta=beta: mine_closed_loop(
                     self.bench, str(out / f"driver-{i - 1}"), out / f"mined-{i}", list(range(a.seeds)), beta,
-                    a.workers, a.agent_hz, quiet=a.quiet, eval_name=f"dagger{i}") and None, again=True)
+                    a.workers, a.agent_hz, quiet=a.quiet, eval_name=f"dagger{i}", agent=a.agent) and None,
+                    again=True)
                 self.stage(f"aggregate-{i}", lambda i=i: self.aggregate(i))
             self.stage(f"describe-{i}", lambda source=source, i=i: describe(
                 [str(source), "--out", str(out / f"corpus-{i}"), "--workers", str(a.workers), *quiet,
@@ -138,7 +146,7 @@ class Loop:
                 ["driver", "--data", str(out / f"corpus-{i}"), "--out", str(out / f"driver-{i}"), "--preset",
                  a.preset, "--steps", str(steps), "--workers", "0", *init, *quiet, *a.train_args.split()]))
             self.stage(f"eval-{i}", lambda i=i: evaluate(
-                self.eval_bench, AgentSpec("driver", str(out / f"driver-{i}")), list(range(a.eval_seeds)),
+                self.eval_bench, AgentSpec(a.agent, str(out / f"driver-{i}")), list(range(a.eval_seeds)),
                 out / f"eval-{i}", a.workers, agent_hz=a.agent_hz, quiet=a.quiet) and None, again=True)
         return self.report()
 

@@ -37,6 +37,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, default=1, help="--closed-loop: traffic seeds per route")
     p.add_argument("--beta", type=float, default=0.5, help="--closed-loop: the share of agent calls the expert "
                    "drives instead (DAgger's mixing)")
+    p.add_argument("--agent", default="driver", help="--closed-loop: the agent that drives, driver or driver+guard "
+                   "(its safety layer over the same checkpoint)")
     p.add_argument("--agent-hz", type=float, default=10.0, help="--closed-loop: driver calls per simulated second")
     p.add_argument("--workers", type=int, default=1, help="--closed-loop: simulator processes")
     p.add_argument("--quiet", action="store_true", help="no progress line")
@@ -70,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
             if not 0 < args.agent_hz <= 20:
                 raise BadValue(f"--agent-hz must be in (0, 20] (the simulation's rate), got {args.agent_hz}")
             meta = mine_closed_loop(BENCHMARKS[args.bench], args.ckpt, args.out, list(range(args.seeds)), args.beta,
-                                    args.workers, args.agent_hz, args.device, args.quiet)
+                                    args.workers, args.agent_hz, args.device, args.quiet, agent=args.agent)
             print(f"pd-mine: {meta['rows']} closed-loop frames of {args.bench} (beta {args.beta}), "
                   f"{meta['before_infraction']} just before an infraction -> {args.out}; describe them with "
                   f"pd-describe {meta['eval']} --tasks 1,2,3 --errors {args.out}")

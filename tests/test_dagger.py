@@ -142,6 +142,14 @@ def test_closed_loop_mining_writes_error_data_that_describes_into_tasks(tiny_dri
     assert pd_mine(["--closed-loop", "--ckpt", ck, "--out", str(tmp_path / "x"),
                     "--beta", "1.5"]) == 2
     assert "--beta 1.5: must be in [0, 1)" in capsys.readouterr().err
+    assert pd_mine(["--closed-loop", "--ckpt", ck, "--out", str(tmp_path / "x"), "--agent", "lm"]) == 2
+    assert "--agent 'lm': expected one of driver, driver+guard" in capsys.readouterr().err
+    # The guarded driver mines the states it reaches; its logs name it, and the mined table reads them alike.
+    guarded = mine_closed_loop(bench, ck, tmp_path / "g", [0], beta=0.5, agent_hz=5, quiet=True, agent="driver+guard")
+    assert guarded["agent"] == "driver+guard" and guarded["rows"] > 10
+    assert json.loads((tmp_path / "g" / "closed-loop.json").read_text())["agent"] == "driver+guard"
+    assert json.loads((tmp_path / "m" / "closed-loop.json").read_text()).keys() == {
+        "checkpoint", "benchmark", "seeds", "beta", "agent_hz"}  # the default agent's key stays as it was
 
 
 @pytest.mark.slow
