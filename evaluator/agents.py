@@ -231,7 +231,8 @@ class GuardedDriverAgent(DriverAgent):
       light head that the camera no longer shows, close to the line). It stops there, LINE_ERROR_M
       short, unless the stop would be harsher than the expert's emergency bound when the light is first seen (then
       it is too late: it goes on, as the expert does on yellow). A light's stop ends when the camera shows no red
-      or amber lamp for LAMP_CLEAR_S while the car stands (the `rule+lights` floor's lamp finder); a stop sign's
+      or amber lamp for LAMP_CLEAR_S while the car stands (the `rule+lights` floor's lamp finder), or after
+      LIGHT_GIVE_UP_S standing (the renderer lights a head on every side: another road's red can stay); a stop sign's
       once the car has stood in its zone STOP_SIGN_WAIT. A line given up is not taken again until the head has not
       seen one for LINE_REARM_S."""
 
@@ -291,8 +292,9 @@ class GuardedDriverAgent(DriverAgent):
         else:
             seen, distances = [False, False], [0.0, 0.0]
         lamp = self.floor.lamp_gap(obs)  # the rule+lights floor's: a red or amber lamp on the kerb side
-        if lamp is not None and not seen[0]:
-            seen[0], distances[0] = True, lamp - STOP_GAP  # a lamp the head missed: its stop line from the camera
+        if lamp is not None and lamp >= STOP_GAP and not seen[0]:
+            # A lamp the head missed: its stop line from the camera (one behind the bumper is passed, not for it).
+            seen[0], distances[0] = True, lamp - STOP_GAP
         standing = obs.speed < STANDING_SPEED
         limits = []
         for (name, line), now_seen, distance in zip(self.lines.items(), seen, distances):
@@ -310,7 +312,9 @@ class GuardedDriverAgent(DriverAgent):
             left = line.at - driven
             if name == "light":
                 line.clear = line.clear + dt if lamp is None else 0.0
-                done = line.clear >= LAMP_CLEAR_S - 1e-6 and standing  # (a sum of ticks)
+                line.stood = line.stood + dt if standing else 0.0
+                # (a sum of ticks) A red longer than a whole signal cycle is a lamp that is not the car's.
+                done = (line.clear >= LAMP_CLEAR_S - 1e-6 and standing) or line.stood >= LIGHT_GIVE_UP_S
             else:
                 line.stood = line.stood + dt if standing and left < STOP_ZONE else 0.0
                 done = line.stood >= STOP_SIGN_WAIT - 1e-6
@@ -346,7 +350,7 @@ class _Line:
 
     at: float | None = None  # [m] of the distance driven where it lies; None: none held
     unseen: float = 0.0  # [s] since the head last saw one
-    stood: float = 0.0  # [s] standing in a stop sign's zone
+    stood: float = 0.0  # [s] standing: in a stop sign's zone, or held by a light
     clear: float = 0.0  # [s] since the camera last showed a red or amber lamp
     given_up: bool = False  # stopped for (or too late for): not held again until LINE_REARM_S unseen
 
@@ -356,6 +360,7 @@ LINE_ERROR_M = 1.5  # [m] a line is stopped at this much short of where the head
 LINE_REARM_S = 2.0  # [s] the head's flag off this long: the next light or sign seen is a new one
 LINE_PASSED_M = 3.0  # [m] past where the line was held: it is behind
 LAMP_CLEAR_S = 1.0  # [s] without a red or amber lamp in the camera: the light's stop ends
+LIGHT_GIVE_UP_S = 60.0  # [s] standing at a light: a whole signal cycle of the towns (SUMO --tls.cycle.time 60)
 
 
 def model_digest(spec: AgentSpec) -> str | None:

@@ -318,7 +318,7 @@ def test_the_guard_stops_at_the_lines_the_drivers_head_sees():
     from promptdrive.collector.agent import Observation, SparsePlan
     from promptdrive.collector.expert import COMFORT_DECEL, STOP_LINE_MARGIN, STOP_SIGN_WAIT
     from promptdrive.collector.world import Control
-    from promptdrive.evaluator.agents import LAMP_CLEAR_S, LINE_ERROR_M, LINE_REARM_S
+    from promptdrive.evaluator.agents import LAMP_CLEAR_S, LIGHT_GIVE_UP_S, LINE_ERROR_M, LINE_REARM_S
     from promptdrive.evaluator.rule_agents import STOP_GAP
     from promptdrive.trainer.data import AFFORDANCE_REACH_M
 
@@ -372,6 +372,14 @@ def test_the_guard_stops_at_the_lines_the_drivers_head_sees():
     agent.floor.lamp_gap = lambda obs: 20.0 + STOP_GAP
     assert limits(0.1, 6.0) == [(at_line(20.0), "light", 20.0)]
     assert limits(0.1, 6.0, light=18.0) == [(at_line(18.0), "light", 18.0)]  # the head's distance where it sees
+    # Standing at it, the line holds while the lamp stays, up to a whole signal cycle (another road's red can stay).
+    held = 0
+    while limits(0.5, 0.0) and held < 1000:
+        held += 1
+    assert held == round(LIGHT_GIVE_UP_S / 0.5) - 1
+    agent.setup_guard(plan)
+    agent.floor.lamp_gap = lambda obs: STOP_GAP - 0.4  # its line behind the bumper: passed, not for it
+    assert limits(0.1, 0.0) == []
     agent.floor.lamp_gap = lambda obs: None
     agent.outputs = {}  # a driver without an affordance head: only the lamp finder's lines
     assert agent._line_limits(Observation(time=clock[0] + 5.0, speed=6.0, last_control=Control(0.0, 0.0, 0.0),
