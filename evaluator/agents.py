@@ -286,7 +286,7 @@ class GuardedDriverAgent(DriverAgent):
         from promptdrive.common.definitions import STANDING_SPEED
         from promptdrive.trainer.data import AFFORDANCE_REACH_M
 
-        from .rule_agents import STOP_GAP
+        from .rule_agents import LIGHT_GIVE_UP_S, STOP_GAP
 
         odometer = self.odometer.update(obs.time, obs.speed)
         dt, driven = odometer.dt, odometer.distance
@@ -366,7 +366,6 @@ LINE_ERROR_M = 1.5  # [m] a line is stopped at this much short of where the head
 LINE_REARM_S = 2.0  # [s] the head's flag off this long: the next light or sign seen is a new one
 LINE_PASSED_M = 3.0  # [m] past where the line was held: it is behind
 LAMP_CLEAR_S = 1.0  # [s] without a red or amber lamp in the camera: the light's stop ends
-LIGHT_GIVE_UP_S = 60.0  # [s] standing at a light: a whole signal cycle of the towns (SUMO --tls.cycle.time 60)
 
 
 def model_digest(spec: AgentSpec) -> str | None:

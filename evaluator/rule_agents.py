@@ -43,6 +43,9 @@ LAMP_MIN_PIXELS = 6  # a lamp blob smaller than this is too far to judge
 LAMP_RIGHT = (-9.0, 0.5)  # [m] lateral band (ego frame, y left) where the ego's own light stands: its kerb side
 LAMP_REACH = 40.0  # [m] ahead, farther lamps are not stopped for yet
 LAMP_STOP_BEFORE = 1.5  # [m] the stop line lies about this far before the light's pole
+# [s] standing held by lamps: a whole signal cycle of the towns (SUMO --tls.cycle.time 60). The renderer lights a
+# head on every side, so another road's red can stay in view; held this long, the lamps are not the car's.
+LIGHT_GIVE_UP_S = 60.0
 
 
 class RuleAgent:
@@ -57,6 +60,8 @@ class RuleAgent:
         self.controller = WaypointController()
         self.targets = np.asarray(plan.targets, dtype=np.float64).reshape(-1, 2)
         self.start: np.ndarray | None = None  # where the car set off (the GPS of its first call)
+        # rule+lights: [s] standing held by a lamp; once LIGHT_GIVE_UP_S, lamps are ignored until none is seen
+        self.lamp_held, self.lamps_ignored, self.last_time = 0.0, False, None
 
     def act(self, obs: Observation) -> AgentOutput:
         tx, ty = self._aim(obs)
@@ -65,7 +70,7 @@ class RuleAgent:
         speed = TURN_SPEED if obs.command in TURN_COMMANDS else CRUISE_SPEED
         gaps = [self.obstacle_gap(obs, curvature)]
         if self.camera is not None:
-            gaps.append(self.lamp_gap(obs))
+            gaps.append(self._lamp_stop(obs))
         gap = min(g for g in gaps if g is not None) if any(g is not None for g in gaps) else None
         if gap is not None:
             speed = min(speed, speed_at_gap(gap))
@@ -110,6 +115,25 @@ class RuleAgent:
         i = min(int(np.searchsorted(ends, along)), len(steps) - 1)  # past the end: on along the last leg
         share = (along - (ends[i] - steps[i])) / steps[i]
         return tuple(path[i] + share * (path[i + 1] - path[i]))
+
+    def _lamp_stop(self, obs: Observation) -> float | None:
+        """The lamp gap rule+lights stops for: none for a lamp whose line is behind the bumper (passed), nor for
+        lamps that have held the standing car LIGHT_GIVE_UP_S, until the camera shows none."""
+        from promptdrive.common.definitions import STANDING_SPEED
+
+        dt = 0.0 if self.last_time is None else max(obs.time - self.last_time, 0.0)
+        self.last_time = obs.time
+        gap = self.lamp_gap(obs)
+        if gap is None or gap < STOP_GAP:
+            self.lamp_held, self.lamps_ignored = 0.0, self.lamps_ignored and gap is not None
+            return None
+        if self.lamps_ignored:
+            return None
+        self.lamp_held = self.lamp_held + dt if obs.speed < STANDING_SPEED else 0.0
+        if self.lamp_held >= LIGHT_GIVE_UP_S - 1e-6:  # (a sum of ticks)
+            self.lamps_ignored = True
+            return None
+        return gap
 
     def obstacle_gap(self, obs: Observation, curvature: float) -> float | None:
         """The gap [m] from the front bumper to the nearest LiDAR return in the corridor along the arc."""

@@ -307,6 +307,34 @@ def test_benchmark_routes_are_not_pd_collect_routes():
                                                 .towns_of("sumo"))
 
 
+def test_rule_lights_passes_a_lamp_behind_it_and_gives_up_one_that_stays_a_whole_cycle():
+    """rule+lights stops for the lamp its camera shows, but not for one whose line is behind its bumper, and not
+    after standing LIGHT_GIVE_UP_S held by lamps (another road's red can stay in view), until it sees none."""
+    from promptdrive.collector.agent import Observation, SparsePlan
+    from promptdrive.collector.world import Control
+    from promptdrive.evaluator.rule_agents import LIGHT_GIVE_UP_S, STOP_GAP, RuleLightsAgent
+
+    agent = RuleLightsAgent()
+    agent.setup(SparsePlan(targets=[(100.0, 0.0)], gps=[(0.0, 0.0)], commands=["follow_lane"], calibration={},
+                           route_length=100.0))
+    clock = [0.0]
+
+    def stop(gap, speed=0.0, dt=0.5):
+        clock[0] += dt
+        agent.lamp_gap = lambda obs: gap
+        return agent._lamp_stop(Observation(time=clock[0], speed=speed, last_control=Control(0.0, 0.0, 0.0),
+                                            command="follow_lane", target_point=(50.0, 0.0), gps=(0.0, 0.0),
+                                            compass=0.0))
+
+    assert stop(12.0, speed=5.0) == 12.0 and stop(STOP_GAP - 0.5, speed=5.0) is None  # passed: not for it
+    held = 0
+    while stop(STOP_GAP + 1.0) is not None and held < 1000:
+        held += 1
+    assert held == round(LIGHT_GIVE_UP_S / 0.5) - 1
+    assert stop(STOP_GAP + 1.0) is None and stop(20.0, speed=3.0) is None  # given up while lamps stay in view
+    assert stop(None) is None and stop(20.0, speed=3.0) == 20.0  # none seen: the next lamp holds again
+
+
 def test_the_guard_stops_at_the_lines_the_drivers_head_sees():
     """driver+guard's lines: a light's line where the head puts it, remembered along the distance driven when the
     head loses it, held until the camera shows no red lamp while the car stands (not when the stop would be harsher
@@ -318,8 +346,8 @@ def test_the_guard_stops_at_the_lines_the_drivers_head_sees():
     from promptdrive.collector.agent import Observation, SparsePlan
     from promptdrive.collector.expert import COMFORT_DECEL, STOP_LINE_MARGIN, STOP_SIGN_WAIT
     from promptdrive.collector.world import Control
-    from promptdrive.evaluator.agents import LAMP_CLEAR_S, LIGHT_GIVE_UP_S, LINE_ERROR_M, LINE_REARM_S
-    from promptdrive.evaluator.rule_agents import STOP_GAP
+    from promptdrive.evaluator.agents import LAMP_CLEAR_S, LINE_ERROR_M, LINE_REARM_S
+    from promptdrive.evaluator.rule_agents import LIGHT_GIVE_UP_S, STOP_GAP
     from promptdrive.trainer.data import AFFORDANCE_REACH_M
 
     agent = GuardedBlindPlan()
