@@ -3,7 +3,6 @@ step). Prints; writes nothing.
 
     python benchmarks/driver_diagnostics.py speeds CKPT CORPUS   # the head by the expert's cause, standing or moving
     python benchmarks/driver_diagnostics.py ends EVAL            # per run: who holds the car in its last answers
-    python benchmarks/driver_diagnostics.py calibrate CKPT OUT   # a copy of CKPT with the guard thresholds
 """
 
 from __future__ import annotations
@@ -81,39 +80,6 @@ def ends(evals: Path, last: int) -> None:
               f"{ahead} ahead")
 
 
-def calibrate(ckpt: str, out: Path) -> None:
-    """A copy of a driver checkpoint trained before checkpoints recorded their guard thresholds (2026-12-25), with
-    the ones its own validation gives now (trainer.loop.evaluate on the corpus and rows it was validated on),
-    written into the copy's state.json; the weights are the same files."""
-    import json
-    import shutil
-
-    import torch
-
-    from promptdrive.trainer import checkpoint
-    from promptdrive.trainer.loop import GUARD_FLAGS, RunSpec, evaluate
-    from promptdrive.trainer.presets import Preset
-
-    from promptdrive.evaluator.agents import DriverAgent
-
-    agent = DriverAgent(ckpt)
-    step = Path(agent.checkpoint)
-    spec = RunSpec("driver", Path(agent.state["data"]), out, agent.preset, agent.state["preset_name"],
-                   agent.state["seed"])
-    val = evaluate(spec, agent.model, torch.device("cpu"), agent.preset.encoder.lidar_input)
-    thresholds = {name: val.get(f"val_{name}_guard_threshold") for name in GUARD_FLAGS}
-    copy = out / step.name
-    shutil.copytree(step, copy)
-    state = json.loads((copy / "state.json").read_text())
-    state["affordance_thresholds"] = thresholds
-    (copy / "state.json").write_text(json.dumps(state, indent=1, sort_keys=True) + "\n")
-    (out / "latest").write_text(step.name + "\n")
-    assert checkpoint.latest(out) == copy and Preset.from_dict(state["preset"]) == agent.preset
-    print(f"{copy}: affordance_thresholds {thresholds} (recall and precision at 0.5: "
-          + ", ".join(f"{name} {val.get(f'val_{name}_recall')} / {val.get(f'val_{name}_precision')}"
-                      for name in GUARD_FLAGS) + ")")
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="what", required=True)
@@ -124,14 +90,9 @@ def main() -> None:
     e = sub.add_parser("ends")
     e.add_argument("evals", type=Path)
     e.add_argument("--last", type=int, default=100)
-    c = sub.add_parser("calibrate")
-    c.add_argument("ckpt")
-    c.add_argument("out", type=Path)
     args = p.parse_args()
     if args.what == "speeds":
         speeds(args.ckpt, args.corpus, args.rows)
-    elif args.what == "calibrate":
-        calibrate(args.ckpt, args.out)
     else:
         ends(args.evals, args.last)
 

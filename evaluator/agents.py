@@ -225,31 +225,26 @@ class GuardedDriverAgent(DriverAgent):
 
     - Obstacles: where the LiDAR shows something in the corridor the plan is about to sweep, the `rule` floor's
       brake (evaluator/rule_agents.py).
-    - Lines. A red or yellow light or a stop sign the driver's affordance head sees (encoder.affordance_head; a
-      flag read at the checkpoint's threshold, trainer.loop.guard_threshold, else 0.5) puts a stop line where the
-      head says, and so does a red or amber lamp the `rule+lights` floor's lamp finder sees where the head sees
-      no light; a line is remembered along the distance driven (the head loses a sign or a light head that the
-      camera no longer shows, close to the line). It stops there, LINE_ERROR_M short, unless the stop would be
-      harsher than the expert's emergency bound when the light is first seen (then it is too late: it goes on, as
-      the expert does on yellow). A light's stop ends when the camera shows no red or amber lamp for LAMP_CLEAR_S
-      while the car stands (the lamp finder), or after LIGHT_GIVE_UP_S standing (the renderer lights a head on
-      every side: another road's red can stay); a stop sign's once the car has stood in its zone STOP_SIGN_WAIT.
-      A line given up is not taken again until the head has not seen one for LINE_REARM_S."""
+    - Lines. A red or yellow light or a stop sign the driver's affordance head sees (encoder.affordance_head) puts a
+      stop line where the head says, and so does a red or amber lamp the `rule+lights` floor's lamp finder sees
+      where the head sees no light; a line is remembered along the distance driven (the head loses a sign or a
+      light head that the camera no longer shows, close to the line). It stops there, LINE_ERROR_M short, unless
+      the stop would be harsher than the expert's emergency bound when the light is first seen (then it is too
+      late: it goes on, as the expert does on yellow). A light's stop ends when the camera shows no red or amber
+      lamp for LAMP_CLEAR_S while the car stands (the lamp finder), or after LIGHT_GIVE_UP_S standing (the
+      renderer lights a head on every side: another road's red can stay); a stop sign's once the car has stood in
+      its zone STOP_SIGN_WAIT. A line given up is not taken again until the head has not seen one for
+      LINE_REARM_S."""
 
     def setup(self, plan: SparsePlan) -> None:
         super().setup(plan)
         self.setup_guard(plan)
 
     def setup_guard(self, plan: SparsePlan) -> None:
-        from promptdrive.trainer.loop import GUARD_FLAGS
-
         from .rule_agents import RuleLightsAgent
 
         self.floor = RuleLightsAgent()  # its LiDAR corridor and its lamp finder are read, never its plan
         self.floor.setup(plan)
-        # The checkpoint's thresholds (set on its validation split, trainer.loop.guard_threshold), else the head's 0.5
-        calibrated = self.state.get("affordance_thresholds") or {}
-        self.flag_thresholds = [calibrated.get(name) or 0.5 for name in GUARD_FLAGS]
         self.outputs: dict = {}
         self.odometer = Odometer()
         self.lines = {"light": _Line(), "stop_sign": _Line()}
@@ -291,8 +286,7 @@ class GuardedDriverAgent(DriverAgent):
         odometer = self.odometer.update(obs.time, obs.speed)
         dt, driven = odometer.dt, odometer.distance
         if "affordance_logits" in self.outputs:
-            seen = [float(p) >= t for p, t in zip(torch.sigmoid(self.outputs["affordance_logits"][0, :2]),
-                                                  self.flag_thresholds)]
+            seen = (torch.sigmoid(self.outputs["affordance_logits"][0, :2]) > 0.5).tolist()
             distances = [float(v) * reach for v, reach in zip(self.outputs["affordance_distances"][0],
                                                                AFFORDANCE_REACH_M)]
         else:

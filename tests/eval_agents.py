@@ -128,7 +128,6 @@ class GuardedBlindPlan(GuardedDriverAgent):
 
     def __init__(self):
         self.planner = NeverBrakes()
-        self.state = {}  # a checkpoint's state.json: none here (the head's own thresholds)
 
     def setup(self, plan):
         self.planner.setup(plan)

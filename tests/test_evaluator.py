@@ -409,20 +409,6 @@ def test_the_guard_stops_at_the_lines_the_drivers_head_sees():
     agent.floor.lamp_gap = lambda obs: STOP_GAP - 0.4  # its line behind the bumper: passed, not for it
     assert limits(0.1, 0.0) == []
     agent.floor.lamp_gap = lambda obs: None
-    # A checkpoint's calibrated threshold (state.json): a sign at p 0.3 is seen at its 0.2, not at the head's 0.5.
-    agent.state = {"affordance_thresholds": {"light_ahead": None, "stop_sign": 0.2}}
-    for expected in ([], ["stop_sign"]):
-        agent.setup_guard(plan)
-        agent.floor.lamp_gap = lambda obs: None
-        clock[0] += LINE_REARM_S
-        agent.outputs = {"affordance_logits": torch.tensor([[-4.0, float(np.log(0.3 / 0.7)), -4.0]]),
-                         "affordance_distances": torch.tensor([[0.0, 0.5]])}
-        if not expected:
-            agent.flag_thresholds = [0.5, 0.5]  # as with no calibration
-        assert [r for _, r, _ in agent._line_limits(
-            Observation(time=clock[0], speed=6.0, last_control=Control(0.0, 0.0, 0.0), command="follow_lane",
-                        target_point=(50.0, 0.0), gps=(0.0, 0.0), compass=0.0))] == expected
-    assert agent.flag_thresholds == [0.5, 0.2]
     agent.outputs = {}  # a driver without an affordance head: only the lamp finder's lines
     assert agent._line_limits(Observation(time=clock[0] + 5.0, speed=6.0, last_control=Control(0.0, 0.0, 0.0),
                                           command="follow_lane", target_point=(50.0, 0.0), gps=(0.0, 0.0),

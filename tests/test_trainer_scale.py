@@ -465,33 +465,6 @@ def test_validation_reports_the_target_speed_heads_error_and_its_decisions_at_a_
         assert last[key] is None or 0.0 <= last[key] <= 1.0
 
 
-def test_a_checkpoint_records_the_guard_thresholds_its_validation_set(labelled, tmp_path):
-    """guard_threshold: the highest p (at most 0.5) at which a flag finds half its set rows; pd-train writes each
-    checkpoint's into state.json (affordance_thresholds) and its metrics, where driver+guard reads them."""
-    from promptdrive.collector.agent import SparsePlan
-    from promptdrive.evaluator.agents import GuardedDriverAgent
-    from promptdrive.trainer.loop import GUARD_FLAGS, guard_threshold
-
-    assert guard_threshold(torch.tensor([0.9, 0.3, 0.2, 0.1])) == pytest.approx(0.3)  # 2 of 4 at p >= 0.3
-    assert guard_threshold(torch.tensor([0.9, 0.8, 0.7])) == 0.5  # never above the head's own
-    assert guard_threshold(torch.tensor([0.25]), recall=0.5) == pytest.approx(0.25)
-    assert guard_threshold(torch.tensor([])) is None
-    out = tmp_path / "d"
-    assert main(["driver", "--data", str(labelled), "--out", str(out), "--preset", "tiny", "--steps", "2", "--quiet",
-                 "--workers", "0", "--encoder.affordance_head", "true", "--train.checkpoint_every", "2",
-                 "--train.val_rows", "0"]) == 0
-    state = json.loads((checkpoint.latest(out) / "state.json").read_text())
-    thresholds = state["affordance_thresholds"]
-    assert set(thresholds) == set(GUARD_FLAGS)
-    last = read_metrics(out / "metrics.jsonl")[-1]
-    assert thresholds == {name: last[f"val_{name}_guard_threshold"] for name in GUARD_FLAGS}
-    assert any(v is not None and 0.0 < v <= 0.5 for v in thresholds.values())  # the tiny corpus has set flags
-    guard = GuardedDriverAgent(str(out))
-    guard.setup_guard(SparsePlan(targets=[(50.0, 0.0)], gps=[(0.0, 0.0)], commands=["follow_lane"], calibration={},
-                                 route_length=50.0))
-    assert guard.flag_thresholds == [thresholds[name] or 0.5 for name in GUARD_FLAGS]
-
-
 def test_the_uncertainty_head_trains_and_validation_reports_precision_and_recall(labelled, tmp_path, capsys):
     out = tmp_path / "ck"
     capsys.readouterr()

@@ -456,9 +456,6 @@ class _Training:
         if self.has_val:
             val = evaluate(self.spec, self.model, self.device, self.stream.lidar_input)
             last.update(val)
-            if any(f"val_{name}_guard_threshold" in val for name in GUARD_FLAGS):  # this checkpoint's, for the guard
-                self.run_state["affordance_thresholds"] = {name: val.get(f"val_{name}_guard_threshold")
-                                                           for name in GUARD_FLAGS}
             if self.rank == 0:
                 _append_metrics(self.metrics_path, {"step": self.step, **val})
         gathered = scale.gather_state(self.model, self.optimizer) if self.cfg.fsdp else None  # a collective
@@ -530,8 +527,7 @@ def evaluate(spec: RunSpec, model: torch.nn.Module, device: torch.device, lidar_
     hits = {"tp": 0, "fp": 0, "fn": 0, "labelled": 0}
     # the affordance head's, if any
     seen = {"cause_right": 0, "cause_rows": 0, "light_m_error": 0.0}
-    flagged = {name: {"tp": 0, "fp": 0, "fn": 0} for name in GUARD_FLAGS}  # the first two flags
-    found: dict[str, list] = {name: [] for name in GUARD_FLAGS}  # their p where the flag is set
+    flagged = {name: {"tp": 0, "fp": 0, "fn": 0} for name in ("light_ahead", "stop_sign")}  # the first two flags
     # the target-speed head's, if any: its error, and at a standstill whether it goes where the expert goes or holds
     speeds = {"error": 0.0, "rows": 0, "go": 0, "go_right": 0, "hold": 0, "hold_wrong": 0}
     for batch in stream:
@@ -556,9 +552,8 @@ def evaluate(spec: RunSpec, model: torch.nn.Module, device: torch.device, lidar_
                 known, light = batch["cause"] >= 0, batch["affordances"][:, 0] > 0.5
                 seen["cause_right"] += int((out["cause_logits"].argmax(1) == batch["cause"])[known].sum())
                 seen["cause_rows"] += int(known.sum())
-                for k, (name, counts) in enumerate(flagged.items()):
+                for k, counts in enumerate(flagged.values()):
                     said, truth = out["affordance_logits"][:, k] > 0, batch["affordances"][:, k] > 0.5
-                    found[name].append(torch.sigmoid(out["affordance_logits"][:, k][truth]).cpu())
                     counts["tp"] += int((said & truth).sum())
                     counts["fp"] += int((said & ~truth & (batch["affordances"][:, k] >= 0)).sum())
                     counts["fn"] += int((~said & truth).sum())
@@ -597,7 +592,6 @@ def evaluate(spec: RunSpec, model: torch.nn.Module, device: torch.device, lidar_
             for name, c in flagged.items():  # p >= 0.5
                 out[f"val_{name}_recall"] = c["tp"] / (c["tp"] + c["fn"]) if c["tp"] + c["fn"] else None
                 out[f"val_{name}_precision"] = c["tp"] / (c["tp"] + c["fp"]) if c["tp"] + c["fp"] else None
-                out[f"val_{name}_guard_threshold"] = guard_threshold(torch.cat(found[name]))
             lights = flagged["light_ahead"]["tp"] + flagged["light_ahead"]["fn"]
             # [m] where a red or yellow light is close ahead: the error of the head's distance to its stop line
             out["val_light_distance_error_m"] = seen["light_m_error"] / lights if lights else None
@@ -608,22 +602,6 @@ def evaluate(spec: RunSpec, model: torch.nn.Module, device: torch.device, lidar_
             out["val_standing_go_recall"] = speeds["go_right"] / speeds["go"] if speeds["go"] else None
             out["val_standing_false_go"] = speeds["hold_wrong"] / speeds["hold"] if speeds["hold"] else None
     return out
-
-
-GUARD_FLAGS = ("light_ahead", "stop_sign")  # the affordance flags driver+guard puts stop lines for
-# A guard threshold finds this share of the validation rows where its flag is set, per frame: a light or a sign is
-# in view over many frames of its approach, so half of them is most approaches (docs/evaluation.md, eighth step).
-GUARD_FLAG_RECALL = 0.5
-
-
-def guard_threshold(positives: torch.Tensor, recall: float = GUARD_FLAG_RECALL) -> float | None:
-    """The highest p, at most the head's own 0.5, at which the flag (p ≥ it) finds `recall` of the rows where it is
-    set, from their p; None without such rows. Checkpoints record it (state.json `affordance_thresholds`) for
-    driver+guard."""
-    if not len(positives):
-        return None
-    ranked = positives.float().sort(descending=True).values
-    return min(0.5, float(ranked[max(math.ceil(recall * len(ranked)) - 1, 0)]))
 
 
 def count_target_speeds(counts: dict, out: dict, batch: dict) -> None:
