@@ -117,15 +117,16 @@ class RuleAgent:
         return tuple(path[i] + share * (path[i + 1] - path[i]))
 
     def _lamp_stop(self, obs: Observation) -> float | None:
-        """The lamp gap rule+lights stops for: none for a lamp whose line is behind the bumper (passed), nor for
-        lamps that have held the standing car LIGHT_GIVE_UP_S, until the camera shows none."""
+        """The lamp gap rule+lights stops for: none for lamps that have held the standing car LIGHT_GIVE_UP_S,
+        until the camera shows none. (It stops at the line itself, so a lamp just behind the bumper is still its
+        own: the guard's rule that passes one would run the red here.)"""
         from promptdrive.common.definitions import STANDING_SPEED
 
         dt = 0.0 if self.last_time is None else max(obs.time - self.last_time, 0.0)
         self.last_time = obs.time
         gap = self.lamp_gap(obs)
-        if gap is None or gap < STOP_GAP:
-            self.lamp_held, self.lamps_ignored = 0.0, self.lamps_ignored and gap is not None
+        if gap is None:
+            self.lamp_held, self.lamps_ignored = 0.0, False
             return None
         if self.lamps_ignored:
             return None

@@ -307,8 +307,8 @@ def test_benchmark_routes_are_not_pd_collect_routes():
                                                 .towns_of("sumo"))
 
 
-def test_rule_lights_passes_a_lamp_behind_it_and_gives_up_one_that_stays_a_whole_cycle():
-    """rule+lights stops for the lamp its camera shows, but not for one whose line is behind its bumper, and not
+def test_rule_lights_gives_up_a_lamp_that_stays_a_whole_cycle():
+    """rule+lights stops for the lamp its camera shows (at its line: one just behind the bumper too), but not
     after standing LIGHT_GIVE_UP_S held by lamps (another road's red can stay in view), until it sees none."""
     from promptdrive.collector.agent import Observation, SparsePlan
     from promptdrive.collector.world import Control
@@ -326,7 +326,7 @@ def test_rule_lights_passes_a_lamp_behind_it_and_gives_up_one_that_stays_a_whole
                                             command="follow_lane", target_point=(50.0, 0.0), gps=(0.0, 0.0),
                                             compass=0.0))
 
-    assert stop(12.0, speed=5.0) == 12.0 and stop(STOP_GAP - 0.5, speed=5.0) is None  # passed: not for it
+    assert stop(12.0, speed=5.0) == 12.0 and stop(STOP_GAP - 0.5, speed=1.0) == STOP_GAP - 0.5
     held = 0
     while stop(STOP_GAP + 1.0) is not None and held < 1000:
         held += 1
