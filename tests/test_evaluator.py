@@ -463,7 +463,9 @@ def test_the_guard_slows_a_plan_that_brakes_for_nothing_where_the_lidar_sees_som
     floor's speed for that gap, along the same path, and the car stops behind what it saw."""
     from mcap.reader import make_reader
 
+    from promptdrive.collector.expert import COMFORT_DECEL, STOP_LINE_MARGIN
     from promptdrive.common.controller import capped_plan
+    from promptdrive.evaluator.agents import LINE_ERROR_M
     from promptdrive.evaluator.rule_agents import speed_at_gap
 
     out = tmp_path / "guard"
@@ -476,9 +478,12 @@ def test_the_guard_slows_a_plan_that_brakes_for_nothing_where_the_lidar_sees_som
             outputs = [json.loads(m.data) for _, c, m in make_reader(f).iter_messages(topics=["/agent/output"])]
         guarded += [o for o in outputs if o["guard_gap_m"] is not None]
         assert all(not o["proposal_waypoints"] for o in outputs if o["guard_gap_m"] is None)
-    assert guarded and {o["guard_reason"] for o in guarded} == {"lidar"}  # a plan without heads sees no lines
+    # A plan without heads sees no sign; its light lines are the lamp finder's (the smoke routes have lights).
+    assert guarded and "lidar" in {o["guard_reason"] for o in guarded} <= {"lidar", "light"}
     for o in guarded:  # the proposal is the plan the guard replaced
-        assert o["guard_speed"] == pytest.approx(speed_at_gap(o["guard_gap_m"]), abs=0.01)
+        allowed = (speed_at_gap(o["guard_gap_m"]) if o["guard_reason"] == "lidar" else
+                   (2 * COMFORT_DECEL * max(o["guard_gap_m"] - STOP_LINE_MARGIN - LINE_ERROR_M, 0.0)) ** 0.5)
+        assert o["guard_speed"] == pytest.approx(allowed, abs=0.01)
         assert np.allclose(o["waypoints"], capped_plan(o["proposal_waypoints"], o["guard_speed"]), atol=0.01)
     assert any(not np.allclose(o["waypoints"], o["proposal_waypoints"]) for o in guarded)  # it did slow the plan
     assert any(o["brake"] > 0.5 and o["guard_gap_m"] < 6.0 for o in guarded)  # and stopped behind what it saw
