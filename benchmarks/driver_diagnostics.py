@@ -1,8 +1,10 @@
-"""What a driver with a target-speed head decides, and where its evaluated runs end (docs/evaluation.md, seventh
-step). Prints; writes nothing.
+"""What a driver with a target-speed head decides, what its affordance flags find, and where its evaluated runs
+end and lose (docs/evaluation.md, seventh and eighth steps). Prints; writes nothing.
 
     python benchmarks/driver_diagnostics.py speeds CKPT CORPUS   # the head by the expert's cause, standing or moving
+    python benchmarks/driver_diagnostics.py flags CKPT CORPUS    # the light and sign flags: found, AUC, mixed up
     python benchmarks/driver_diagnostics.py ends EVAL            # per run: who holds the car in its last answers
+    python benchmarks/driver_diagnostics.py penalties EVAL       # -log of the penalty per run, by infraction kind
 """
 
 from __future__ import annotations
@@ -64,6 +66,57 @@ def speeds(ckpt: str, corpus: Path, rows: int) -> None:
           f"{int((~start & stood).sum())} after the car had stood")
 
 
+def flags(ckpt: str, corpus: Path, rows: int) -> None:
+    """The affordance head's light and stop-sign flags over the first `rows` validation rows: where each is set,
+    the share found at p ≥ 0.5, the precision there and the ranking AUC; then how often each fires where the other
+    is set (a sign flagged at a red or yellow light close ahead, a light at a sign close ahead)."""
+    import torch
+
+    from promptdrive.evaluator.agents import DriverAgent
+    from promptdrive.trainer.data import (
+        AFFORDANCE_FLAGS, DRIVER_TASKS, CorpusStream, affordance_labels, driver_columns,
+    )
+
+    agent = DriverAgent(ckpt)
+    columns = driver_columns(agent.preset.encoder) + ["facts"]
+    stream = CorpusStream(corpus, "validation", columns, 64, 0, 0.0, agent.preset.encoder.lidar_input,
+                          infinite=False, workers=0, tasks=DRIVER_TASKS)
+    p, truth = [], []
+    with torch.no_grad():
+        for batch in stream:
+            p.append(torch.sigmoid(agent.model(batch)["affordance_logits"][:, :2]).numpy())
+            truth += [affordance_labels(f)[1][:2] for f in batch["facts"]]
+            if len(truth) >= rows:
+                break
+    p, truth = np.concatenate(p), np.array(truth) > 0.5
+    print(f"{len(truth)} validation rows of {corpus}, {ckpt}")
+    for k, name in enumerate(AFFORDANCE_FLAGS[:2]):
+        said, set_ = p[:, k] >= 0.5, truth[:, k]
+        ranks = np.empty(len(p))
+        ranks[np.argsort(p[:, k])] = np.arange(len(p))
+        auc = (ranks[set_].mean() - (set_.sum() - 1) / 2) / max((~set_).sum(), 1) if set_.any() else float("nan")
+        print(f"  {name}: set in {set_.sum()}, found {(said & set_).sum() / max(set_.sum(), 1):.2f}, precision "
+              f"{(said & set_).sum() / max(said.sum(), 1):.2f}, AUC {auc:.2f}; fires where the other is set: "
+              f"{said[truth[:, 1 - k]].mean() if truth[:, 1 - k].any() else float('nan'):.2f}")
+
+
+def penalties(evals: Path) -> None:
+    """Where an evaluation's IS goes: per infraction kind, -log of its penalty factor, summed over the runs and
+    divided by their number (the IS of a run is exp of minus the sum over kinds)."""
+    import json
+
+    from promptdrive.collector.infractions import PENALTY
+
+    records = json.loads((evals / "results.json").read_text())["_checkpoint"]["records"]
+    loss = collections.Counter()
+    for r in records:
+        for kind, n in r["infraction_counts"].items():
+            if kind in PENALTY:
+                loss[kind] += -n * float(np.log(PENALTY[kind]))
+    print(f"{evals}: {len(records)} runs; -log penalty per run: "
+          + ", ".join(f"{k} {v / len(records):.2f}" for k, v in loss.most_common() if v))
+
+
 def ends(evals: Path, last: int) -> None:
     """Per evaluated run: the guard's reasons over its last `last` answers, and how far ahead the driver's own plan
     (the guard's proposal, else the driven plan) put its first waypoint at the end."""
@@ -87,12 +140,21 @@ def main() -> None:
     s.add_argument("ckpt")
     s.add_argument("corpus", type=Path)
     s.add_argument("--rows", type=int, default=3000)
+    f = sub.add_parser("flags")
+    f.add_argument("ckpt")
+    f.add_argument("corpus", type=Path)
+    f.add_argument("--rows", type=int, default=4000)
+    sub.add_parser("penalties").add_argument("evals", type=Path)
     e = sub.add_parser("ends")
     e.add_argument("evals", type=Path)
     e.add_argument("--last", type=int, default=100)
     args = p.parse_args()
     if args.what == "speeds":
         speeds(args.ckpt, args.corpus, args.rows)
+    elif args.what == "flags":
+        flags(args.ckpt, args.corpus, args.rows)
+    elif args.what == "penalties":
+        penalties(args.evals)
     else:
         ends(args.evals, args.last)
 

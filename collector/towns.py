@@ -12,6 +12,8 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
+SIGNAL_CYCLE_S = 60  # [s] every SUMO town's traffic-light cycle (netgenerate --tls.cycle.time)
+
 
 @dataclass(frozen=True)
 class TownSpec:

@@ -91,6 +91,23 @@ class StandingClock:
         return time - self.since
 
 
+@dataclass
+class Odometer:
+    """The distance driven along a route and the last call's time step, stepped once per agent call: every reader
+    of the same call (a driver's stop-sign memory, driver+guard's lines, rule+lights' lamps) gets the same step."""
+
+    time: float | None = None  # [s] of the last call
+    dt: float = 0.0  # [s] from the call before it
+    distance: float = 0.0  # [m]
+
+    def update(self, time: float, speed: float) -> Odometer:
+        if time != self.time:
+            self.dt = 0.0 if self.time is None else max(time - self.time, 0.0)
+            self.time = time
+            self.distance += speed * self.dt
+        return self
+
+
 def sample_id(run: str, route: int, index: int) -> str:
     """A frame's id in every corpus and mined table: run / route / frame index."""
     return f"{run}/{route:05d}/{index:05d}"

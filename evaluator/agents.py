@@ -16,7 +16,7 @@ import numpy as np
 from promptdrive.collector.agent import Agent, AgentOutput, Observation, SparsePlan
 from promptdrive.collector.world import Control
 from promptdrive.common.controller import WaypointController
-from promptdrive.common.definitions import StandingClock, live_sample_id
+from promptdrive.common.definitions import Odometer, StandingClock, live_sample_id
 from promptdrive.common.errors import PromptDriveError
 
 class AgentProblem(PromptDriveError, ValueError):
@@ -325,23 +325,6 @@ class GuardedDriverAgent(DriverAgent):
             allowed = math.sqrt(2.0 * COMFORT_DECEL * max(left - STOP_LINE_MARGIN - LINE_ERROR_M, 0.0))
             limits.append((allowed, name, left))
         return limits
-
-
-@dataclass
-class Odometer:
-    """The distance driven along a route and the last call's time step, stepped once per agent call: every reader
-    of the same call (the driver's stop-sign memory, the guard's lines) gets the same step."""
-
-    time: float | None = None  # [s] of the last call
-    dt: float = 0.0  # [s] from the call before it
-    distance: float = 0.0  # [m]
-
-    def update(self, time: float, speed: float) -> Odometer:
-        if time != self.time:
-            self.dt = 0.0 if self.time is None else max(time - self.time, 0.0)
-            self.time = time
-            self.distance += speed * self.dt
-        return self
 
 
 @dataclass

@@ -22,10 +22,11 @@ from promptdrive.collector.sensors.codecs import (
     CameraLayout, LidarSpec, decode_jpeg, decode_ranges, points_from_ranges,
 )
 from promptdrive.collector.geometry import ego_to_world, point_segment_distance, world_of_gps, world_to_ego
+from promptdrive.collector.towns import SIGNAL_CYCLE_S
 from promptdrive.collector.vehicle_model import MAX_STEER_ANGLE, WHEELBASE
 from promptdrive.collector.world import Control
 from promptdrive.common.controller import WaypointController
-from promptdrive.common.definitions import N_WAYPOINTS, WAYPOINT_DT
+from promptdrive.common.definitions import N_WAYPOINTS, STANDING_SPEED, WAYPOINT_DT, Odometer
 
 CRUISE_SPEED = 6.5  # [m/s] the paper's CARLA expert's
 LOOKAHEAD_MIN = 6.0  # [m] along the plan, where it aims (pure pursuit's look-ahead)
@@ -43,9 +44,9 @@ LAMP_MIN_PIXELS = 6  # a lamp blob smaller than this is too far to judge
 LAMP_RIGHT = (-9.0, 0.5)  # [m] lateral band (ego frame, y left) where the ego's own light stands: its kerb side
 LAMP_REACH = 40.0  # [m] ahead, farther lamps are not stopped for yet
 LAMP_STOP_BEFORE = 1.5  # [m] the stop line lies about this far before the light's pole
-# [s] standing held by lamps: a whole signal cycle of the towns (SUMO --tls.cycle.time 60). The renderer lights a
-# head on every side, so another road's red can stay in view; held this long, the lamps are not the car's.
-LIGHT_GIVE_UP_S = 60.0
+# [s] standing held by lamps: a whole signal cycle of the towns. The renderer lights a head on every side, so
+# another road's red can stay in view; held this long, the lamps are not the car's.
+LIGHT_GIVE_UP_S = float(SIGNAL_CYCLE_S)
 
 
 class RuleAgent:
@@ -61,7 +62,7 @@ class RuleAgent:
         self.targets = np.asarray(plan.targets, dtype=np.float64).reshape(-1, 2)
         self.start: np.ndarray | None = None  # where the car set off (the GPS of its first call)
         # rule+lights: [s] standing held by a lamp; once LIGHT_GIVE_UP_S, lamps are ignored until none is seen
-        self.lamp_held, self.lamps_ignored, self.last_time = 0.0, False, None
+        self.lamp_held, self.lamps_ignored, self.odometer = 0.0, False, Odometer()
 
     def act(self, obs: Observation) -> AgentOutput:
         tx, ty = self._aim(obs)
@@ -120,10 +121,7 @@ class RuleAgent:
         """The lamp gap rule+lights stops for: none for lamps that have held the standing car LIGHT_GIVE_UP_S,
         until the camera shows none. (It stops at the line itself, so a lamp just behind the bumper is still its
         own: the guard's rule that passes one would run the red here.)"""
-        from promptdrive.common.definitions import STANDING_SPEED
-
-        dt = 0.0 if self.last_time is None else max(obs.time - self.last_time, 0.0)
-        self.last_time = obs.time
+        dt = self.odometer.update(obs.time, obs.speed).dt
         gap = self.lamp_gap(obs)
         if gap is None:
             self.lamp_held, self.lamps_ignored = 0.0, False

@@ -424,7 +424,8 @@ def test_a_driver_that_stood_its_stop_at_a_sign_goes_on_for_a_while():
     from promptdrive.collector.agent import Observation
     from promptdrive.collector.expert import STOP_SIGN_WAIT
     from promptdrive.collector.world import Control
-    from promptdrive.evaluator.agents import STOP_SIGN_GO_M, DriverAgent, Odometer
+    from promptdrive.common.definitions import Odometer
+    from promptdrive.evaluator.agents import STOP_SIGN_GO_M, DriverAgent
     from promptdrive.trainer.data import AFFORDANCE_CAUSES
 
     agent = DriverAgent.__new__(DriverAgent)  # its stop-sign memory alone, without a model

@@ -24,7 +24,7 @@ from ..roadmap import Lane, RoadMap
 from ..scenarios import is_scripted
 from promptdrive.common.definitions import COMMANDS
 from ..routes import DENSE_SPACING, Route, RoutePiece, Signal
-from ..towns import TownSpec, cache_root
+from ..towns import SIGNAL_CYCLE_S, TownSpec, cache_root
 from ..vehicle_model import EGO_HEIGHT, EGO_LENGTH, EGO_WIDTH
 from ..world import Actor, EgoState
 from .base import DENSITIES, Backend
@@ -93,7 +93,7 @@ def _netgenerate_args(p: dict) -> list[str]:
     args += ["-L", str(p["lanes"]), "-S", str(p["speed"]), "-j", p["junctions"], "--seed", str(p["seed"]),
              "--no-turnarounds", "--sidewalks.guess", "--sidewalks.guess.max-speed", "30",
              "--sidewalks.guess.min-speed", "1", "--default.sidewalk-width", "2.0", "--crossings.guess",
-             "--junctions.corner-detail", "5", "--tls.cycle.time", "60"]
+             "--junctions.corner-detail", "5", "--tls.cycle.time", str(SIGNAL_CYCLE_S)]
     if p.get("tls"):
         args += ["--tls.guess", "--tls.guess.threshold", "50"]
     return args
