@@ -60,8 +60,8 @@ def main() -> None:
     p.add_argument("--dagger-bench", default="short", help="the benchmark pd-dagger drives to mine")
     p.add_argument("--planner", action="store_true", help="also train and evaluate the object-level planner")
     p.add_argument("--planner-steps", type=int, default=4000)
-    p.add_argument("--agents", default="expert,rule,rule+lights,expert-waypoints", help="the agents besides the "
-                   "drivers")
+    p.add_argument("--agents", default="expert,rule,rule+lights,rule+signs,expert-waypoints",
+                   help="the agents besides the drivers")
     p.add_argument("--bench", default="long")
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--workers", type=int, default=2)

@@ -27,9 +27,9 @@ class AgentProblem(PromptDriveError, ValueError):
 class AgentSpec:
     """What pd-eval was asked to run; recorded in the results, and used to resume."""
 
-    name: str  # a KINDS name (expert, rule, rule+lights, expert-waypoints, planner, driver, driver+guard, lm,
-    # driver+lm) or
-    # module:Class
+    # a KINDS name (expert, rule, rule+lights, rule+signs, expert-waypoints, planner, driver, driver+guard, lm,
+    # driver+lm) or module:Class
+    name: str
     ckpt: str | None = None  # driver, driver+lm: the driver's; lm: the LM's
     device: str = "cpu"
     lm_ckpt: str | None = None  # driver+lm: the LM that corrects the driver
@@ -84,6 +84,12 @@ def _rule_lights(spec: AgentSpec) -> Agent:
     return RuleLightsAgent()
 
 
+def _rule_signs(spec: AgentSpec) -> Agent:
+    from .rule_agents import RuleSignsAgent
+
+    return RuleSignsAgent()
+
+
 def _expert_waypoints(spec: AgentSpec) -> Agent:
     from .ceilings import ExpertWaypointsAgent
 
@@ -100,6 +106,7 @@ KINDS = {
     "expert": _Kind(lambda spec: None),  # the route runner's own
     "rule": _Kind(_rule),
     "rule+lights": _Kind(_rule_lights),
+    "rule+signs": _Kind(_rule_signs),
     "expert-waypoints": _Kind(_expert_waypoints, privileged=True),
     "planner": _Kind(_planner, ckpt="planner", privileged=True),
     "driver": _Kind(_driver, ckpt="driver"),
@@ -227,12 +234,13 @@ class GuardedDriverAgent(DriverAgent):
       brake (evaluator/rule_agents.py).
     - Lines. A red or yellow light or a stop sign the driver's affordance head sees (encoder.affordance_head) puts a
       stop line where the head says, and so does a red or amber lamp the `rule+lights` floor's lamp finder sees
-      where the head sees no light; a line is remembered along the distance driven (the head loses a sign or a
+      where the head sees no light, and a stop plate the `rule+signs` floor's plate finder sees where the head
+      sees no sign; a line is remembered along the distance driven (the head loses a sign or a
       light head that the camera no longer shows, close to the line). It stops there, LINE_ERROR_M short, unless
       the stop would be harsher than the expert's emergency bound when the light is first seen (then it is too
       late: it goes on, as the expert does on yellow). A light's stop ends when the camera shows no red or amber
-      lamp for LAMP_CLEAR_S while the car stands (the lamp finder), or after LIGHT_GIVE_UP_S standing (the
-      renderer lights a head on every side: another road's red can stay); a stop sign's once the car has stood in
+      lamp for LAMP_CLEAR_S while the car stands (the lamp finder), or after LIGHT_GIVE_UP_S standing (a head
+      shows its lamps to its lane too: another road's red can stay in view); a stop sign's once the car has stood in
       its zone STOP_SIGN_WAIT. A line given up is not taken again until the head has not seen one for
       LINE_REARM_S."""
 
@@ -241,9 +249,9 @@ class GuardedDriverAgent(DriverAgent):
         self.setup_guard(plan)
 
     def setup_guard(self, plan: SparsePlan) -> None:
-        from .rule_agents import RuleLightsAgent
+        from .rule_agents import RuleSignsAgent
 
-        self.floor = RuleLightsAgent()  # its LiDAR corridor and its lamp finder are read, never its plan
+        self.floor = RuleSignsAgent()  # its LiDAR corridor, its lamp and its plate finders are read, never its plan
         self.floor.setup(plan)
         self.outputs: dict = {}
         self.odometer = Odometer()
@@ -295,6 +303,9 @@ class GuardedDriverAgent(DriverAgent):
         if lamp is not None and lamp >= STOP_GAP and not seen[0]:
             # A lamp the head missed: its stop line from the camera (one behind the bumper is passed, not for it).
             seen[0], distances[0] = True, lamp - STOP_GAP
+        plate = self.floor.sign_line(obs)  # the rule+signs floor's: a stop plate facing the car on the kerb side
+        if plate is not None and plate >= 0.0 and not seen[1]:
+            seen[1], distances[1] = True, plate
         standing = obs.speed < STANDING_SPEED
         limits = []
         for (name, line), now_seen, distance in zip(self.lines.items(), seen, distances):
@@ -390,6 +401,12 @@ def trained_checkpoint(ckpt: str, kind: str):
     return path, state
 
 
+def _scene_version(calibration: dict | None) -> int | None:
+    """The version of what a calibration's camera drew (1 before it was recorded); None without a camera."""
+    camera = (calibration or {}).get("camera")
+    return None if not camera else int(camera.get("scene_version", 1))
+
+
 def agent_geometry(state: dict, calibration: dict | None = None):
     """How a checkpoint's agent decodes observations (a trainer.data.CorpusGeometry): with the route's sensor
     calibration (its plan's) when given, else the one the checkpoint was trained on, and with the BEV grid and the
@@ -404,6 +421,11 @@ def agent_geometry(state: dict, calibration: dict | None = None):
     sensors = calibration or trained.get("sensors")
     if sensors is None:
         return None
+    seen, drawn = _scene_version(trained.get("sensors")), _scene_version(calibration)
+    if seen is not None and drawn is not None and seen != drawn:
+        raise AgentProblem(f"the checkpoint's encoder was trained on camera images of scene version {seen}; this "
+                           f"route's camera draws version {drawn} (collector.sensors.rig.SCENE_VERSION): train it "
+                           f"on a collection of this version")
     try:
         geometry = CorpusGeometry.of(sensors, trained.get("commands") or COMMAND_NAMES, trained.get("bev_grid"))
     except CalibrationError as e:

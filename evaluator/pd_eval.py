@@ -4,7 +4,7 @@
     pd-eval run --agent driver --ckpt ckpt/driver --bench long --out evals/driver      # 3 seeds by default
     pd-eval run --agent lm --ckpt ckpt/lm --bench smoke --out evals/lm                  # the LM drives
     pd-eval run --agent mylab.agents:MyAgent --bench short --out evals/mine              # any class
-    pd-eval run --agent rule --bench long --out evals/rule              # a sensor-only floor (rule+lights: lights)
+    pd-eval run --agent rule --bench long --out evals/rule  # a sensor-only floor (+lights: lamps, +signs: and plates)
     pd-eval run --agent expert-waypoints --bench long --out evals/ceil  # privileged: the controller's ceiling
     pd-eval run --agent planner --ckpt ckpt/planner --bench long --out evals/plant  # privileged: the learning ceiling
     pd-eval run --agent driver+guard --ckpt ckpt/driver --bench long --out evals/guard  # + the floor's LiDAR brake
@@ -38,11 +38,11 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="evaluate an agent closed-loop",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    r.add_argument("--agent", required=True, help="expert | rule | rule+lights (sensor-only floors) | expert-waypoints "
-                   "(privileged: the expert's plan through the waypoint controller) | planner (privileged: the "
-                   "object-level planner on the perception ground truth) | driver | driver+guard (the driver's plan "
-                   "slowed by the rule floor's LiDAR brake, a hand-written safety layer) | lm | driver+lm | "
-                   "module:Class")
+    r.add_argument("--agent", required=True, help="expert | rule | rule+lights | rule+signs (sensor-only floors) | "
+                   "expert-waypoints (privileged: the expert's plan through the waypoint controller) | planner "
+                   "(privileged: the object-level planner on the perception ground truth) | driver | driver+guard "
+                   "(the driver's plan slowed by a hand-written safety layer: the floors' LiDAR brake, lamps and "
+                   "plates) | lm | driver+lm | module:Class")
     r.add_argument("--ckpt", default=None, help="driver, driver+guard, driver+lm / lm / planner: a pd-train "
                    "driver / lm / planner --out folder")
     r.add_argument("--lm-ckpt", default=None, help="driver+lm: the pd-train lm --out folder that corrects the driver")

@@ -6,8 +6,11 @@ braking for LiDAR returns in the corridor the car is about to sweep. It knows no
 the lamp's pixels are found by colour, wholly above the horizon (a head hangs higher than the camera; a stop
 sign's plate, a lane marking or a car's light reach below it), and its place in the ego frame follows from the
 recorded camera calibration and the head's known height (its top's row, by a pinhole's similar triangles), as a
-person reading the image would judge it. Both steer along their pursuit arc (its curvature through the car's
-wheelbase and steering range) and take throttle and brake from the waypoint controller the driver uses.
+person reading the image would judge it. `rule+signs`: `rule+lights`, and it stops at a stop sign its camera shows
+on its kerb side (a red plate facing it across the horizon: it hangs 1.7 to 2.45 m up, the camera is 2.3 m up;
+placed by its bottom's row), stands STOP_SIGN_WAIT, then goes on. All steer along their pursuit arc (its curvature
+through the car's wheelbase and steering range) and take throttle and brake from the waypoint controller the
+driver uses.
 """
 
 from __future__ import annotations
@@ -44,15 +47,22 @@ LAMP_MIN_PIXELS = 6  # a lamp blob smaller than this is too far to judge
 LAMP_RIGHT = (-9.0, 0.5)  # [m] lateral band (ego frame, y left) where the ego's own light stands: its kerb side
 LAMP_REACH = 40.0  # [m] ahead, farther lamps are not stopped for yet
 LAMP_STOP_BEFORE = 1.5  # [m] the stop line lies about this far before the light's pole
-# [s] standing held by lamps: a whole signal cycle of the towns. The renderer lights a head on every side, so
+# [s] standing held by lamps: a whole signal cycle of the towns. A head shows its lamps to its lane too, so
 # another road's red can stay in view; held this long, the lamps are not the car's.
 LIGHT_GIVE_UP_S = float(SIGNAL_CYCLE_S)
+PLATE_BELOW_CAMERA = 0.6  # [m] a stop plate's bottom (1.7 m, the renderer's STOP_PLATE) below the camera (2.3 m)
+PLATE_MIN_PIXELS = 6  # a plate blob smaller than this is too far to judge
+PLATE_BLEED_PX = 1.5  # [px] how far the JPEG spreads a plate's red below its edge (on rendered plates, 6-30 m)
+PLATE_MIN_ASPECT = 0.35  # width / height: a plate faces its approach (foreshortened beside it); edge-on, 0.1
+PLATE_LINE_AHEAD = 1.2  # [m] the stop line lies this far past the plate (a metre past its post)
+SIGN_STOP_SHORT = 1.5  # [m] it stands this far short of the line: inside the monitor's 5 m stop zone
+SIGN_GONE_M = 10.0  # [m] driven after a stop at a sign before a plate holds it again
 
 
 class RuleAgent:
     """Target-point pursuit with LiDAR braking (module docstring)."""
 
-    lights = False
+    lights = signs = False
 
     def setup(self, plan: SparsePlan) -> None:
         self.lidar = LidarSpec.from_calibration(plan.calibration["lidar"]) if "lidar" in plan.calibration else None
@@ -63,6 +73,10 @@ class RuleAgent:
         self.start: np.ndarray | None = None  # where the car set off (the GPS of its first call)
         # rule+lights: [s] standing held by a lamp; once LIGHT_GIVE_UP_S, lamps are ignored until none is seen
         self.lamp_held, self.lamps_ignored, self.odometer = 0.0, False, Odometer()
+        # rule+signs: the distance driven [m] where the plate's line lies (None: none seen), [s] stood at it, the
+        # distance driven when that stop was done (None: none done)
+        self.sign_at, self.sign_stood, self.sign_done_at = None, 0.0, None
+        self._decoded: tuple[bytes | None, np.ndarray | None] = (None, None)  # the last JPEG and its HSV image
 
     def act(self, obs: Observation) -> AgentOutput:
         tx, ty = self._aim(obs)
@@ -72,6 +86,8 @@ class RuleAgent:
         gaps = [self.obstacle_gap(obs, curvature)]
         if self.camera is not None:
             gaps.append(self._lamp_stop(obs))
+            if self.signs:
+                gaps.append(self._sign_stop(obs))
         gap = min(g for g in gaps if g is not None) if any(g is not None for g in gaps) else None
         if gap is not None:
             speed = min(speed, speed_at_gap(gap))
@@ -134,6 +150,31 @@ class RuleAgent:
             return None
         return gap
 
+    def _sign_stop(self, obs: Observation) -> float | None:
+        """The plate gap rule+signs stops for. A line seen is remembered along the distance driven (beside the
+        bumper the plate leaves the camera); once the car has stood STOP_SIGN_WAIT close to it, no plate holds it
+        for SIGN_GONE_M of driving (the plate it stopped at is behind it by then)."""
+        from promptdrive.collector.expert import STOP_SIGN_WAIT
+
+        odometer = self.odometer.update(obs.time, obs.speed)  # (once per call: _lamp_stop's step is the same)
+        driven = odometer.distance
+        if self.sign_done_at is not None:
+            if driven - self.sign_done_at < SIGN_GONE_M:
+                return None
+            self.sign_done_at = None
+        line = self.sign_line(obs)
+        if line is not None:
+            self.sign_at = driven + line
+        if self.sign_at is None:
+            return None
+        left = self.sign_at - driven
+        standing = obs.speed < STANDING_SPEED
+        self.sign_stood = self.sign_stood + odometer.dt if standing and left < 2 * SIGN_STOP_SHORT else 0.0
+        if self.sign_stood >= STOP_SIGN_WAIT - 1e-6 or left < -SIGN_STOP_SHORT:  # (a sum of ticks)
+            self.sign_done_at, self.sign_at, self.sign_stood = driven, None, 0.0
+            return None
+        return left - SIGN_STOP_SHORT + STOP_GAP  # speed_at_gap stops STOP_GAP short of a gap
+
     def obstacle_gap(self, obs: Observation, curvature: float) -> float | None:
         """The gap [m] from the front bumper to the nearest LiDAR return in the corridor along the arc."""
         if self.lidar is None or obs.range_cm is None:
@@ -147,15 +188,21 @@ class RuleAgent:
         inside = ahead[np.abs(offset) < CORRIDOR_HALF_WIDTH]
         return float(inside[:, 0].min() - FRONT) if len(inside) else None
 
-    def lamp_gap(self, obs: Observation) -> float | None:
-        """The gap [m] from the front bumper to the stop line of a red or yellow lamp on the ego's kerb side."""
+    def _hsv(self, obs: Observation) -> np.ndarray | None:
+        """The camera image in HSV, decoded once per observation (the lamp and the plate finders read it)."""
         if obs.camera_jpeg is None:
             return None
-        layout, cameras = self.camera
-        image = decode_jpeg(obs.camera_jpeg, layout)
-        if image is None:
+        if obs.camera_jpeg is not self._decoded[0]:
+            image = decode_jpeg(obs.camera_jpeg, self.camera[0])
+            self._decoded = (obs.camera_jpeg, None if image is None else cv2.cvtColor(image, cv2.COLOR_BGR2HSV))
+        return self._decoded[1]
+
+    def lamp_gap(self, obs: Observation) -> float | None:
+        """The gap [m] from the front bumper to the stop line of a red or yellow lamp on the ego's kerb side."""
+        hsv = self._hsv(obs)
+        if hsv is None:
             return None
-        hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
+        cameras = self.camera[1]
         hue, sat, val = hsv[..., 0], hsv[..., 1], hsv[..., 2]
         lit = (sat > 150) & (val > 150) & ((hue < 8) | (hue > 172) | ((hue > 15) & (hue < 35)))  # red or amber
         n, _, stats, _ = cv2.connectedComponentsWithStats(lit.astype(np.uint8))
@@ -166,13 +213,37 @@ class RuleAgent:
             if area < LAMP_MIN_PIXELS or top + height > view["cy"] + 1 or view["cy"] - top < 2:
                 continue  # too small, or reaching below the horizon: not a light head
             forward = view["fy"] * LAMP_TOP_ABOVE_CAMERA / (view["cy"] - top)  # along the view's axis
-            left_m = (view["cx"] - (u - view["column_offset"])) * forward / view["fx"]
-            yaw = math.radians(view["yaw_deg"])
-            x = view["position"][0] + math.cos(yaw) * forward - math.sin(yaw) * left_m
-            y = view["position"][1] + math.sin(yaw) * forward + math.cos(yaw) * left_m
+            x, y = _view_to_ego(view, forward, u)
             if LAMP_RIGHT[0] < y < LAMP_RIGHT[1] and FRONT < x < LAMP_REACH:
                 gap = x - LAMP_STOP_BEFORE - FRONT + STOP_GAP  # stop at the line, not STOP_GAP before it
                 nearest = gap if nearest is None else min(nearest, gap)
+        return nearest
+
+
+    def sign_line(self, obs: Observation) -> float | None:
+        """The gap [m] from the front bumper to the stop line of a stop sign whose plate the camera shows facing the
+        car on its kerb side; None without one."""
+        hsv = self._hsv(obs)
+        if hsv is None:
+            return None
+        cameras = self.camera[1]
+        hue, sat, val = hsv[..., 0], hsv[..., 1], hsv[..., 2]
+        red = (sat > 110) & (val > 60) & ((hue < 8) | (hue > 170))  # shaded and graded by the weather
+        n, _, stats, _ = cv2.connectedComponentsWithStats(red.astype(np.uint8))
+        nearest = None
+        for left, top, width, height, area in stats[1:n]:
+            u = left + width / 2.0
+            view = next(c for c in cameras if c["column_offset"] <= u < c["column_offset"] + c["width"])
+            # The plate's lower edge: rows are numbered at pixel centres (as cy is), and the JPEG's halved chroma
+            # spreads its red below it.
+            bottom = top + height - 0.5 - PLATE_BLEED_PX
+            if area < PLATE_MIN_PIXELS or width < PLATE_MIN_ASPECT * height or not top < view["cy"] < bottom - 0.5:
+                continue  # too small, seen edge-on, or not across the horizon (a lamp above it, a person below)
+            forward = view["fy"] * PLATE_BELOW_CAMERA / (bottom - view["cy"])
+            x, y = _view_to_ego(view, forward, u)
+            if LAMP_RIGHT[0] < y < LAMP_RIGHT[1] and 0.0 < x < LAMP_REACH:  # (beside the bumper at its line)
+                line = x + PLATE_LINE_AHEAD - FRONT
+                nearest = line if nearest is None else min(nearest, line)
         return nearest
 
 
@@ -180,6 +251,20 @@ class RuleLightsAgent(RuleAgent):
     """`rule` that also stops for the red and yellow lamps its camera shows (module docstring)."""
 
     lights = True
+
+
+class RuleSignsAgent(RuleLightsAgent):
+    """`rule+lights` that also stops at the stop signs its camera shows (module docstring)."""
+
+    signs = True
+
+
+def _view_to_ego(view: dict, forward: float, u: float) -> tuple[float, float]:
+    """The ego-frame place (x, y) [m] of image column `u` at `forward` [m] along a view's axis (its calibration)."""
+    left_m = (view["cx"] - (u - view["column_offset"])) * forward / view["fx"]
+    yaw = math.radians(view["yaw_deg"])
+    return (view["position"][0] + math.cos(yaw) * forward - math.sin(yaw) * left_m,
+            view["position"][1] + math.sin(yaw) * forward + math.cos(yaw) * left_m)
 
 
 def speed_at_gap(gap: float) -> float:

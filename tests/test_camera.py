@@ -9,7 +9,7 @@ import pytest
 from promptdrive.collector.sensors.camera import (
     CAMERA_X, CAMERA_Z, IMAGE_HEIGHT, IMAGE_WIDTH, Box, CameraRig,
 )
-from promptdrive.collector.sensors.rig import SensorRig
+from promptdrive.collector.sensors.rig import SCENE_VERSION, SensorRig, scene_boxes
 from promptdrive.collector.sensors.scene import ASPHALT, TownRaster
 from promptdrive.collector.sensors.weather import PRESETS
 from promptdrive.collector.world import Actor, EgoState
@@ -134,6 +134,49 @@ def test_calibration_describes_every_sensor():
     cams = cal["camera"]["cameras"]
     assert [c["column_offset"] for c in cams] == [0, 235, 469] and cal["camera"]["image_width"] == 704
     assert cams[1]["position"] == [CAMERA_X, 0.0, CAMERA_Z]
+    assert cal["camera"]["scene_version"] == SCENE_VERSION == 2  # what a trained encoder saw
     lidar = cal["lidar"]
     assert lidar["beams"] == 32 and len(lidar["elevations_deg"]) == 32 and len(lidar["azimuths_deg"]) == 720
     assert lidar["elevations_deg"][0] == pytest.approx(-25.0) and lidar["elevations_deg"][-1] == pytest.approx(5.0)
+
+
+def _pole(kind: str, x: float, y: float, yaw: float) -> Actor:
+    return Actor(f"{kind}:e", "static", x, y, yaw, 0.3, 0.3, 3.0, 0.0)
+
+
+def _red(img: np.ndarray) -> np.ndarray:
+    """Pixels of a lit red lamp or a stop plate: red well above the other channels."""
+    b, g, r = (img[..., k].astype(int) for k in range(3))
+    return (r > 120) & (r > 2 * g) & (r > 2 * b)
+
+
+@pytest.mark.parametrize("yaw, right, lit", [(0.0, 4.0, True), (math.pi, 4.0, False), (math.pi / 2, 4.0, True),
+                                             (-math.pi / 2, -4.0, False)])
+def test_a_light_head_shows_its_lamp_to_its_approach_and_lane_only(rig, flat, yaw, right, lit):
+    # A red head 15 m ahead, `right` of the ego. Seen by the ego: yaw 0, its own approach (the -x face); pi, the
+    # opposite approach's (its back); pi/2, a road's from the right (its lane side, +y); -pi/2 on the left, a road's
+    # from the left (its kerb side and its front).
+    ego = EgoState(0.0, 0.0, 0.0, 0.0)
+    boxes = scene_boxes([_pole("tl_pole", 15.0, -right, yaw)], ego, {"tl_pole:e": "r"})
+    red = _red(rig.render(flat, 0.0, 0.0, 0.0, boxes, CLEAR))
+    assert red.any() == lit
+    if lit:  # where the pinhole model puts the head: right of centre, wholly above the horizon
+        rows, cols = np.nonzero(red)
+        cam = rig.cameras[1]
+        assert cols.mean() == pytest.approx(cam.col0 + cam.cx + cam.fx * right / (15.0 - CAMERA_X), abs=3)
+        assert rows.max() < cam.cy
+
+
+def test_a_stop_plate_faces_its_approach_in_front_of_its_post(rig, flat):
+    # The post 12 m ahead, 3 m right: the plate's face covers the post at the plate's height (inside the post, the
+    # post hid it and only its edges showed).
+    ego = EgoState(0.0, 0.0, 0.0, 0.0)
+    img = rig.render(flat, 0.0, 0.0, 0.0, scene_boxes([_pole("stop_post", 12.0, -3.0, 0.0)], ego, {}), CLEAR)
+    cam = rig.cameras[1]
+    ahead = 12.0 - 0.15 - CAMERA_X  # the plate's face, just before the post's
+    u = round(cam.col0 + cam.cx + cam.fx * 3.0 / ahead)
+    v = round(cam.cy + cam.fy * (CAMERA_Z - 2.0) / ahead)  # 2.0 m up: the plate's middle (1.7 to 2.45 m)
+    assert _red(img)[v, u - 1 : u + 2].all()
+    rows, cols = np.nonzero(_red(img))
+    assert rows.min() < cam.cy < rows.max()  # the plate straddles the horizon (the camera is 2.3 m up)
+    assert cols.max() - cols.min() + 1 == pytest.approx(cam.fx * 0.75 / ahead, abs=2)

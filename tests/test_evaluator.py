@@ -5,6 +5,7 @@ resumes, the same seed gives the same results, and a trained driver drives from 
 import hashlib
 import html
 import json
+import math
 import signal
 import subprocess
 import sys
@@ -254,8 +255,8 @@ def test_table_prints_one_row_per_evaluation_and_saves_plots(expert_eval, tmp_pa
 @pytest.mark.parametrize("argv, needle", [
     (["run", "--agent", "expert", "--bench", "nope"], "--bench 'nope': expected one of"),
     (["run", "--agent", "expert", "--seeds", "0"], "--seeds must be at least 1"),
-    (["run", "--agent", "nope"], "--agent 'nope': expected expert, rule, rule+lights, expert-waypoints, planner, "
-                                 "driver, driver+guard, lm, driver+lm or module:Class"),
+    (["run", "--agent", "nope"], "--agent 'nope': expected expert, rule, rule+lights, rule+signs, expert-waypoints, "
+                                 "planner, driver, driver+guard, lm, driver+lm or module:Class"),
     (["table", "garbled"], "results.json: unreadable"),
     (["table", "empty"], "results.json: not the results.json of pd-eval run"),
     (["table", "empty", "--csv", "x" * 250], "bytes is too long here"),
@@ -333,6 +334,90 @@ def test_rule_lights_gives_up_a_lamp_that_stays_a_whole_cycle():
     assert held == round(LIGHT_GIVE_UP_S / 0.5) - 1
     assert stop(STOP_GAP + 1.0) is None and stop(20.0, speed=3.0) is None  # given up while lamps stay in view
     assert stop(None) is None and stop(20.0, speed=3.0) == 20.0  # none seen: the next lamp holds again
+
+
+def _camera_observation(actors, light_states=None, time=0.0, speed=0.0):
+    """An Observation whose camera JPEG is the rig's real rendering of `actors` (world = ego frame) on flat
+    asphalt, and the plan calibration that decodes it."""
+    import cv2
+
+    from promptdrive.collector.agent import Observation
+    from promptdrive.collector.sensors.rig import JPEG_QUALITY, SensorRig, scene_boxes
+    from promptdrive.collector.sensors.scene import ASPHALT, TownRaster
+    from promptdrive.collector.sensors.weather import PRESETS
+    from promptdrive.collector.world import Control, EgoState
+
+    rig = SensorRig("camera")
+    flat = TownRaster(np.full((800, 800, 3), ASPHALT, np.uint8), x0=-100.0, y_top=100.0, res=0.25)
+    boxes = scene_boxes(actors, EgoState(0.0, 0.0, 0.0, 0.0), light_states or {})
+    image = rig.camera.render(flat, 0.0, 0.0, 0.0, boxes, PRESETS["clear_noon"])
+    jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])[1].tobytes()
+    return Observation(time=time, speed=speed, last_control=Control(0.0, 0.0, 0.0), command="follow_lane",
+                       target_point=(50.0, 0.0), gps=(0.0, 0.0), compass=0.0, camera_jpeg=jpeg), rig.calibration()
+
+
+def _post(kind, x, y, yaw=0.0):
+    from promptdrive.collector.world import Actor
+
+    return Actor(f"{kind}:e", "static", x, y, yaw, 0.3, 0.3, 3.0, 0.0)
+
+
+@pytest.mark.parametrize("ahead", [6.0, 12.0, 20.0, 30.0])
+def test_the_plate_finder_places_a_stop_line_from_the_camera(ahead):
+    """rule+signs' plate finder reads the rendered camera: a plate facing the car on its kerb side gives the gap to
+    its line (a metre past the post) within the pixel's resolution; a plate of a road crossing the car's, a red
+    lamp above the horizon, a pedestrian below it and a plate on the far kerb give none."""
+    from promptdrive.collector.agent import SparsePlan
+    from promptdrive.collector.world import Actor
+    from promptdrive.evaluator.rule_agents import FRONT, RuleSignsAgent
+
+    def line(actors, **kw):
+        obs, calibration = _camera_observation(actors, **kw)
+        agent = RuleSignsAgent()
+        agent.setup(SparsePlan(targets=[(100.0, 0.0)], gps=[(0.0, 0.0)], commands=["follow_lane"],
+                               calibration=calibration, route_length=100.0))
+        return agent.sign_line(obs)
+
+    truth = ahead + 1.0 - FRONT  # the post stands a metre short of the line (collector/backends/sumo.py)
+    seen = line([_post("stop_post", ahead, -3.5)])
+    assert seen == pytest.approx(truth, abs=0.5 + 0.08 * ahead)
+    assert line([_post("stop_post", ahead, -3.5, yaw=math.pi / 2)]) is None  # another road's, edge-on
+    assert line([_post("stop_post", ahead, 3.5, yaw=math.pi)]) is None  # the opposite approach's, far kerb
+    assert line([_post("tl_pole", ahead, -3.5)], light_states={"tl_pole:e": "r"}) is None  # a lamp, not a plate
+    walker = Actor("p", "pedestrian", ahead, -2.0, 0.0, 0.5, 0.5, 1.8, 0.0)
+    assert line([walker]) is None
+
+
+def test_rule_signs_stands_at_the_line_then_goes_on():
+    """rule+signs holds for a plate's line, remembers it when the plate leaves the view beside the bumper, stands
+    STOP_SIGN_WAIT close to it, then no plate holds it for SIGN_GONE_M of driving."""
+    from promptdrive.collector.agent import Observation, SparsePlan
+    from promptdrive.collector.expert import STOP_SIGN_WAIT
+    from promptdrive.collector.world import Control
+    from promptdrive.evaluator.rule_agents import SIGN_GONE_M, SIGN_STOP_SHORT, STOP_GAP, RuleSignsAgent
+
+    agent = RuleSignsAgent()
+    agent.setup(SparsePlan(targets=[(100.0, 0.0)], gps=[(0.0, 0.0)], commands=["follow_lane"], calibration={},
+                           route_length=100.0))
+    clock = [0.0]
+
+    def stop(line, speed, dt=0.5):
+        clock[0] += dt
+        agent.sign_line = lambda obs: line
+        return agent._sign_stop(Observation(time=clock[0], speed=speed, last_control=Control(0.0, 0.0, 0.0),
+                                            command="follow_lane", target_point=(50.0, 0.0), gps=(0.0, 0.0),
+                                            compass=0.0))
+
+    assert stop(20.0, speed=4.0) == pytest.approx(20.0 - SIGN_STOP_SHORT + STOP_GAP)
+    assert stop(None, speed=4.0) == pytest.approx(18.0 - SIGN_STOP_SHORT + STOP_GAP)  # remembered: 2 m driven
+    agent.odometer.distance += 18.0 - SIGN_STOP_SHORT  # it drove up to the line
+    held = 0
+    while stop(None, speed=0.0) is not None and held < 100:
+        held += 1
+    assert held == round(STOP_SIGN_WAIT / 0.5) - 1
+    assert stop(5.0, speed=2.0) is None  # stopped at it: the next plate seen soon after does not hold
+    agent.odometer.distance += SIGN_GONE_M
+    assert stop(5.0, speed=2.0) == pytest.approx(5.0 - SIGN_STOP_SHORT + STOP_GAP)
 
 
 def test_the_guard_stops_at_the_lines_the_drivers_head_sees():
@@ -869,3 +954,21 @@ def test_the_expert_drives_every_route_of_every_shipped_benchmark(name, tmp_path
     for record in records:
         assert not record["failure"], (record["route_id"], record["town"], record["failure"])
         assert record["scores"]["score_route"] == 100.0, (record["route_id"], record["status"])
+
+
+def test_a_checkpoint_trained_on_another_scene_version_is_refused():
+    """An encoder trained on images the camera no longer draws (lamps on every side, hidden stop plates) is
+    refused before any route runs, naming both versions; the same version is accepted."""
+    import copy
+
+    from promptdrive.collector.sensors.rig import SCENE_VERSION, SensorRig
+    from promptdrive.evaluator.agents import AgentProblem, agent_geometry
+
+    now = SensorRig("all").calibration()
+    old = copy.deepcopy(now)
+    del old["camera"]["scene_version"]  # recorded before there was one: version 1
+    assert agent_geometry({"geometry": {"sensors": now}}, now) is not None
+    with pytest.raises(AgentProblem, match=rf"scene version 1; this route's camera draws version {SCENE_VERSION}"):
+        agent_geometry({"geometry": {"sensors": old}}, now)
+    lidar_only = {"lidar": now["lidar"]}  # without a camera there is nothing to compare
+    assert agent_geometry({"geometry": {"sensors": lidar_only}}, now) is not None

@@ -44,6 +44,7 @@ _CORNERS = np.array([[sx, sy, sz] for sz in (0.0, 1.0) for sx, sy in ((0.5, 0.5)
 # Box faces as corner indices: top, front, left, back, right.
 _FACES = np.array([[4, 5, 6, 7], [0, 3, 7, 4], [1, 0, 4, 5], [2, 1, 5, 6], [3, 2, 6, 7]])
 _FACE_NORMALS = np.array([[0, 0, 1], [1, 0, 0], [0, 1, 0], [-1, 0, 0], [0, -1, 0]], dtype=np.float64)
+_LAMP_FACES = [3, 2]  # a lamp's: the -x face and the +y face
 
 
 @dataclass(frozen=True)
@@ -58,7 +59,11 @@ class Box:
     height: float
     z0: float
     colour: tuple[int, int, int]  # BGR
-    emissive: bool = False  # lamps: not shaded, not graded by the weather
+    emissive: bool = False  # every face in its own colour: not shaded, not graded by the weather
+    # A lamp: the colour its back face (-x, turned to the traffic that drives along the box's yaw) and its left face
+    # (+y, towards that traffic's lane from a head on the right kerb: what a car waiting at the line sees) shine
+    # with, unshaded; the other faces are the housing, `colour`, shaded as any box.
+    lamp: tuple[int, int, int] | None = None
 
 
 @dataclass(frozen=True)
@@ -234,7 +239,11 @@ class CameraRig:
         graded = tables["lut"][0][lit, np.arange(3)]  # (B, 5, 3) through the weather's colour grade
         emissive = np.array([b.emissive for b in boxes])
         colours = np.where(emissive[:, None, None], base.astype(int), graded)
-        order = np.argsort(-np.linalg.norm(arr[:, :2] - cam_pos[:2], axis=1))  # farthest first
+        for b, box in enumerate(boxes):
+            if box.lamp is not None:
+                colours[b, _LAMP_FACES] = box.lamp
+        # Farthest first; at equal distance in the given order (a light head after the pole it sits on).
+        order = np.argsort(-np.linalg.norm(arr[:, :2] - cam_pos[:2], axis=1), kind="stable")
         for cam in self.cameras:
             q = cam.to_camera(corners)  # (B, 8, 3)
             in_front = q[..., 2] > NEAR

@@ -22,10 +22,17 @@ from .weather import PRESETS, Weather
 SENSOR_CHOICES = ("none", "camera", "lidar", "all")
 JPEG_QUALITY = 85
 VIEW_RADIUS = 60.0  # [m] boxes farther than this are not drawn (the backends report 50 m)
-# Traffic-light heads and stop-sign plates on their posts (the posts themselves are the map's props).
+# Traffic-light heads and stop-sign plates on their posts (the posts themselves are the map's props). A post's yaw
+# is its approach's direction of travel: the plate's face and the head's lamps are turned to that approach (the
+# lamps also to its lane, for the car waiting at the line beside the post); another road's are seen dark.
 LIGHT_HEAD = (0.35, 0.35, 0.9, 2.4)  # [m] length, width, height, bottom above the ground
+HEAD_HOUSING = (45, 45, 45)  # BGR
 STOP_PLATE = (0.08, 0.75, 0.75, 1.7)
 STOP_RED = (40, 30, 200)  # BGR
+# What the camera draws changed in a way a trained encoder sees; recorded in the camera's calibration.
+# 2 (2026-12-25): lamps on the approach's and its lane's faces (they shone on every side); the plate in front of
+# its post (inside it, the post hid the plate's face).
+SCENE_VERSION = 2
 
 
 @dataclass
@@ -53,7 +60,7 @@ class SensorRig:
         out: dict = {}
         if self.camera_on:
             out["camera"] = {"image_height": IMAGE_HEIGHT, "image_width": IMAGE_WIDTH, "format": "jpeg",
-                             "cameras": [c.calibration() for c in self.camera.cameras]}
+                             "scene_version": SCENE_VERSION, "cameras": [c.calibration() for c in self.camera.cameras]}
         if self.lidar_on:
             out["lidar"] = self.lidar.calibration()
         return out
@@ -94,10 +101,11 @@ def scene_boxes(actors: list[Actor], ego: EgoState, light_states: dict[str, str]
         if a.id.startswith("tl_pole:"):
             lamp = LAMP_COLOURS[light_colour(light_states.get(a.id, "")) or "off"]
             l, w, h, z0 = LIGHT_HEAD
-            boxes.append(Box(x, y, yaw, l, w, h, z0, lamp, emissive=True))
+            boxes.append(Box(x, y, yaw, l, w, h, z0, HEAD_HOUSING, lamp=lamp))
         elif a.id.startswith("stop_post:"):
             l, w, h, z0 = STOP_PLATE
-            boxes.append(Box(x, y, yaw, l, w, h, z0, STOP_RED))
+            ahead = a.length / 2 + l / 2 + 0.01  # [m] towards the approach, before the post's face
+            boxes.append(Box(x - ahead * math.cos(yaw), y - ahead * math.sin(yaw), yaw, l, w, h, z0, STOP_RED))
     return boxes
 
 
