@@ -167,7 +167,7 @@ def test_a_light_head_shows_its_lamp_to_its_approach_and_lane_only(rig, flat, ya
         assert rows.max() < cam.cy
 
 
-def test_a_stop_plate_faces_its_approach_in_front_of_its_post(rig, flat):
+def test_a_stop_plate_faces_its_approach_in_front_of_its_post_red_on_its_face_only(rig, flat):
     # The post 12 m ahead, 3 m right: the plate's face covers the post at the plate's height (inside the post, the
     # post hid it and only its edges showed).
     ego = EgoState(0.0, 0.0, 0.0, 0.0)
@@ -180,3 +180,5 @@ def test_a_stop_plate_faces_its_approach_in_front_of_its_post(rig, flat):
     rows, cols = np.nonzero(_red(img))
     assert rows.min() < cam.cy < rows.max()  # the plate straddles the horizon (the camera is 2.3 m up)
     assert cols.max() - cols.min() + 1 == pytest.approx(cam.fx * 0.75 / ahead, abs=2)
+    behind = rig.render(flat, 0.0, 0.0, 0.0, scene_boxes([_pole("stop_post", 12.0, -3.0, math.pi)], ego, {}), CLEAR)
+    assert not _red(behind).any()  # the opposite approach's plate: its grey back

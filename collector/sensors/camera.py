@@ -44,7 +44,8 @@ _CORNERS = np.array([[sx, sy, sz] for sz in (0.0, 1.0) for sx, sy in ((0.5, 0.5)
 # Box faces as corner indices: top, front, left, back, right.
 _FACES = np.array([[4, 5, 6, 7], [0, 3, 7, 4], [1, 0, 4, 5], [2, 1, 5, 6], [3, 2, 6, 7]])
 _FACE_NORMALS = np.array([[0, 0, 1], [1, 0, 0], [0, 1, 0], [-1, 0, 0], [0, -1, 0]], dtype=np.float64)
-_LAMP_FACES = [3, 2]  # a lamp's: the -x face and the +y face
+_BACK_FACE = 3  # the -x face
+_LAMP_FACES = [_BACK_FACE, 2]  # a lamp's: the -x face and the +y face
 
 
 @dataclass(frozen=True)
@@ -64,6 +65,7 @@ class Box:
     # (+y, towards that traffic's lane from a head on the right kerb: what a car waiting at the line sees) shine
     # with, unshaded; the other faces are the housing, `colour`, shaded as any box.
     lamp: tuple[int, int, int] | None = None
+    face: tuple[int, int, int] | None = None  # the back face's (-x) own colour, shaded as the rest: a sign's face
 
 
 @dataclass(frozen=True)
@@ -234,7 +236,10 @@ class CameraRig:
         face_centres = corners[:, _FACES].mean(axis=2)  # (B, 5, 3)
         facing = ((face_centres - cam_pos) * normals).sum(axis=-1) < 0  # (B, 5)
         k = 1.0 - np.exp(-np.linalg.norm(face_centres - cam_pos, axis=-1) / weather.visibility)[..., None]
-        base = np.array([b.colour for b in boxes], dtype=np.float64)[:, None, :]
+        base = np.repeat(np.array([b.colour for b in boxes], dtype=np.float64)[:, None, :], 5, axis=1)  # (B, 5, 3)
+        for b, box in enumerate(boxes):
+            if box.face is not None:
+                base[b, _BACK_FACE] = box.face
         lit = np.clip(base * shade[..., None] * (1 - k) + np.array(weather.fog_colour) * k, 0, 255).astype(int)
         graded = tables["lut"][0][lit, np.arange(3)]  # (B, 5, 3) through the weather's colour grade
         emissive = np.array([b.emissive for b in boxes])

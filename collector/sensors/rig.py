@@ -28,10 +28,11 @@ VIEW_RADIUS = 60.0  # [m] boxes farther than this are not drawn (the backends re
 LIGHT_HEAD = (0.35, 0.35, 0.9, 2.4)  # [m] length, width, height, bottom above the ground
 HEAD_HOUSING = (45, 45, 45)  # BGR
 STOP_PLATE = (0.08, 0.75, 0.75, 1.7)
-STOP_RED = (40, 30, 200)  # BGR
+STOP_RED = (40, 30, 200)  # BGR, the plate's face; its back and edges are grey
+PLATE_BACK = (150, 150, 150)
 # What the camera draws changed in a way a trained encoder sees; recorded in the camera's calibration.
 # 2 (2026-12-25): lamps on the approach's and its lane's faces (they shone on every side); the plate in front of
-# its post (inside it, the post hid the plate's face).
+# its post (inside it, the post hid the plate's face), red on its face only.
 SCENE_VERSION = 2
 
 
@@ -105,7 +106,8 @@ def scene_boxes(actors: list[Actor], ego: EgoState, light_states: dict[str, str]
         elif a.id.startswith("stop_post:"):
             l, w, h, z0 = STOP_PLATE
             ahead = a.length / 2 + l / 2 + 0.01  # [m] towards the approach, before the post's face
-            boxes.append(Box(x - ahead * math.cos(yaw), y - ahead * math.sin(yaw), yaw, l, w, h, z0, STOP_RED))
+            boxes.append(Box(x - ahead * math.cos(yaw), y - ahead * math.sin(yaw), yaw, l, w, h, z0, PLATE_BACK,
+                             face=STOP_RED))
     return boxes
 
 
