@@ -424,7 +424,7 @@ def test_the_guard_stops_at_the_lines_the_drivers_head_sees():
     """driver+guard's lines: a light's line where the head puts it, remembered along the distance driven when the
     head loses it, held until the camera shows no red lamp while the car stands (not when the stop would be harsher
     than the expert's emergency bound); a stop sign's until the car has stood in its zone, once per sign, re-armed
-    when the head has not seen one for a while."""
+    when the head has not seen one for a while; the lamp and plate finders' lines where the head sees none."""
     import torch
 
     from eval_agents import GuardedBlindPlan
@@ -494,6 +494,21 @@ def test_the_guard_stops_at_the_lines_the_drivers_head_sees():
     agent.floor.lamp_gap = lambda obs: STOP_GAP - 0.4  # its line behind the bumper: passed, not for it
     assert limits(0.1, 0.0) == []
     agent.floor.lamp_gap = lambda obs: None
+    # A stop plate the head does not see (the rule+signs finder's gap is to the line): a stop-sign line there,
+    # stood at once; one behind the bumper is passed.
+    agent.setup_guard(plan)
+    agent.floor.sign_line = lambda obs: 12.0
+    assert limits(0.1, 5.0) == [(at_line(12.0), "stop_sign", 12.0)]
+    agent.floor.sign_line = lambda obs: 1.0
+    stood = 0.0
+    while limits(0.1, 0.0) and stood < 10.0:
+        stood += 0.1
+    assert stood == pytest.approx(STOP_SIGN_WAIT - 0.1, abs=0.01)
+    assert limits(0.1, 2.0) == []  # stood: it goes, though the plate is still in view
+    agent.setup_guard(plan)
+    agent.floor.sign_line = lambda obs: -0.5
+    assert limits(0.1, 3.0) == []
+    agent.floor.sign_line = lambda obs: None
     agent.outputs = {}  # a driver without an affordance head: only the lamp finder's lines
     assert agent._line_limits(Observation(time=clock[0] + 5.0, speed=6.0, last_control=Control(0.0, 0.0, 0.0),
                                           command="follow_lane", target_point=(50.0, 0.0), gps=(0.0, 0.0),
@@ -938,6 +953,25 @@ def test_the_rule_floors_and_the_controller_ceiling_run_through_pd_eval(tmp_path
     assert scored["expert-waypoints"]["scores"]["score_composed"] >= 90.0  # the controller is not what fails
     text = table([tmp_path / n for n in scored])
     assert "expert-waypoints (privileged)" in text and "rule+lights" in text
+
+
+@pytest.mark.slow
+def test_rule_signs_stops_at_the_stop_signs_that_rule_lights_runs(tmp_path):
+    # short's 400 m grid-stop-v1 route: a stop sign on the way, read by rule+signs from the camera alone.
+    from dataclasses import replace
+
+    from promptdrive.evaluator.agents import AgentSpec
+    from promptdrive.evaluator.run import evaluate
+
+    route = [r for r in BENCHMARKS["short"].routes if r.town == "grid-stop-v1" and r.length_m == 400.0][0]
+    bench = replace(BENCHMARKS["short"], routes=(route,))
+    scored = {}
+    for name in ("rule+lights", "rule+signs"):
+        results = evaluate(bench, AgentSpec(name), [0], tmp_path / name, workers=1, quiet=True)
+        scored[name] = results["_checkpoint"]["records"][0]
+    assert scored["rule+lights"]["infractions"]["stop_infraction"]
+    assert not scored["rule+signs"]["infractions"]["stop_infraction"]
+    assert scored["rule+signs"]["scores"]["score_route"] == 100.0
 
 
 @pytest.mark.slow
