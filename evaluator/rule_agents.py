@@ -219,7 +219,6 @@ class RuleAgent:
                 nearest = gap if nearest is None else min(nearest, gap)
         return nearest
 
-
     def sign_line(self, obs: Observation) -> float | None:
         """The gap [m] from the front bumper to the stop line of a stop sign whose plate the camera shows facing the
         car on its kerb side; None without one."""
