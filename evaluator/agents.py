@@ -289,7 +289,7 @@ class GuardedDriverAgent(DriverAgent):
         from promptdrive.common.definitions import STANDING_SPEED
         from promptdrive.trainer.data import AFFORDANCE_REACH_M
 
-        from .rule_agents import LIGHT_GIVE_UP_S, STOP_GAP
+        from .rule_agents import LAMP_STOP_SHORT, LIGHT_GIVE_UP_S
 
         odometer = self.odometer.update(obs.time, obs.speed)
         dt, driven = odometer.dt, odometer.distance
@@ -299,10 +299,10 @@ class GuardedDriverAgent(DriverAgent):
                                                                AFFORDANCE_REACH_M)]
         else:
             seen, distances = [False, False], [0.0, 0.0]
-        lamp = self.floor.lamp_gap(obs)  # the rule+lights floor's: a red or amber lamp on the kerb side
-        if lamp is not None and lamp >= STOP_GAP and not seen[0]:
-            # A lamp the head missed: its stop line from the camera (one behind the bumper is passed, not for it).
-            seen[0], distances[0] = True, lamp - STOP_GAP
+        lamp = self.floor.lamp_line(obs)  # the rule+lights floor's: a red or amber lamp on the kerb side
+        if lamp is not None and lamp >= 0.0 and not seen[0]:
+            # A lamp the head missed: a line where the floor stands for it (one behind the bumper is passed).
+            seen[0], distances[0] = True, lamp - LAMP_STOP_SHORT
         plate = self.floor.sign_line(obs)  # the rule+signs floor's: a stop plate facing the car on the kerb side
         if plate is not None and plate >= 0.0 and not seen[1]:
             seen[1], distances[1] = True, plate

@@ -46,7 +46,10 @@ LAMP_TOP_ABOVE_CAMERA = 1.0  # [m] a light head's top (3.3 m, the renderer's LIG
 LAMP_MIN_PIXELS = 6  # a lamp blob smaller than this is too far to judge
 LAMP_RIGHT = (-9.0, 0.5)  # [m] lateral band (ego frame, y left) where the ego's own light stands: its kerb side
 LAMP_REACH = 40.0  # [m] ahead, farther lamps are not stopped for yet
-LAMP_STOP_BEFORE = 1.5  # [m] the stop line lies about this far before the light's pole
+LAMP_LINE_AHEAD = 1.2  # [m] the stop line lies this far past a head's lit face (a metre past its pole)
+# [m] rule+lights stands this far short of a lamp's line: there the head stays in view (nearer, beside the pole,
+# 4 in 10 frames lose it)
+LAMP_STOP_SHORT = 2.7
 # [s] standing held by lamps: a whole signal cycle of the towns. A head shows its lamps to its lane too, so
 # another road's red can stay in view; held this long, the lamps are not the car's.
 LIGHT_GIVE_UP_S = float(SIGNAL_CYCLE_S)
@@ -134,12 +137,11 @@ class RuleAgent:
         return tuple(path[i] + share * (path[i + 1] - path[i]))
 
     def _lamp_stop(self, obs: Observation) -> float | None:
-        """The lamp gap rule+lights stops for: none for lamps that have held the standing car LIGHT_GIVE_UP_S,
-        until the camera shows none. (It stops at the line itself, so a lamp just behind the bumper is still its
-        own: the guard's rule that passes one would run the red here.)"""
+        """The lamp gap rule+lights stops for (LAMP_STOP_SHORT before the line): none for lamps that have held the
+        standing car LIGHT_GIVE_UP_S, until the camera shows none."""
         dt = self.odometer.update(obs.time, obs.speed).dt
-        gap = self.lamp_gap(obs)
-        if gap is None:
+        line = self.lamp_line(obs)
+        if line is None:
             self.lamp_held, self.lamps_ignored = 0.0, False
             return None
         if self.lamps_ignored:
@@ -148,7 +150,7 @@ class RuleAgent:
         if self.lamp_held >= LIGHT_GIVE_UP_S - 1e-6:  # (a sum of ticks)
             self.lamps_ignored = True
             return None
-        return gap
+        return line - LAMP_STOP_SHORT + STOP_GAP  # speed_at_gap stops STOP_GAP short of a gap
 
     def _sign_stop(self, obs: Observation) -> float | None:
         """The plate gap rule+signs stops for. A line seen is remembered along the distance driven (beside the
@@ -197,7 +199,7 @@ class RuleAgent:
             self._decoded = (obs.camera_jpeg, None if image is None else cv2.cvtColor(image, cv2.COLOR_BGR2HSV))
         return self._decoded[1]
 
-    def lamp_gap(self, obs: Observation) -> float | None:
+    def lamp_line(self, obs: Observation) -> float | None:
         """The gap [m] from the front bumper to the stop line of a red or yellow lamp on the ego's kerb side."""
         hsv = self._hsv(obs)
         if hsv is None:
@@ -215,8 +217,8 @@ class RuleAgent:
             forward = view["fy"] * LAMP_TOP_ABOVE_CAMERA / (view["cy"] - top)  # along the view's axis
             x, y = _view_to_ego(view, forward, u)
             if LAMP_RIGHT[0] < y < LAMP_RIGHT[1] and FRONT < x < LAMP_REACH:
-                gap = x - LAMP_STOP_BEFORE - FRONT + STOP_GAP  # stop at the line, not STOP_GAP before it
-                nearest = gap if nearest is None else min(nearest, gap)
+                line = x + LAMP_LINE_AHEAD - FRONT
+                nearest = line if nearest is None else min(nearest, line)
         return nearest
 
     def sign_line(self, obs: Observation) -> float | None:

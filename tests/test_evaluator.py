@@ -309,11 +309,11 @@ def test_benchmark_routes_are_not_pd_collect_routes():
 
 
 def test_rule_lights_gives_up_a_lamp_that_stays_a_whole_cycle():
-    """rule+lights stops for the lamp its camera shows (at its line: one just behind the bumper too), but not
+    """rule+lights stops for the lamp its camera shows (LAMP_STOP_SHORT before its line, however near), but not
     after standing LIGHT_GIVE_UP_S held by lamps (another road's red can stay in view), until it sees none."""
     from promptdrive.collector.agent import Observation, SparsePlan
     from promptdrive.collector.world import Control
-    from promptdrive.evaluator.rule_agents import LIGHT_GIVE_UP_S, STOP_GAP, RuleLightsAgent
+    from promptdrive.evaluator.rule_agents import LAMP_STOP_SHORT, LIGHT_GIVE_UP_S, STOP_GAP, RuleLightsAgent
 
     agent = RuleLightsAgent()
     agent.setup(SparsePlan(targets=[(100.0, 0.0)], gps=[(0.0, 0.0)], commands=["follow_lane"], calibration={},
@@ -322,7 +322,8 @@ def test_rule_lights_gives_up_a_lamp_that_stays_a_whole_cycle():
 
     def stop(gap, speed=0.0, dt=0.5):
         clock[0] += dt
-        agent.lamp_gap = lambda obs: gap
+        # the gap it stops STOP_GAP short of, as the line the finder gives
+        agent.lamp_line = lambda obs: None if gap is None else gap - STOP_GAP + LAMP_STOP_SHORT
         return agent._lamp_stop(Observation(time=clock[0], speed=speed, last_control=Control(0.0, 0.0, 0.0),
                                             command="follow_lane", target_point=(50.0, 0.0), gps=(0.0, 0.0),
                                             compass=0.0))
@@ -336,7 +337,7 @@ def test_rule_lights_gives_up_a_lamp_that_stays_a_whole_cycle():
     assert stop(None) is None and stop(20.0, speed=3.0) == 20.0  # none seen: the next lamp holds again
 
 
-def _camera_observation(actors, light_states=None, time=0.0, speed=0.0):
+def _camera_observation(actors, light_states=None, time=0.0, speed=0.0, weather="clear_noon"):
     """An Observation whose camera JPEG is the rig's real rendering of `actors` (world = ego frame) on flat
     asphalt, and the plan calibration that decodes it."""
     import cv2
@@ -350,7 +351,7 @@ def _camera_observation(actors, light_states=None, time=0.0, speed=0.0):
     rig = SensorRig("camera")
     flat = TownRaster(np.full((800, 800, 3), ASPHALT, np.uint8), x0=-100.0, y_top=100.0, res=0.25)
     boxes = scene_boxes(actors, EgoState(0.0, 0.0, 0.0, 0.0), light_states or {})
-    image = rig.camera.render(flat, 0.0, 0.0, 0.0, boxes, PRESETS["clear_noon"])
+    image = rig.camera.render(flat, 0.0, 0.0, 0.0, boxes, PRESETS[weather])
     jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])[1].tobytes()
     return Observation(time=time, speed=speed, last_control=Control(0.0, 0.0, 0.0), command="follow_lane",
                        target_point=(50.0, 0.0), gps=(0.0, 0.0), compass=0.0, camera_jpeg=jpeg), rig.calibration()
@@ -360,6 +361,27 @@ def _post(kind, x, y, yaw=0.0):
     from promptdrive.collector.world import Actor
 
     return Actor(f"{kind}:e", "static", x, y, yaw, 0.3, 0.3, 3.0, 0.0)
+
+
+@pytest.mark.parametrize("weather", ["clear_noon", "rain"])
+def test_the_lamp_finder_places_a_red_heads_line(weather):
+    """rule+lights' lamp finder on the rendered camera: a red head on the kerb side gives the gap to its line (a
+    metre past the pole); its green, and an empty road, give none."""
+    from promptdrive.collector.agent import SparsePlan
+    from promptdrive.evaluator.rule_agents import FRONT, RuleLightsAgent
+
+    def line(actors, states):
+        obs, calibration = _camera_observation(actors, light_states=states, weather=weather)
+        agent = RuleLightsAgent()
+        agent.setup(SparsePlan(targets=[(100.0, 0.0)], gps=[(0.0, 0.0)], commands=["follow_lane"],
+                               calibration=calibration, route_length=100.0))
+        return agent.lamp_line(obs)
+
+    for ahead in (8.0, 15.0, 25.0):
+        truth = ahead + 1.0 - FRONT
+        assert line([_post("tl_pole", ahead, -3.5)], {"tl_pole:e": "r"}) == pytest.approx(truth, abs=0.5 + 0.08 * ahead)
+        assert line([_post("tl_pole", ahead, -3.5)], {"tl_pole:e": "G"}) is None
+    assert line([], {}) is None
 
 
 @pytest.mark.parametrize("ahead", [6.0, 12.0, 20.0, 30.0])
@@ -432,7 +454,7 @@ def test_the_guard_stops_at_the_lines_the_drivers_head_sees():
     from promptdrive.collector.expert import COMFORT_DECEL, STOP_LINE_MARGIN, STOP_SIGN_WAIT
     from promptdrive.collector.world import Control
     from promptdrive.evaluator.agents import LAMP_CLEAR_S, LINE_ERROR_M, LINE_REARM_S
-    from promptdrive.evaluator.rule_agents import LIGHT_GIVE_UP_S, STOP_GAP
+    from promptdrive.evaluator.rule_agents import LAMP_STOP_SHORT, LIGHT_GIVE_UP_S
     from promptdrive.trainer.data import AFFORDANCE_REACH_M
 
     agent = GuardedBlindPlan()
@@ -458,10 +480,10 @@ def test_the_guard_stops_at_the_lines_the_drivers_head_sees():
     assert limits(0.5, 6.0) == [(at_line(18.0), "light", 18.0)]  # the head lost it: 3 m nearer, still held
     # Standing at the line with a red lamp in the camera (the rule+lights floor's finder, given here), it holds;
     # with none for LAMP_CLEAR_S it goes, and the head's "light" at the line does not hold it again.
-    agent.floor.lamp_gap = lambda obs: 5.0
+    agent.floor.lamp_line = lambda obs: 5.0
     for _ in range(20):
         assert [r for _, r, _ in limits(0.1, 0.0, light=1.0)] == ["light"]
-    agent.floor.lamp_gap = lambda obs: None
+    agent.floor.lamp_line = lambda obs: None
     steps = 0
     while limits(0.1, 0.0, light=1.0) and steps < 100:
         steps += 1
@@ -480,9 +502,9 @@ def test_the_guard_stops_at_the_lines_the_drivers_head_sees():
     assert limits(0.1, 2.0, sign=1.0) == []  # stood: it goes, though the head still sees the sign
     assert limits(LINE_REARM_S + 0.1, 6.0) == []
     assert [r for _, r, _ in limits(0.1, 6.0, sign=15.0)] == ["stop_sign"]  # the next sign holds again
-    # A lamp the head does not see (the finder's gap counts STOP_GAP before the line): a light line at its line.
+    # A lamp the head does not see: a light line where the floor stands for it, LAMP_STOP_SHORT before its line.
     agent.setup_guard(plan)
-    agent.floor.lamp_gap = lambda obs: 20.0 + STOP_GAP
+    agent.floor.lamp_line = lambda obs: 20.0 + LAMP_STOP_SHORT
     assert limits(0.1, 6.0) == [(at_line(20.0), "light", 20.0)]
     assert limits(0.1, 6.0, light=18.0) == [(at_line(18.0), "light", 18.0)]  # the head's distance where it sees
     # Standing at it, the line holds while the lamp stays, up to a whole signal cycle (another road's red can stay).
@@ -491,9 +513,12 @@ def test_the_guard_stops_at_the_lines_the_drivers_head_sees():
         held += 1
     assert held == round(LIGHT_GIVE_UP_S / 0.5) - 1
     agent.setup_guard(plan)
-    agent.floor.lamp_gap = lambda obs: STOP_GAP - 0.4  # its line behind the bumper: passed, not for it
+    agent.floor.lamp_line = lambda obs: -0.4  # its line behind the bumper: passed, not for it
     assert limits(0.1, 0.0) == []
-    agent.floor.lamp_gap = lambda obs: None
+    agent.setup_guard(plan)
+    agent.floor.lamp_line = lambda obs: 1.0  # creeping nearer than the floor stands: it stops where it is
+    assert limits(0.1, 0.5) == [(0.0, "light", round(1.0 - LAMP_STOP_SHORT, 3))]
+    agent.floor.lamp_line = lambda obs: None
     # A stop plate the head does not see (the rule+signs finder's gap is to the line): a stop-sign line there,
     # stood at once; one behind the bumper is passed.
     agent.setup_guard(plan)
