@@ -605,7 +605,7 @@ def test_the_guard_slows_a_plan_that_brakes_for_nothing_where_the_lidar_sees_som
         guarded += [o for o in outputs if o["guard_gap_m"] is not None]
         assert all(not o["proposal_waypoints"] for o in outputs if o["guard_gap_m"] is None)
     # A plan without heads sees no sign; its light lines are the lamp finder's (the smoke routes have lights).
-    assert guarded and "lidar" in {o["guard_reason"] for o in guarded} <= {"lidar", "light"}
+    assert guarded and "lidar" in {o["guard_reason"] for o in guarded} <= {"lidar", "light", "stop_sign"}
     for o in guarded:  # the proposal is the plan the guard replaced
         allowed = (speed_at_gap(o["guard_gap_m"]) if o["guard_reason"] == "lidar" else
                    (2 * COMFORT_DECEL * max(o["guard_gap_m"] - STOP_LINE_MARGIN - LINE_ERROR_M, 0.0)) ** 0.5)

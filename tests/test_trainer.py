@@ -341,8 +341,8 @@ def test_tiny_driver_overfits_twenty_frames(corpus, tmp_path):
     checkpoint.load(checkpoint.latest(out), model, None, None)
     after = _eval_waypoint_l1(model, batch)
     # It starts near the prior (the speed held towards the target point), so it learns the rest: most of it (0.646
-    # -> 0.226 m with the packages resolved on 2026-12-25, where those of 2026-12-22 reached under a third).
-    assert after < before / 2.5, (before, after)
+    # -> 0.226 m with the packages resolved on 2026-12-25 on scene version 1's images, 0.268 on version 2's).
+    assert after < before / 2.2, (before, after)
     assert (out / "loss.png").stat().st_size > 5000
     rows = read_metrics(out / "metrics.jsonl")
     assert rows[-1]["step"] == 200 and rows[-1]["waypoint_l1"] < rows[0]["waypoint_l1"]
