@@ -46,7 +46,9 @@ LAMP_TOP_ABOVE_CAMERA = 1.0  # [m] a light head's top (3.3 m, the renderer's LIG
 LAMP_MIN_PIXELS = 6  # a lamp blob smaller than this is too far to judge
 LAMP_RIGHT = (-9.0, 0.5)  # [m] lateral band (ego frame, y left) where the ego's own light stands: its kerb side
 LAMP_REACH = 40.0  # [m] ahead, farther lamps are not stopped for yet
-LAMP_LINE_AHEAD = 1.2  # [m] the stop line lies this far past a head's lit face (a metre past its pole)
+# [m] the stop line lies this far past what the camera sees of a pole, a head's lit face or a stop plate (a metre
+# past the pole, collector/backends/sumo.py)
+LINE_PAST_POLE_FACE = 1.2
 # [m] rule+lights stands this far short of a lamp's line: there the head stays in view (nearer, beside the pole,
 # 4 in 10 frames lose it)
 LAMP_STOP_SHORT = 2.7
@@ -57,7 +59,6 @@ PLATE_BELOW_CAMERA = 0.6  # [m] a stop plate's bottom (1.7 m, the renderer's STO
 PLATE_MIN_PIXELS = 6  # a plate blob smaller than this is too far to judge
 PLATE_BLEED_PX = 1.5  # [px] how far the JPEG spreads a plate's red below its edge (on rendered plates, 6-30 m)
 PLATE_MIN_ASPECT = 0.35  # width / height: a plate faces its approach (foreshortened beside it); edge-on, 0.1
-PLATE_LINE_AHEAD = 1.2  # [m] the stop line lies this far past the plate (a metre past its post)
 SIGN_STOP_SHORT = 1.5  # [m] it stands this far short of the line: inside the monitor's 5 m stop zone
 SIGN_GONE_M = 10.0  # [m] driven after a stop at a sign before a plate holds it again
 
@@ -217,7 +218,7 @@ class RuleAgent:
             forward = view["fy"] * LAMP_TOP_ABOVE_CAMERA / (view["cy"] - top)  # along the view's axis
             x, y = _view_to_ego(view, forward, u)
             if LAMP_RIGHT[0] < y < LAMP_RIGHT[1] and FRONT < x < LAMP_REACH:
-                line = x + LAMP_LINE_AHEAD - FRONT
+                line = x + LINE_PAST_POLE_FACE - FRONT
                 nearest = line if nearest is None else min(nearest, line)
         return nearest
 
@@ -243,7 +244,7 @@ class RuleAgent:
             forward = view["fy"] * PLATE_BELOW_CAMERA / (bottom - view["cy"])
             x, y = _view_to_ego(view, forward, u)
             if LAMP_RIGHT[0] < y < LAMP_RIGHT[1] and 0.0 < x < LAMP_REACH:  # (beside the bumper at its line)
-                line = x + PLATE_LINE_AHEAD - FRONT
+                line = x + LINE_PAST_POLE_FACE - FRONT
                 nearest = line if nearest is None else min(nearest, line)
         return nearest
 
