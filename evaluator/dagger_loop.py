@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 
 from promptdrive.common.errors import BadValue, PromptDriveError, interrupted_status, stop_on_sigterm
+from promptdrive.common.memory import keep_freed_memory
 from promptdrive.common.outputs import OutputKind, claim_output, read_json_object, write_json_atomic
 
 LOOP_FILE = "loop.json"
@@ -222,6 +223,7 @@ def _plot(rows: list[dict], png: Path, bench: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     stop_on_sigterm()
+    keep_freed_memory()  # torch's batch tensors: a third of a forward pass was page faults
     try:
         rows = Loop(args).run()
     except PromptDriveError as e:

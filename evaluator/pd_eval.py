@@ -26,6 +26,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from promptdrive.common.errors import BadValue, PromptDriveError, interrupted_status, stop_on_sigterm
+from promptdrive.common.memory import keep_freed_memory
 from promptdrive.common.outputs import claim_output, claim_output_file
 from promptdrive.common.storage import location
 
@@ -110,6 +111,7 @@ def _checkpoint_kind(ckpt: str) -> str | None:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     stop_on_sigterm()
+    keep_freed_memory()  # torch's batch tensors: a third of a forward pass was page faults
     try:
         if args.command == "benchmarks":
             for b in BENCHMARKS.values():

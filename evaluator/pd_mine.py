@@ -15,6 +15,7 @@ from pathlib import Path
 from promptdrive.common.errors import (
     BadValue, PromptDriveError, full_disk_status, interrupted_status, stop_on_sigterm,
 )
+from promptdrive.common.memory import keep_freed_memory
 from promptdrive.common.storage import location
 from promptdrive.trainer.devices import check_device
 
@@ -48,6 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     stop_on_sigterm()
+    keep_freed_memory()  # torch's batch tensors: a third of a forward pass was page faults
     try:
         if args.split not in SPLITS:
             raise BadValue(f"--split {args.split!r}: expected one of {', '.join(SPLITS)}")

@@ -66,8 +66,10 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
     args = build_parser().parse_args(argv)
     from promptdrive.common.errors import interrupted_status, stop_on_sigterm
+    from promptdrive.common.memory import keep_freed_memory
 
     stop_on_sigterm()
+    keep_freed_memory()  # torch's batch tensors: a third of a step was page faults
     try:
         import safetensors  # noqa: F401
         import torch  # noqa: F401
