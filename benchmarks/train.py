@@ -21,6 +21,7 @@ from pathlib import Path
 import torch
 import transformers
 from promptdrive.common.errors import PromptDriveError
+from promptdrive.common.memory import keep_freed_memory
 from promptdrive.collector.collect import collect
 from promptdrive.collector.config import CollectConfig
 from promptdrive.descriptor.describe import describe_run
@@ -156,6 +157,7 @@ def main() -> None:
     if args.memory_table:
         memory_table()
         return
+    keep_freed_memory()  # as pd-train does
     data = corpus(args.routes)
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__} "
           f"({torch.get_num_threads()} threads); corpus {data} ")

@@ -47,7 +47,7 @@ _CONSTANT_NAMES = frozenset({"variant", "codec", "weather_text", "mm_tokens", "d
 
 
 # Bounds on one render (a template is user input: --templates).
-MAX_RENDER_SECONDS = 2.0  # [s] wall time of one template's render
+MAX_RENDER_SECONDS = 2.0  # [s] wall time of one template's render (a frame's templates share their sum)
 MAX_OUTPUT_CHARS = 20_000  # characters of one rendered text
 MAX_SEQUENCE_LENGTH = 10_000  # items or characters a `*` may make
 MAX_EXPONENT = 64  # largest `**` exponent
@@ -229,26 +229,27 @@ class Renderer:
 
     def _render(self, facts, names: tuple[str, ...], **extra) -> tuple[dict[str, str], dict[str, int]]:
         out, variants = {}, {}
-        for name in names:
-            t = self.templates[name]
-            variant = variants[name] = t.variant_of(facts.sample_id)
-            cache = self._per_variant.get(name)
-            if cache is not None and variant in cache:
-                out[name] = cache[variant]
-                continue
-            try:
-                with time_limit(MAX_RENDER_SECONDS, "render"):
+        # One timer for the frame's templates: arming it costs a tenth of a render.
+        with time_limit(MAX_RENDER_SECONDS * len(names), "render"):
+            for name in names:
+                t = self.templates[name]
+                variant = variants[name] = t.variant_of(facts.sample_id)
+                cache = self._per_variant.get(name)
+                if cache is not None and variant in cache:
+                    out[name] = cache[variant]
+                    continue
+                try:
                     out[name] = self._compiled[name].render(f=facts, variant=variant,
                                                             command_text=COMMAND_TEXT[facts.command],
                                                             **extra).strip()
-            except (TemplateError, _Bounded, TimeLimitExceeded, OverflowError, MemoryError, RecursionError) as e:
-                what = str(e) or type(e).__name__
-                raise TemplateProblem(f"{t.path}: {what} (sample {facts.sample_id})") from None
-            if len(out[name]) > MAX_OUTPUT_CHARS:
-                raise TemplateProblem(f"{t.path}: rendered {len(out[name])} characters (at most {MAX_OUTPUT_CHARS}) "
-                                      f"(sample {facts.sample_id})")
-            if cache is not None:
-                cache[variant] = out[name]
+                except (TemplateError, _Bounded, TimeLimitExceeded, OverflowError, MemoryError, RecursionError) as e:
+                    what = str(e) or type(e).__name__
+                    raise TemplateProblem(f"{t.path}: {what} (sample {facts.sample_id})") from None
+                if len(out[name]) > MAX_OUTPUT_CHARS:
+                    raise TemplateProblem(f"{t.path}: rendered {len(out[name])} characters (at most "
+                                          f"{MAX_OUTPUT_CHARS}) (sample {facts.sample_id})")
+                if cache is not None:
+                    cache[variant] = out[name]
         return out, variants
 
 
