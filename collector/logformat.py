@@ -255,6 +255,10 @@ class AgentFrame:
     guard_reason: str = ""
     guard_gap_m: float | None = None
     guard_speed: float | None = None
+    # a driver with a target-speed head: the speed [m/s] the head expects and its 0 m/s class's share; None
+    # elsewhere (where the plan crawls, these say whether the head or the waypoints slowed it)
+    head_speed: float | None = None
+    head_hold: float | None = None
 
 
 @dataclass(kw_only=True)

@@ -384,7 +384,8 @@ class _AgentDriver:
             proposal_waypoints=[[rounded(x), rounded(y)] for x, y in (
                 out.extra.get("proposal_waypoints", []) if out is not None else [])],
             guard_reason="" if out is None else out.extra.get("guard_reason", ""),
-            guard_gap_m=_rounded_or_none(out, "guard_gap_m"), guard_speed=_rounded_or_none(out, "guard_speed")),
+            guard_gap_m=_rounded_or_none(out, "guard_gap_m"), guard_speed=_rounded_or_none(out, "guard_speed"),
+            head_speed=_rounded_or_none(out, "head_speed"), head_hold=_rounded_or_none(out, "head_hold")),
             frame=frame)
 
     def stats(self) -> AgentStats:

@@ -195,6 +195,12 @@ class DriverAgent:
         with torch.no_grad():
             out = self.model(batch)
         self.outputs = out  # all of its heads' (driver+guard reads the affordances)
+        self.head = {}
+        if "target_speed_logits" in out:
+            from promptdrive.trainer.driver import target_speed_of
+
+            speed, hold = target_speed_of(out["target_speed_logits"].float())
+            self.head = {"head_speed": float(speed[0]), "head_hold": float(hold[0])}
         go_on = np.array([self._past_stop_sign(obs, stood)])
         waypoints = [tuple(map(float, p)) for p in driven_plan(out, batch, go_on)[0]]
         own = Control(*map(float, out["controls"][0].cpu().numpy())).clipped()
@@ -223,7 +229,7 @@ class DriverAgent:
         waypoints, own, uncertainty = self.predict(obs)
         control = Control(*self.controller.control(waypoints, obs.speed))
         return AgentOutput(control, waypoints=waypoints, uncertainty=uncertainty,
-                           extra={"own_control": [own.steer, own.throttle, own.brake]})
+                           extra={"own_control": [own.steer, own.throttle, own.brake], **self.head})
 
 
 class GuardedDriverAgent(DriverAgent):
@@ -254,6 +260,7 @@ class GuardedDriverAgent(DriverAgent):
         self.floor = RuleSignsAgent()  # its LiDAR corridor, its lamp and its plate finders are read, never its plan
         self.floor.setup(plan)
         self.outputs: dict = {}
+        self.head: dict = {}  # the target-speed head's answer, logged (predict sets it)
         self.odometer = Odometer()
         self.lines = {"light": _Line(), "stop_sign": _Line()}
 
@@ -268,7 +275,7 @@ class GuardedDriverAgent(DriverAgent):
         if gap is not None:
             limits.append((speed_at_gap(gap), "lidar", gap))
         limits += self._line_limits(obs)
-        guarded, extra = waypoints, {"own_control": [own.steer, own.throttle, own.brake]}
+        guarded, extra = waypoints, {"own_control": [own.steer, own.throttle, own.brake], **self.head}
         if limits:
             speed, reason, gap = min(limits)
             guarded = capped_plan(waypoints, speed)

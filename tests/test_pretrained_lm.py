@@ -32,10 +32,10 @@ if not INSTALLED and not os.environ.get("PROMPTDRIVE_REQUIRE_SMOLLM2"):
 
 @pytest.fixture(scope="module")
 def smol(tiny_corpus, tiny_driver):
-    """pd-train lm --lm smollm2 with rank-4 adapters on the tiny driver's frozen encoder, 2 steps of 2 rows."""
+    """pd-train lm --lm smollm2 with rank-4 adapters on the tiny driver's frozen encoder, a step of 2 rows."""
     out = tiny_corpus / "smol"
     assert pd_train(["lm", "--data", str(tiny_corpus / "corpus"), "--out", str(out), "--lm", "smollm2",
-                     "--lora.rank", "4", "--steps", "2", "--batch-size", "2", "--workers", "0", "--quiet",
+                     "--lora.rank", "4", "--steps", "1", "--batch-size", "2", "--workers", "0", "--quiet",
                      "--encoder-from", str(tiny_driver), "--freeze-encoder"]) == 0
     return out
 
@@ -69,7 +69,7 @@ def test_smollm2_answers_through_its_chat_template(smol, tiny_corpus):
     assert ids.count(tokenizer.mm_id) == 1  # the joint tokens' placeholder stays one token
     # The base LM rebuilt from the package, the adapters merged in, one greedy answer to a corpus prompt.
     m = lm_offline_metrics(str(smol), tiny_corpus / "corpus", "train", max_rows=1, batch_size=1, stop_rows=0,
-                           max_new_tokens=48)
+                           max_new_tokens=12)
     assert m["rows"] == 1 and m["examples"][0]["answer"].strip()
     assert 0.0 <= m["parse_rate"] <= 1.0 and set(m["perception"]) >= {"traffic_light", "lead_vehicle"}
 

@@ -463,6 +463,18 @@ def test_validation_reports_the_target_speed_heads_error_and_its_decisions_at_a_
     assert 0.0 < last["val_target_speed_error_mps"] < max(TARGET_SPEED_BINS)
     for key in ("val_standing_go_recall", "val_standing_false_go"):  # None where no standing row is of the kind
         assert last[key] is None or 0.0 <= last[key] <= 1.0
+    # Driven, its log carries the head's answer beside the plan: where a plan crawls, which of the two slowed it.
+    from mcap.reader import make_reader
+    from promptdrive.evaluator.pd_eval import main as pd_eval
+
+    out = tmp_path / "drive"
+    assert pd_eval(["run", "--agent", "driver", "--ckpt", str(tmp_path / "ck"), "--bench", "smoke", "--seeds", "1",
+                    "--limit", "1", "--out", str(out), "--quiet", "--agent-hz", "2"]) == 0
+    [log] = (out / "logs").glob("*.mcap")
+    with open(log, "rb") as f:
+        answers = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=["/agent/output"])][1:]
+    assert answers and all(0.0 <= a["head_speed"] <= max(TARGET_SPEED_BINS) and 0.0 <= a["head_hold"] <= 1.0
+                           for a in answers)
 
 
 def test_the_uncertainty_head_trains_and_validation_reports_precision_and_recall(labelled, tmp_path, capsys):
