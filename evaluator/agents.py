@@ -15,7 +15,7 @@ import numpy as np
 
 from promptdrive.collector.agent import Agent, AgentOutput, Observation, SparsePlan
 from promptdrive.collector.world import Control
-from promptdrive.common.controller import WaypointController
+from promptdrive.common.controller import HEAD_DECIDES_BELOW, WaypointController
 from promptdrive.common.definitions import Odometer, StandingClock, live_sample_id
 from promptdrive.common.errors import PromptDriveError
 
@@ -156,6 +156,8 @@ class DriverAgent:
     """A pd-train driver checkpoint: the joint token encoder and the driving model on the camera and LiDAR, its
     waypoints made controls by the waypoint controller."""
 
+    head_decides_below = HEAD_DECIDES_BELOW  # [m/s] trainer.driver.driven_plan
+
     def __init__(self, ckpt: str, device: str = "cpu"):
         import torch
 
@@ -202,7 +204,7 @@ class DriverAgent:
             speed, hold = target_speed_of(out["target_speed_logits"].float())
             self.head = {"head_speed": float(speed[0]), "head_hold": float(hold[0])}
         go_on = np.array([self._past_stop_sign(obs, stood)])
-        waypoints = [tuple(map(float, p)) for p in driven_plan(out, batch, go_on)[0]]
+        waypoints = [tuple(map(float, p)) for p in driven_plan(out, batch, go_on, self.head_decides_below)[0]]
         own = Control(*map(float, out["controls"][0].cpu().numpy())).clipped()
         return waypoints, own, float(torch.sigmoid(out["uncertainty_logit"][0]))
 

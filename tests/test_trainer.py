@@ -920,3 +920,10 @@ def test_the_target_speed_head_learns_and_the_agent_drives_its_path_at_that_spee
     assert np.allclose(plan[2], [(4.0 * WAYPOINT_DT * (k + 1), 0.0) for k in range(N_WAYPOINTS)], atol=1e-3)
     assert np.allclose(plan[3], straight[3].numpy())  # moving at 8 m/s allowed: the 2 m/s plan stands
     assert np.array_equal(driven_plan({"waypoints": straight}, {}), straight.numpy())  # no head: its waypoints
+    # Pulling away at 0.5 m/s, the waypoints (2 m/s here) are driven capped by the head (8 m/s) below the default
+    # HEAD_DECIDES_BELOW; where the head decides below 3 m/s, its 8 m/s along their path.
+    crawling = {"far_target": torch.tensor([[30.0, 0.0]]), "speed": torch.tensor([0.5])}
+    one = {"waypoints": straight[:1], "target_speed_logits": logits[:1]}
+    assert np.allclose(driven_plan(one, crawling, None, 0.3)[0], straight[0].numpy())
+    assert np.allclose(driven_plan(one, crawling, None, 3.0)[0], [(8.0 * WAYPOINT_DT * (k + 1), 0.0)
+                                                                  for k in range(N_WAYPOINTS)])

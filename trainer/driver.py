@@ -170,18 +170,22 @@ def target_speed_of(logits: torch.Tensor, bins: tuple = TARGET_SPEED_BINS) -> tu
     return p @ torch.tensor(bins, device=logits.device), p[:, 0]
 
 
-def driven_plan(out: dict, batch: dict, go_on: np.ndarray | None = None) -> np.ndarray:
+def driven_plan(out: dict, batch: dict, go_on: np.ndarray | None = None,
+                head_decides_below: float | None = None) -> np.ndarray:
     """(B, 4, 2) the waypoints the agent drives: the model's own, or with a target-speed head:
 
     - a hold where the head's 0 m/s class has HOLD_SHARE or more;
-    - at a standstill (where the waypoints, reading the speed, are the copycat's), the waypoints' path at the
-      head's speed (common.controller.plan_at_speed; along the target point's direction where the path is too
-      short to have one): the head decides the drive-off;
-    - moving, the waypoints no faster than the head's speed (common.controller.capped_plan): both can slow it.
+    - below `head_decides_below` [m/s] (at a standstill, and pulling away, where the waypoints, reading the
+      speed, are the copycat's: they keep whatever speed the car has), the waypoints' path at the head's speed
+      (common.controller.plan_at_speed; along the target point's direction where the path is too short to have
+      one): the head decides the drive-off;
+    - faster, the waypoints no faster than the head's speed (common.controller.capped_plan): both can slow it.
 
     The rows `go_on` marks (a stop sign's stop is over) drive off at the speed of the head's moving classes."""
-    from promptdrive.common.controller import capped_plan, plan_at_speed
+    from promptdrive.common.controller import HEAD_DECIDES_BELOW, capped_plan, plan_at_speed
     from promptdrive.common.definitions import STOPPED_SPEED
+
+    below = max(HEAD_DECIDES_BELOW if head_decides_below is None else head_decides_below, STOPPED_SPEED)
 
     waypoints = out["waypoints"].float().cpu().numpy()
     if "target_speed_logits" not in out:
@@ -198,7 +202,7 @@ def driven_plan(out: dict, batch: dict, go_on: np.ndarray | None = None) -> np.n
             plans.append(plan_at_speed(waypoints[k], float(moving[k]), direction))
         elif hold[k] >= HOLD_SHARE:
             plans.append([(0.0, 0.0)] * len(waypoints[k]))
-        elif ego_speed[k] < STOPPED_SPEED:
+        elif ego_speed[k] < below:
             plans.append(plan_at_speed(waypoints[k], float(speed[k]), direction))
         else:
             plans.append(capped_plan(waypoints[k], float(speed[k])))
