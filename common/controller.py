@@ -33,8 +33,9 @@ BRAKE_RATIO = 1.1  # brake when the car is this much faster than desired
 CLIP_DELTA = 0.25  # [m/s] speed error the expert's speed PID sees at most
 MAX_THROTTLE = 0.75
 # [m/s] below it a driver with a target-speed head drives the head's speed along its waypoints' path, not the
-# waypoints' own (trainer.driver.driven_plan: pulling away, waypoints that read the speed keep the car's)
-HEAD_DECIDES_BELOW = 0.3
+# waypoints' own (trainer.driver.driven_plan): waypoints that read the speed keep the car's, so a car pulling
+# away at 0.5 m/s crept on at 0.5 m/s where the head said 3 (docs/evaluation.md, tenth step). At every speed.
+HEAD_DECIDES_BELOW = math.inf
 AIM_DISTANCE_MIN = 2.0  # [m] look-ahead of the aim point at rest (the expert's too)
 AIM_TIME = 0.3  # [s] the look-ahead grows with speed
 STEER_ANGLE_SCALE = 90.0  # [deg] the aim angle that steers fully

@@ -310,8 +310,7 @@ class GuardedDriverAgent(DriverAgent):
             seen, distances = [False, False], [0.0, 0.0]
         lamp = self.floor.lamp_line(obs)  # the rule+lights floor's: a red or amber lamp on the kerb side
         if lamp is not None and lamp >= 0.0 and not seen[0]:
-            # A lamp the head missed: a line where the floor stands for it (one behind the bumper is passed).
-            seen[0], distances[0] = True, lamp - LAMP_STOP_SHORT
+            seen[0], distances[0] = True, lamp  # a lamp the head missed (one behind the bumper is passed)
         plate = self.floor.sign_line(obs)  # the rule+signs floor's: a stop plate facing the car on the kerb side
         if plate is not None and plate >= 0.0 and not seen[1]:
             seen[1], distances[1] = True, plate
@@ -326,7 +325,10 @@ class GuardedDriverAgent(DriverAgent):
                         2.0 * max(distance - STOP_LINE_MARGIN, 0.1)) > HARSH_DECEL:
                     line.given_up = True  # too late to stop for it: on through it
                     continue
-                line.at = driven + distance
+                # A light's stop is stood LAMP_STOP_SHORT short of its line, where rule+lights stands: its lamp
+                # stays in view there, and its going out is what ends the stop (from 1.7 m the lamp left the view
+                # while red, and the car drove into the junction).
+                line.at = driven + distance - (LAMP_STOP_SHORT if name == "light" else 0.0)
             if line.at is None:
                 continue
             left = line.at - driven

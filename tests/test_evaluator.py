@@ -476,8 +476,11 @@ def test_the_guard_stops_at_the_lines_the_drivers_head_sees():
         return round((2 * COMFORT_DECEL * (left - STOP_LINE_MARGIN - LINE_ERROR_M)) ** 0.5, 3)
 
     assert limits(0.0, 6.0) == []
-    assert limits(0.1, 6.0, light=21.0) == [(at_line(21.0), "light", 21.0)]
-    assert limits(0.5, 6.0) == [(at_line(18.0), "light", 18.0)]  # the head lost it: 3 m nearer, still held
+    # A light is stood LAMP_STOP_SHORT short of its line, where the lamp stays in the camera's view.
+    short = LAMP_STOP_SHORT
+    assert limits(0.1, 6.0, light=21.0) == [(at_line(21.0 - short), "light", round(21.0 - short, 3))]
+    # the head lost it: 3 m nearer, still held
+    assert limits(0.5, 6.0) == [(at_line(18.0 - short), "light", round(18.0 - short, 3))]
     # Standing at the line with a red lamp in the camera (the rule+lights floor's finder, given here), it holds;
     # with none for LAMP_CLEAR_S it goes, and the head's "light" at the line does not hold it again.
     agent.floor.lamp_line = lambda obs: 5.0
@@ -506,7 +509,8 @@ def test_the_guard_stops_at_the_lines_the_drivers_head_sees():
     agent.setup_guard(plan)
     agent.floor.lamp_line = lambda obs: 20.0 + LAMP_STOP_SHORT
     assert limits(0.1, 6.0) == [(at_line(20.0), "light", 20.0)]
-    assert limits(0.1, 6.0, light=18.0) == [(at_line(18.0), "light", 18.0)]  # the head's distance where it sees
+    # the head's distance where it sees one
+    assert limits(0.1, 6.0, light=18.0) == [(at_line(18.0 - short), "light", round(18.0 - short, 3))]
     # Standing at it, the line holds while the lamp stays, up to a whole signal cycle (another road's red can stay).
     held = 0
     while limits(0.5, 0.0) and held < 1000:

@@ -903,9 +903,10 @@ def test_the_target_speed_head_learns_and_the_agent_drives_its_path_at_that_spee
     model, first = fit_one_batch(cfg, batch, "target_speed_ce", target_speed_weight=1.0)
     with torch.no_grad():
         assert float(target_speed_loss(model(batch), batch)) < 0.5 * first
-    # The plan driven. Standing, the head decides: its waypoints' path at its speed (a drive-off though the
+    # The plan driven. The head decides the speed: its waypoints' path at its speed (a drive-off though the
     # waypoints, a 2 m/s plan here, are slower), a hold where the 0 m/s class has the most, and `go_on` (a stop
-    # sign's stop done) drives on at its moving classes' speed. Moving, the head caps the waypoints: the slower wins.
+    # sign's stop done) drives on at its moving classes' speed. Above `head_decides_below` (the ablation), the head
+    # caps the moving waypoints: the slower wins.
     n = len(TARGET_SPEED_BINS)
     logits = torch.full((5, n), -20.0)
     logits[0, 4] = logits[1, 0] = logits[2, 0] = logits[3, 4] = logits[4, 0] = 20.0
@@ -914,14 +915,16 @@ def test_the_target_speed_head_learns_and_the_agent_drives_its_path_at_that_spee
     straight = torch.tensor([[(1.0 * (k + 1), 0.0) for k in range(N_WAYPOINTS)]] * 5)
     out = {"waypoints": straight, "target_speed_logits": logits}
     batch = {"far_target": torch.tensor([[30.0, 0.0]] * 5), "speed": torch.tensor([0.0, 0.0, 0.0, 5.0, 5.0])}
-    plan = driven_plan(out, batch, np.array([False, False, True, False, False]))
+    plan = driven_plan(out, batch, np.array([False, False, True, False, False]), head_decides_below=0.3)
     assert np.allclose(plan[0], [(8.0 * WAYPOINT_DT * (k + 1), 0.0) for k in range(N_WAYPOINTS)])
     assert np.allclose(plan[1], 0.0) and np.allclose(plan[4], 0.0)
     assert np.allclose(plan[2], [(4.0 * WAYPOINT_DT * (k + 1), 0.0) for k in range(N_WAYPOINTS)], atol=1e-3)
     assert np.allclose(plan[3], straight[3].numpy())  # moving at 8 m/s allowed: the 2 m/s plan stands
+    by_default = driven_plan(out, batch, np.array([False, False, True, False, False]))
+    assert np.allclose(by_default[3], plan[0]) and np.allclose(by_default[[0, 1, 2, 4]], plan[[0, 1, 2, 4]])
     assert np.array_equal(driven_plan({"waypoints": straight}, {}), straight.numpy())  # no head: its waypoints
-    # Pulling away at 0.5 m/s, the waypoints (2 m/s here) are driven capped by the head (8 m/s) below the default
-    # HEAD_DECIDES_BELOW; where the head decides below 3 m/s, its 8 m/s along their path.
+    # Pulling away at 0.5 m/s, the waypoints (2 m/s here) are driven capped by the head (8 m/s) where the head
+    # decides only at a standstill (0.3 m/s: the copycat's crawl); where it decides below 3 m/s, its 8 m/s.
     crawling = {"far_target": torch.tensor([[30.0, 0.0]]), "speed": torch.tensor([0.5])}
     one = {"waypoints": straight[:1], "target_speed_logits": logits[:1]}
     assert np.allclose(driven_plan(one, crawling, None, 0.3)[0], straight[0].numpy())
