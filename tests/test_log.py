@@ -244,7 +244,7 @@ def test_the_schemas_derived_from_the_records_are_the_ones_version_2_registers()
         "foxglove.PoseInFrame": "7a3a29566982e46e",
         "foxglove.SceneUpdate": "5db77fa0c86f2ae1",  # + the primitive lists and line colors (appended)
         "promptdrive.Affordances": "42e60a8556494a60",
-        "promptdrive.AgentOutput": "1d99f05fce5bfac2",  # + own_control, proposal, guard_* (appended)
+        "promptdrive.AgentOutput": "49ebb7b1663cce9e",  # + own_control, proposal, guard_*, head_* (appended)
         "promptdrive.EgoState": "d520387e96c116c0",
         "promptdrive.ExpertDecision": "b3cda001be55eae2",
         "promptdrive.Infraction": "e8f1aafb0c7e597b",
