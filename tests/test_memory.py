@@ -1,4 +1,5 @@
-"""keep_freed_memory: the freed blocks of a forward pass stay in the heap, so the next pass faults few pages in."""
+"""keep_freed_memory: a batch-sized block comes from the heap and stays there when freed, instead of being mapped
+afresh and unmapped at every free (whose page faults were a third of a training step, docs/performance.md)."""
 
 import os
 import subprocess
@@ -6,23 +7,23 @@ import sys
 
 import pytest
 
-# A child runs a small conv net's forward pass on a batch six times and prints the minor page faults of the last
-# five: by default every pass maps its activations afresh and faults their pages in.
+# A child mallocs a 64 MiB block (above glibc's largest dynamic mmap threshold, 32 MiB), reads mallinfo2's
+# mapped bytes while it lives and the heap's free bytes once it is freed.
 CHILD = """
-import resource, sys, torch
-torch.set_num_threads(1)
+import ctypes, sys
 if sys.argv[1] == "keep":
     from promptdrive.common.memory import keep_freed_memory
     assert keep_freed_memory()
-net = torch.nn.Sequential(torch.nn.Conv2d(3, 16, 3, stride=2, padding=1), torch.nn.BatchNorm2d(16),
-                          torch.nn.ReLU(), torch.nn.Conv2d(16, 32, 3, stride=2, padding=1))
-x = torch.rand(16, 3, 160, 352)
-with torch.no_grad():
-    net(x)
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    for _ in range(5):
-        net(x)
-print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+class Info(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
+                                               "fsmblks", "uordblks", "fordblks", "keepcost")]
+libc = ctypes.CDLL("libc.so.6")
+libc.mallinfo2.restype, libc.malloc.restype = Info, ctypes.c_void_p
+libc.malloc.argtypes, libc.free.argtypes = [ctypes.c_size_t], [ctypes.c_void_p]
+block = libc.malloc(64 << 20)
+mapped = libc.mallinfo2().hblkhd
+libc.free(block)
+print(mapped >= 64 << 20, libc.mallinfo2().fordblks >= 64 << 20)
 """
 
 
@@ -30,17 +31,17 @@ def _clean_env() -> dict:
     return {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
 
 
-def _faults(mode: str) -> int:
+def _block(mode: str) -> tuple[bool, bool]:
     out = subprocess.run([sys.executable, "-c", CHILD, mode], env=_clean_env(), capture_output=True, text=True,
                          check=True)
-    return int(out.stdout)
+    mapped, kept = out.stdout.split()
+    return mapped == "True", kept == "True"
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc")
-def test_a_forward_pass_reuses_freed_blocks():
-    pytest.importorskip("torch")
-    default, kept = _faults("default"), _faults("keep")
-    assert default > 4 * kept, (default, kept)  # measured 56,125 against 7,041 faults
+def test_a_large_block_comes_from_the_heap_and_stays_there_when_freed():
+    assert _block("default") == (True, False)  # mapped for itself, handed back on free
+    assert _block("keep") == (False, True)  # in the heap, and kept there for the next step
 
 
 def test_spawned_children_inherit_the_setting_and_a_users_own_wins():
