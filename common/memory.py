@@ -1,11 +1,11 @@
 """Keep freed memory in the process instead of handing it back to the system at every free.
 
 glibc's malloc serves a block above its mmap threshold (128 KiB at first, rising to at most 32 MiB) with a fresh
-mapping and unmaps it on free, and trims the heap's top above 128 KiB. A batch's tensors and a camera frame's
-arrays are such blocks: every training step, every forward pass of pd-mine, touched its pages anew, and the
-kernel's page faults took a third of pd-mine's time and a third of a tiny-driver training step on the project's
-2-core machine (docs/performance.md, "Page faults"). With both thresholds at 1 GiB, freed blocks stay in the heap
-and the next step reuses them: the peak resident size is what it was, it is only not given back between steps.
+mapping and unmaps it on free, and trims the heap's top above 128 KiB. A batch's tensors are such blocks: every
+training step, every forward pass of pd-mine, touched its pages anew, and the kernel's page faults took a third of
+pd-mine's time and a third of a tiny-driver training step on the project's 2-core machine (docs/performance.md,
+"Page faults in the torch processes"). With both thresholds at 1 GiB, freed blocks stay in the heap and the next
+step reuses them: the memory is only not given back between steps.
 """
 
 from __future__ import annotations
@@ -15,10 +15,8 @@ import ctypes.util
 import os
 
 KEEP_BYTES = 1 << 30
-# mallopt's parameters (malloc.h) and the environment names glibc reads at a process's start, for spawned children.
-_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
-_ENVIRONMENT = {"MALLOC_TRIM_THRESHOLD_": KEEP_BYTES, "MALLOC_MMAP_THRESHOLD_": KEEP_BYTES}
-_PARAMETERS = {"MALLOC_TRIM_THRESHOLD_": _M_TRIM_THRESHOLD, "MALLOC_MMAP_THRESHOLD_": _M_MMAP_THRESHOLD}
+# The environment names glibc reads at a process's start (for spawned children) -> mallopt's parameter (malloc.h).
+_PARAMETERS = {"MALLOC_TRIM_THRESHOLD_": -1, "MALLOC_MMAP_THRESHOLD_": -3}
 
 _applied: list[bool] = []
 
@@ -30,11 +28,12 @@ def keep_freed_memory() -> bool:
         return _applied[0]
     mallopt = _mallopt()
     ok = mallopt is not None
-    for name, value in _ENVIRONMENT.items():
+    for name, parameter in _PARAMETERS.items():
         if name in os.environ:
             continue  # a user's own setting, which glibc read when this process started
-        os.environ[name] = str(value)
-        ok = ok and mallopt(_PARAMETERS[name], value) == 1
+        os.environ[name] = str(KEEP_BYTES)
+        if mallopt is not None:
+            ok = mallopt(parameter, KEEP_BYTES) == 1 and ok
     _applied.append(ok)
     return ok
 

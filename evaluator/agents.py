@@ -244,9 +244,10 @@ class GuardedDriverAgent(DriverAgent):
       stop line where the head says, and so does a red or amber lamp the `rule+lights` floor's lamp finder sees
       where the head sees no light, and a stop plate the `rule+signs` floor's plate finder sees where the head
       sees no sign; a line is remembered along the distance driven (the head loses a sign or a
-      light head that the camera no longer shows, close to the line). It stops there, LINE_ERROR_M short, unless
-      the stop would be harsher than the expert's emergency bound when the light is first seen (then it is too
-      late: it goes on, as the expert does on yellow). A light's stop ends when the camera shows no red or amber
+      light head that the camera no longer shows, close to the line). It stops there, LINE_ERROR_M short (a light's
+      line LAMP_STOP_SHORT more, where its lamp stays in view), unless the stop would be harsher than the
+      expert's emergency bound when the light is first seen (then it is too late: it goes on, as the expert does
+      on yellow). A light's stop ends when the camera shows no red or amber
       lamp for LAMP_CLEAR_S while the car stands (the lamp finder), or after LIGHT_GIVE_UP_S standing (a head
       shows its lamps to its lane too: another road's red can stay in view); a stop sign's once the car has stood in
       its zone STOP_SIGN_WAIT. A line given up is not taken again until the head has not seen one for
